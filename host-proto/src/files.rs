@@ -1,0 +1,556 @@
+//! File formats the project writes and reads: ENVI float32 BSQ cubes, Netpbm PGM, PFM.
+//!
+//! Conventions, fixed here once:
+//! - Images in memory are row-major, top row first, `index = y * width + x`.
+//! - PGM: binary `P5`, 16-bit samples big-endian when `maxval > 255` (as Netpbm defines it).
+//! - PFM: as Middlebury writes it: `Pf` (1 channel) or `PF` (3 channels), scale `-1`
+//!   (little-endian), rows stored bottom to top. In memory channels are interleaved.
+//! - ENVI: `.hdr` text header beside a `.raw` file of little-endian float32 samples in
+//!   band-sequential order (`data[band * lines * samples + y * samples + x]`).
+
+use std::fmt::Write as _;
+use std::fs;
+use std::io::{self, Write};
+use std::path::{Path, PathBuf};
+
+/// An error reading or writing one of the project's files; always names the file.
+#[derive(Debug)]
+#[non_exhaustive]
+pub enum FileError {
+    /// The file could not be opened, read or written.
+    Io { path: PathBuf, source: io::Error },
+    /// The file's contents do not follow the format.
+    Format { path: PathBuf, what: String },
+}
+
+impl std::fmt::Display for FileError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            FileError::Io { path, source } => write!(f, "{}: {source}", path.display()),
+            FileError::Format { path, what } => write!(f, "{}: {what}", path.display()),
+        }
+    }
+}
+
+impl std::error::Error for FileError {
+    fn source(&self) -> Option<&(dyn std::error::Error + 'static)> {
+        match self {
+            FileError::Io { source, .. } => Some(source),
+            FileError::Format { .. } => None,
+        }
+    }
+}
+
+fn io_err(path: &Path) -> impl FnOnce(io::Error) -> FileError + '_ {
+    move |source| FileError::Io {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+fn fmt_err(path: &Path, what: impl Into<String>) -> FileError {
+    FileError::Format {
+        path: path.to_path_buf(),
+        what: what.into(),
+    }
+}
+
+/// Writes `bytes` to `path` through a temporary file in the same folder and a rename, so a
+/// crash never leaves a half-written file under the final name.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), FileError> {
+    let mut tmp = path.as_os_str().to_owned();
+    tmp.push(".partial");
+    let tmp = PathBuf::from(tmp);
+    {
+        let mut f = fs::File::create(&tmp).map_err(io_err(&tmp))?;
+        f.write_all(bytes).map_err(io_err(&tmp))?;
+        f.sync_data().map_err(io_err(&tmp))?;
+    }
+    fs::rename(&tmp, path).map_err(io_err(path))
+}
+
+// ---------------------------------------------------------------------------------------
+// PGM
+// ---------------------------------------------------------------------------------------
+
+/// A grey image as read from a PGM file; 8-bit files are widened to `u16`.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct Pgm {
+    pub width: usize,
+    pub height: usize,
+    pub maxval: u16,
+    pub data: Vec<u16>,
+}
+
+/// Encodes a PGM (`P5`). `maxval > 255` writes 16-bit big-endian samples.
+pub fn encode_pgm(width: usize, height: usize, maxval: u16, data: &[u16]) -> Vec<u8> {
+    assert_eq!(data.len(), width * height, "PGM data length must be width*height");
+    let mut out = format!("P5\n{width} {height}\n{maxval}\n").into_bytes();
+    if maxval > 255 {
+        out.reserve(data.len() * 2);
+        for &v in data {
+            out.extend_from_slice(&v.min(maxval).to_be_bytes());
+        }
+    } else {
+        out.extend(data.iter().map(|&v| v.min(maxval) as u8));
+    }
+    out
+}
+
+/// Writes a 16-bit (or 8-bit when `maxval <= 255`) PGM atomically.
+pub fn write_pgm(path: &Path, width: usize, height: usize, maxval: u16, data: &[u16]) -> Result<(), FileError> {
+    write_atomic(path, &encode_pgm(width, height, maxval, data))
+}
+
+/// Writes an 8-bit PGM atomically.
+pub fn write_pgm8(path: &Path, width: usize, height: usize, data: &[u8]) -> Result<(), FileError> {
+    let wide: Vec<u16> = data.iter().map(|&v| v as u16).collect();
+    write_pgm(path, width, height, 255, &wide)
+}
+
+/// Reads a binary PGM (`P5`), 8- or 16-bit.
+pub fn read_pgm(path: &Path) -> Result<Pgm, FileError> {
+    let bytes = fs::read(path).map_err(io_err(path))?;
+    decode_pgm(&bytes).map_err(|what| fmt_err(path, what))
+}
+
+/// Parses PNM header tokens (skipping whitespace and `#` comments); returns the tokens and
+/// the offset just after the single whitespace byte that ends the header.
+fn pnm_header(bytes: &[u8], count: usize) -> Result<(Vec<&str>, usize), String> {
+    let mut tokens = Vec::with_capacity(count);
+    let mut i = 0;
+    while tokens.len() < count {
+        while i < bytes.len() && (bytes[i].is_ascii_whitespace() || bytes[i] == b'#') {
+            if bytes[i] == b'#' {
+                while i < bytes.len() && bytes[i] != b'\n' {
+                    i += 1;
+                }
+            } else {
+                i += 1;
+            }
+        }
+        let start = i;
+        while i < bytes.len() && !bytes[i].is_ascii_whitespace() {
+            i += 1;
+        }
+        if start == i {
+            return Err("header ends early".into());
+        }
+        tokens.push(std::str::from_utf8(&bytes[start..i]).map_err(|_| "header is not ASCII".to_string())?);
+    }
+    if i >= bytes.len() {
+        return Err("no pixel data after header".into());
+    }
+    Ok((tokens, i + 1))
+}
+
+/// Parses a binary PGM from memory.
+pub fn decode_pgm(bytes: &[u8]) -> Result<Pgm, String> {
+    let (t, off) = pnm_header(bytes, 4)?;
+    if t[0] != "P5" {
+        return Err(format!("not a binary PGM (magic {:?}, expected P5)", t[0]));
+    }
+    let num = |s: &str, name: &str| s.parse::<usize>().map_err(|_| format!("bad {name} {s:?}"));
+    let (width, height, maxval) = (num(t[1], "width")?, num(t[2], "height")?, num(t[3], "maxval")?);
+    if width == 0 || height == 0 || width > 1 << 16 || height > 1 << 16 {
+        return Err(format!("unsupported size {width}x{height}"));
+    }
+    if maxval == 0 || maxval > 65535 {
+        return Err(format!("maxval {maxval} outside 1..=65535"));
+    }
+    let n = width * height;
+    let bps = if maxval > 255 { 2 } else { 1 };
+    let body = &bytes[off..];
+    if body.len() < n * bps {
+        return Err(format!(
+            "truncated: {} bytes of pixel data, {width}x{height} at {bps} byte(s) needs {}",
+            body.len(),
+            n * bps
+        ));
+    }
+    let data: Vec<u16> = if bps == 2 {
+        body[..2 * n]
+            .chunks_exact(2)
+            .map(|c| u16::from_be_bytes([c[0], c[1]]))
+            .collect()
+    } else {
+        body[..n].iter().map(|&v| v as u16).collect()
+    };
+    if let Some(v) = data.iter().find(|&&v| v as usize > maxval) {
+        return Err(format!("sample {v} exceeds maxval {maxval}"));
+    }
+    Ok(Pgm {
+        width,
+        height,
+        maxval: maxval as u16,
+        data,
+    })
+}
+
+// ---------------------------------------------------------------------------------------
+// PFM
+// ---------------------------------------------------------------------------------------
+
+/// A float image as read from a PFM file: top row first, channels interleaved.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Pfm {
+    pub width: usize,
+    pub height: usize,
+    pub channels: usize,
+    pub data: Vec<f32>,
+}
+
+/// Encodes a PFM the way Middlebury writes it (little-endian, rows bottom to top).
+/// `data` is top row first with `channels` (1 or 3) interleaved samples per pixel.
+pub fn encode_pfm(width: usize, height: usize, channels: usize, data: &[f32]) -> Vec<u8> {
+    assert!(channels == 1 || channels == 3, "PFM has 1 or 3 channels");
+    assert_eq!(data.len(), width * height * channels, "PFM data length");
+    let magic = if channels == 3 { "PF" } else { "Pf" };
+    let mut out = format!("{magic}\n{width} {height}\n-1\n").into_bytes();
+    out.reserve(data.len() * 4);
+    let row = width * channels;
+    for y in (0..height).rev() {
+        for v in &data[y * row..(y + 1) * row] {
+            out.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    out
+}
+
+/// Writes a PFM atomically (see [`encode_pfm`]).
+pub fn write_pfm(path: &Path, width: usize, height: usize, channels: usize, data: &[f32]) -> Result<(), FileError> {
+    write_atomic(path, &encode_pfm(width, height, channels, data))
+}
+
+/// Reads a PFM (either byte order), returning rows top first.
+pub fn read_pfm(path: &Path) -> Result<Pfm, FileError> {
+    let bytes = fs::read(path).map_err(io_err(path))?;
+    decode_pfm(&bytes).map_err(|what| fmt_err(path, what))
+}
+
+/// Parses a PFM from memory.
+pub fn decode_pfm(bytes: &[u8]) -> Result<Pfm, String> {
+    let (t, off) = pnm_header(bytes, 4)?;
+    let channels = match t[0] {
+        "Pf" => 1,
+        "PF" => 3,
+        m => return Err(format!("not a PFM (magic {m:?}, expected Pf or PF)")),
+    };
+    let width: usize = t[1].parse().map_err(|_| format!("bad width {:?}", t[1]))?;
+    let height: usize = t[2].parse().map_err(|_| format!("bad height {:?}", t[2]))?;
+    let scale: f64 = t[3].parse().map_err(|_| format!("bad scale {:?}", t[3]))?;
+    if width == 0 || height == 0 || width > 1 << 16 || height > 1 << 16 || scale == 0.0 {
+        return Err(format!("unsupported size {width}x{height} or zero scale"));
+    }
+    let n = width * height * channels;
+    let body = &bytes[off..];
+    if body.len() < 4 * n {
+        return Err(format!("truncated: {} bytes of samples, need {}", body.len(), 4 * n));
+    }
+    let little = scale < 0.0;
+    let row = width * channels;
+    let mut data = vec![0f32; n];
+    for (i, c) in body[..4 * n].chunks_exact(4).enumerate() {
+        let b = [c[0], c[1], c[2], c[3]];
+        let v = if little {
+            f32::from_le_bytes(b)
+        } else {
+            f32::from_be_bytes(b)
+        };
+        let (file_row, col) = (i / row, i % row);
+        data[(height - 1 - file_row) * row + col] = v;
+    }
+    Ok(Pfm {
+        width,
+        height,
+        channels,
+        data,
+    })
+}
+
+// ---------------------------------------------------------------------------------------
+// ENVI
+// ---------------------------------------------------------------------------------------
+
+/// The fields of an ENVI header that the project writes and reads.
+#[derive(Clone, Debug, PartialEq, Default)]
+pub struct EnviHeader {
+    pub samples: usize,
+    pub lines: usize,
+    pub bands: usize,
+    /// Band centres in nanometres (empty if unknown).
+    pub wavelength: Vec<f64>,
+    /// Band full widths at half maximum in nanometres (empty if unknown).
+    pub fwhm: Vec<f64>,
+    /// Free text for the `description` field (no braces).
+    pub description: String,
+    /// Band names (empty to omit).
+    pub band_names: Vec<String>,
+}
+
+/// The `.raw` data file that belongs to an ENVI `.hdr` path.
+pub fn envi_data_path(hdr: &Path) -> PathBuf {
+    hdr.with_extension("raw")
+}
+
+fn list(values: impl Iterator<Item = String>) -> String {
+    let v: Vec<String> = values.collect();
+    format!("{{{}}}", v.join(", "))
+}
+
+/// Renders the header text (float32, BSQ, little-endian).
+pub fn encode_envi_header(h: &EnviHeader) -> String {
+    let mut s = String::from("ENVI\n");
+    if !h.description.is_empty() {
+        let _ = writeln!(s, "description = {{{}}}", h.description.replace(['{', '}'], ""));
+    }
+    let _ = writeln!(s, "samples = {}", h.samples);
+    let _ = writeln!(s, "lines = {}", h.lines);
+    let _ = writeln!(s, "bands = {}", h.bands);
+    s.push_str("header offset = 0\nfile type = ENVI Standard\ndata type = 4\ninterleave = bsq\nbyte order = 0\n");
+    if !h.wavelength.is_empty() {
+        s.push_str("wavelength units = Nanometers\n");
+        let _ = writeln!(
+            s,
+            "wavelength = {}",
+            list(h.wavelength.iter().map(|w| format!("{w:.4}")))
+        );
+    }
+    if !h.fwhm.is_empty() {
+        let _ = writeln!(s, "fwhm = {}", list(h.fwhm.iter().map(|w| format!("{w:.4}"))));
+    }
+    if !h.band_names.is_empty() {
+        let _ = writeln!(
+            s,
+            "band names = {}",
+            list(h.band_names.iter().map(|n| n.replace([',', '{', '}'], " ")))
+        );
+    }
+    s
+}
+
+/// Writes an ENVI float32 BSQ cube: `hdr` and the `.raw` beside it. The data file is
+/// written first and the header last, both atomically, so a reader that finds the
+/// header finds complete data.
+pub fn write_envi(hdr: &Path, header: &EnviHeader, data: &[f32]) -> Result<(), FileError> {
+    let n = header.samples * header.lines * header.bands;
+    if data.len() != n {
+        return Err(fmt_err(
+            hdr,
+            format!("cube has {} samples, header says {n}", data.len()),
+        ));
+    }
+    for (name, len) in [("wavelength", header.wavelength.len()), ("fwhm", header.fwhm.len())] {
+        if len != 0 && len != header.bands {
+            return Err(fmt_err(
+                hdr,
+                format!("{name} has {len} entries for {} bands", header.bands),
+            ));
+        }
+    }
+    let mut raw = Vec::with_capacity(4 * n);
+    for v in data {
+        raw.extend_from_slice(&v.to_le_bytes());
+    }
+    write_atomic(&envi_data_path(hdr), &raw)?;
+    write_atomic(hdr, encode_envi_header(header).as_bytes())
+}
+
+/// Parses the ENVI header text: keys are lower-cased, `{...}` values may span lines.
+pub fn parse_envi_header(text: &str) -> Result<Vec<(String, String)>, String> {
+    let mut lines = text.lines();
+    match lines.next() {
+        Some(l) if l.trim() == "ENVI" => {}
+        _ => return Err("first line is not \"ENVI\"".into()),
+    }
+    let mut out = Vec::new();
+    let mut pending: Option<(String, String)> = None;
+    for line in lines {
+        if let Some((k, mut v)) = pending.take() {
+            v.push(' ');
+            v.push_str(line.trim());
+            if v.contains('}') {
+                out.push((k, v));
+            } else {
+                pending = Some((k, v));
+            }
+            continue;
+        }
+        let Some((k, v)) = line.split_once('=') else {
+            continue;
+        };
+        let (k, v) = (k.trim().to_ascii_lowercase(), v.trim().to_string());
+        if v.starts_with('{') && !v.contains('}') {
+            pending = Some((k, v));
+        } else {
+            out.push((k, v));
+        }
+    }
+    if let Some((k, _)) = pending {
+        return Err(format!("field {k:?} has an unclosed '{{'"));
+    }
+    Ok(out)
+}
+
+fn brace_list(v: &str) -> Vec<String> {
+    v.trim()
+        .trim_start_matches('{')
+        .trim_end_matches('}')
+        .split(',')
+        .map(|s| s.trim().to_string())
+        .filter(|s| !s.is_empty())
+        .collect()
+}
+
+/// Reads an ENVI float32 cube written by [`write_envi`] (BSQ, data type 4, either byte
+/// order, header offset honoured). Returns the header and the BSQ samples.
+pub fn read_envi(hdr: &Path) -> Result<(EnviHeader, Vec<f32>), FileError> {
+    let text = fs::read_to_string(hdr).map_err(io_err(hdr))?;
+    let fields = parse_envi_header(&text).map_err(|w| fmt_err(hdr, w))?;
+    let get = |k: &str| fields.iter().find(|(key, _)| key == k).map(|(_, v)| v.as_str());
+    let num = |k: &str| -> Result<usize, FileError> {
+        let v = get(k).ok_or_else(|| fmt_err(hdr, format!("missing field \"{k}\"")))?;
+        v.parse()
+            .map_err(|_| fmt_err(hdr, format!("field \"{k}\" = {v:?} is not a number")))
+    };
+    let (samples, lines, bands) = (num("samples")?, num("lines")?, num("bands")?);
+    if get("data type") != Some("4") {
+        return Err(fmt_err(hdr, "only \"data type = 4\" (float32) is supported"));
+    }
+    if !get("interleave").is_some_and(|v| v.eq_ignore_ascii_case("bsq")) {
+        return Err(fmt_err(hdr, "only \"interleave = bsq\" is supported"));
+    }
+    let big = get("byte order") == Some("1");
+    let offset = get("header offset").map(|v| v.parse().unwrap_or(0)).unwrap_or(0usize);
+    let floats = |k: &str| -> Result<Vec<f64>, FileError> {
+        get(k)
+            .map(brace_list)
+            .unwrap_or_default()
+            .iter()
+            .map(|s| {
+                s.parse::<f64>()
+                    .map_err(|_| fmt_err(hdr, format!("field \"{k}\" has non-number {s:?}")))
+            })
+            .collect()
+    };
+    let header = EnviHeader {
+        samples,
+        lines,
+        bands,
+        wavelength: floats("wavelength")?,
+        fwhm: floats("fwhm")?,
+        description: get("description")
+            .map(|d| d.trim_start_matches('{').trim_end_matches('}').trim().to_string())
+            .unwrap_or_default(),
+        band_names: get("band names").map(brace_list).unwrap_or_default(),
+    };
+    let raw_path = envi_data_path(hdr);
+    let raw = fs::read(&raw_path).map_err(io_err(&raw_path))?;
+    let n = samples * lines * bands;
+    if raw.len() < offset + 4 * n {
+        return Err(fmt_err(
+            &raw_path,
+            format!("truncated: {} bytes, header needs {}", raw.len(), offset + 4 * n),
+        ));
+    }
+    let data = raw[offset..offset + 4 * n]
+        .chunks_exact(4)
+        .map(|c| {
+            let b = [c[0], c[1], c[2], c[3]];
+            if big {
+                f32::from_be_bytes(b)
+            } else {
+                f32::from_le_bytes(b)
+            }
+        })
+        .collect();
+    Ok((header, data))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tmp(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("specfuse-proto-files-{}", std::process::id()));
+        fs::create_dir_all(&d).unwrap();
+        d.join(name)
+    }
+
+    #[test]
+    fn pgm16_bytes_are_big_endian_netpbm() {
+        let b = encode_pgm(2, 1, 1023, &[0x0102, 1023]);
+        assert_eq!(b, b"P5\n2 1\n1023\n\x01\x02\x03\xff");
+        let p = decode_pgm(&b).unwrap();
+        assert_eq!(p.data, vec![0x0102, 1023]);
+    }
+
+    #[test]
+    fn pgm_with_comments_and_truncation() {
+        let p = decode_pgm(b"P5 # c\n# more\n2 2 255\n\x01\x02\x03\x04").unwrap();
+        assert_eq!((p.width, p.height, p.data.clone()), (2, 2, vec![1, 2, 3, 4]));
+        assert!(decode_pgm(b"P5\n2 2\n1023\n\x00\x01")
+            .unwrap_err()
+            .contains("truncated"));
+        assert!(decode_pgm(b"P2\n1 1\n255\n1").is_err());
+        assert!(decode_pgm(b"P5\n1 1\n1023\n\x04\x00").unwrap_err().contains("exceeds"));
+    }
+
+    #[test]
+    fn pfm_rows_are_bottom_to_top() {
+        // 1x2 image: top = 1.0, bottom = 2.0; file must store bottom row first.
+        let b = encode_pfm(1, 2, 1, &[1.0, 2.0]);
+        let hdr = b"Pf\n1 2\n-1\n";
+        assert_eq!(&b[..hdr.len()], hdr);
+        assert_eq!(&b[hdr.len()..hdr.len() + 4], &2.0f32.to_le_bytes());
+        assert_eq!(decode_pfm(&b).unwrap().data, vec![1.0, 2.0]);
+    }
+
+    #[test]
+    fn pfm_three_channels_roundtrip_and_big_endian() {
+        let d: Vec<f32> = (0..12).map(|v| v as f32 * 0.5).collect();
+        let p = decode_pfm(&encode_pfm(2, 2, 3, &d)).unwrap();
+        assert_eq!(p.data, d);
+        let mut be = b"Pf\n1 1\n1.0\n".to_vec();
+        be.extend_from_slice(&3.5f32.to_be_bytes());
+        assert_eq!(decode_pfm(&be).unwrap().data, vec![3.5]);
+    }
+
+    #[test]
+    fn envi_roundtrip_and_header_fields() {
+        let hdr = tmp("cube.hdr");
+        let h = EnviHeader {
+            samples: 3,
+            lines: 2,
+            bands: 2,
+            wavelength: vec![500.0, 600.5],
+            fwhm: vec![10.0, 12.0],
+            description: "test".into(),
+            band_names: vec![],
+        };
+        let d: Vec<f32> = (0..12).map(|v| v as f32).collect();
+        write_envi(&hdr, &h, &d).unwrap();
+        let text = fs::read_to_string(&hdr).unwrap();
+        assert!(text.contains("wavelength units = Nanometers"));
+        assert!(text.contains("interleave = bsq"));
+        let (h2, d2) = read_envi(&hdr).unwrap();
+        assert_eq!(h2, h);
+        assert_eq!(d2, d);
+        assert_eq!(fs::metadata(envi_data_path(&hdr)).unwrap().len(), 48);
+    }
+
+    #[test]
+    fn envi_errors_name_the_file() {
+        let hdr = tmp("bad.hdr");
+        fs::write(
+            &hdr,
+            "ENVI\nsamples = 2\nlines = 2\nbands = 1\ndata type = 4\ninterleave = bsq\n",
+        )
+        .unwrap();
+        fs::write(envi_data_path(&hdr), [0u8; 7]).unwrap();
+        let e = read_envi(&hdr).unwrap_err().to_string();
+        assert!(e.contains("bad.raw") && e.contains("truncated"), "{e}");
+        fs::write(&hdr, "ENVI\nsamples = x\n").unwrap();
+        assert!(read_envi(&hdr).unwrap_err().to_string().contains("\"samples\""));
+    }
+}
