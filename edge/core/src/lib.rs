@@ -1,1 +1,10 @@
+#![doc = include_str!("../README.md")]
 
+pub mod calib;
+pub mod demosaic;
+pub mod disparity;
+pub mod image;
+pub mod pipeline;
+pub mod radiometry;
+pub mod rectify;
+pub mod sensor;

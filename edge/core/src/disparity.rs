@@ -1,0 +1,458 @@
+//! Cross-spectral disparity on rectified grey images, coarse to fine.
+//!
+//! The VIS and NIR grey images do not obey brightness constancy (different bands see
+//! different reflectance), so the similarity is the absolute zero-mean normalised
+//! cross-correlation |ZNCC| of local windows: invariant to local gain and offset, and to
+//! local contrast inversion. The search is coarse to fine over a Gaussian-like pyramid:
+//! the coarsest level searches the whole disparity range of the configured working
+//! distances; every finer level warps the VIS image by the upsampled estimate and
+//! searches a small residual range. Each level's raw matches are regularised by a
+//! confidence-weighted local affine fit (exact for planes, smooth for tissue-like
+//! surfaces), computed with integral images at growing radii so that textureless areas
+//! inherit the fit of the nearest textured ones; a second fit pass rejects outliers.
+//!
+//! Disparity is `x_vis - x_nir` in rectified pixels; the reference grid is the rectified
+//! NIR (right) image.
+
+use crate::image::{sample_bilinear, Plane};
+
+/// Tuning of [`disparity_coarse_to_fine`].
+#[derive(Clone, Debug, PartialEq)]
+pub struct DisparityParams {
+    /// Disparity search interval at full resolution, in pixels.
+    pub min_disparity: f64,
+    pub max_disparity: f64,
+    /// Coarsest pyramid level (image size divided by 2^coarsest_level).
+    pub coarsest_level: usize,
+    /// Finest level at which matching runs (the result is at this resolution).
+    pub finest_level: usize,
+    /// ZNCC window radius at every level.
+    pub window_radius: usize,
+    /// Residual search radius (pixels of the level) around the upsampled estimate.
+    pub search_radius: i32,
+    /// Radii of the weighted affine fit, tried in order until one has enough support.
+    pub fit_radii: [usize; 3],
+    /// |ZNCC| at which a match starts to count.
+    pub min_similarity: f32,
+    /// A match counts only if no rival candidate (two or more away) comes within this of
+    /// its |ZNCC|.
+    pub uniqueness_margin: f32,
+    /// Matching passes at the finest level (each re-warps by the previous estimate).
+    pub finest_passes: usize,
+}
+
+impl Default for DisparityParams {
+    fn default() -> Self {
+        DisparityParams {
+            min_disparity: -700.0,
+            max_disparity: 1000.0,
+            coarsest_level: 5,
+            finest_level: 1,
+            window_radius: 4,
+            search_radius: 2,
+            fit_radii: [6, 24, 96],
+            min_similarity: 0.5,
+            uniqueness_margin: 0.05,
+            finest_passes: 2,
+        }
+    }
+}
+
+/// The result: disparity at `level` resolution, in full-resolution pixels.
+#[derive(Clone, Debug)]
+pub struct DisparityField {
+    pub level: usize,
+    /// Disparity in full-resolution pixels on the level grid; NaN where unknown.
+    pub disparity: Plane,
+    /// Total match confidence that supported each pixel's fit at the finest level
+    /// (0 where the estimate is only inherited from a coarser level).
+    pub support: Plane,
+}
+
+impl DisparityField {
+    /// Disparity at full-resolution rectified coordinates `(x, y)`; bilinear on the level
+    /// grid, with coordinates clamped to it. NaN where unknown.
+    pub fn at(&self, x: f64, y: f64) -> f32 {
+        let s = (1usize << self.level) as f64;
+        let (w, h) = (self.disparity.width, self.disparity.height);
+        let xl = ((x + 0.5) / s - 0.5).clamp(0.0, (w - 1) as f64);
+        let yl = ((y + 0.5) / s - 0.5).clamp(0.0, (h - 1) as f64);
+        sample_bilinear(&self.disparity.data, w, h, xl, yl).unwrap_or(f32::NAN)
+    }
+
+    /// Support (see the field) at full-resolution coordinates, nearest level pixel.
+    pub fn support_at(&self, x: f64, y: f64) -> f32 {
+        let s = (1usize << self.level) as f64;
+        let (w, h) = (self.support.width, self.support.height);
+        let xl = (((x + 0.5) / s - 0.5).round().max(0.0) as usize).min(w - 1);
+        let yl = (((y + 0.5) / s - 0.5).round().max(0.0) as usize).min(h - 1);
+        self.support.at(xl, yl)
+    }
+}
+
+/// Halves an image with a 2x2 mean of the finite samples (NaN where none is finite).
+pub fn downsample2(src: &Plane) -> Plane {
+    let (w, h) = (src.width.div_ceil(2), src.height.div_ceil(2));
+    let mut out = Plane::new(w, h);
+    for y in 0..h {
+        for x in 0..w {
+            let mut s = 0.0;
+            let mut n = 0;
+            for dy in 0..2 {
+                for dx in 0..2 {
+                    let (sx, sy) = (2 * x + dx, 2 * y + dy);
+                    if sx < src.width && sy < src.height {
+                        let v = src.at(sx, sy);
+                        if v.is_finite() {
+                            s += v;
+                            n += 1;
+                        }
+                    }
+                }
+            }
+            out.data[y * w + x] = if n > 0 { s / n as f32 } else { f32::NAN };
+        }
+    }
+    out
+}
+
+/// Summed-area table with a zero row and column in front: `(w + 1) * (h + 1)`.
+struct Integral {
+    w: usize,
+    h: usize,
+    s: Vec<f64>,
+}
+
+impl Integral {
+    fn new(w: usize, h: usize, f: impl Fn(usize) -> f64) -> Self {
+        let mut s = vec![0.0; (w + 1) * (h + 1)];
+        for y in 0..h {
+            let mut row = 0.0;
+            for x in 0..w {
+                row += f(y * w + x);
+                s[(y + 1) * (w + 1) + x + 1] = s[y * (w + 1) + x + 1] + row;
+            }
+        }
+        Integral { w, h, s }
+    }
+
+    /// Sum over the window of radius `r` centred at `(x, y)`, clipped to the image.
+    #[inline]
+    fn window(&self, x: usize, y: usize, r: usize) -> f64 {
+        let (x0, y0) = (x.saturating_sub(r), y.saturating_sub(r));
+        let (x1, y1) = ((x + r + 1).min(self.w), (y + r + 1).min(self.h));
+        let w1 = self.w + 1;
+        self.s[y1 * w1 + x1] - self.s[y0 * w1 + x1] - self.s[y1 * w1 + x0] + self.s[y0 * w1 + x0]
+    }
+}
+
+/// Raw matches at one level: disparity (level pixels) and confidence weight.
+fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: &DisparityParams) -> (Plane, Plane) {
+    let (w, h) = (nir.width, nir.height);
+    let n = w * h;
+    // VIS warped by the prior.
+    let mut warped = vec![f32::NAN; n];
+    for y in 0..h {
+        for x in 0..w {
+            let d = prior.data[y * w + x];
+            if d.is_finite() {
+                warped[y * w + x] = sample_bilinear(&vis.data, w, h, x as f64 + d as f64, y as f64).unwrap_or(f32::NAN);
+            }
+        }
+    }
+    let r = p.window_radius;
+    let full = ((2 * r + 1) * (2 * r + 1)) as f64;
+    let fin = |v: f32| if v.is_finite() { v as f64 } else { 0.0 };
+    let bad = |v: f32| if v.is_finite() { 0.0 } else { 1.0 };
+    let n_sum = Integral::new(w, h, |i| fin(nir.data[i]));
+    let n_sq = Integral::new(w, h, |i| fin(nir.data[i]).powi(2));
+    let n_bad = Integral::new(w, h, |i| bad(nir.data[i]));
+    let w_sum = Integral::new(w, h, |i| fin(warped[i]));
+    let w_sq = Integral::new(w, h, |i| fin(warped[i]).powi(2));
+    let w_bad = Integral::new(w, h, |i| bad(warped[i]));
+    let (o_min, o_max) = offsets;
+    let count = (o_max - o_min + 1) as usize;
+    // zncc[o][pixel]
+    let mut zncc = vec![f32::NAN; count * n];
+    for (k, o) in (o_min..=o_max).enumerate() {
+        let prod = Integral::new(w, h, |i| {
+            let (x, y) = ((i % w) as i64, i / w);
+            let xs = x + o as i64;
+            if xs < 0 || xs >= w as i64 {
+                0.0
+            } else {
+                fin(nir.data[i]) * fin(warped[y * w + xs as usize])
+            }
+        });
+        for y in r..h.saturating_sub(r) {
+            for x in r..w.saturating_sub(r) {
+                let xs = x as i64 + o as i64;
+                if xs < r as i64 || xs + r as i64 >= w as i64 {
+                    continue;
+                }
+                let xs = xs as usize;
+                if n_bad.window(x, y, r) > 0.0 || w_bad.window(xs, y, r) > 0.0 {
+                    continue;
+                }
+                let (sn, sw) = (n_sum.window(x, y, r), w_sum.window(xs, y, r));
+                let vn = n_sq.window(x, y, r) - sn * sn / full;
+                let vw = w_sq.window(xs, y, r) - sw * sw / full;
+                if vn <= 1e-12 * full || vw <= 1e-12 * full {
+                    continue;
+                }
+                let cov = prod.window(x, y, r) - sn * sw / full;
+                zncc[k * n + y * w + x] = (cov / (vn * vw).sqrt()) as f32;
+            }
+        }
+    }
+    let mut disp = Plane::filled(w, h, f32::NAN);
+    let mut conf = Plane::new(w, h);
+    for i in 0..n {
+        let prior_d = prior.data[i];
+        if !prior_d.is_finite() {
+            continue;
+        }
+        // Every candidate must have been scored: near the borders the true match may be
+        // among the unscored ones, and the best of the rest would be a false match.
+        if (0..count).any(|k| !zncc[k * n + i].is_finite()) {
+            continue;
+        }
+        let mut k = 0;
+        for j in 1..count {
+            if zncc[j * n + i].abs() > zncc[k * n + i].abs() {
+                k = j;
+            }
+        }
+        let s = zncc[k * n + i].abs();
+        if s < p.min_similarity || k == 0 || k == count - 1 {
+            continue; // weak, or the optimum may lie outside the searched range
+        }
+        // Unique: no other local peak (two or more candidates away) nearly as good.
+        let rival = (0..count)
+            .filter(|&j| j + 1 < k || j > k + 1)
+            .map(|j| zncc[j * n + i].abs())
+            .fold(0.0f32, f32::max);
+        if rival > s - p.uniqueness_margin {
+            continue;
+        }
+        let sign = zncc[k * n + i].signum();
+        let (a, b, c) = (zncc[(k - 1) * n + i] * sign, s, zncc[(k + 1) * n + i] * sign);
+        if !(a.is_finite() && c.is_finite()) {
+            continue;
+        }
+        let curv = a - 2.0 * b + c;
+        if curv >= -1e-6 {
+            continue;
+        }
+        let delta = (0.5 * (a - c) / curv).clamp(-0.5, 0.5);
+        disp.data[i] = prior_d + (o_min + k as i32) as f32 + delta;
+        let q = ((s - p.min_similarity) / (1.0 - p.min_similarity)).clamp(0.0, 1.0);
+        conf.data[i] = q * q;
+    }
+    (disp, conf)
+}
+
+/// Confidence-weighted local affine fit of `disp` (two passes, the second without
+/// outliers); falls back to `prior` where no radius has support. Returns the fit and the
+/// support (sum of weights used; 0 where the prior was kept).
+fn fit_level(disp: &Plane, conf: &Plane, prior: &Plane, p: &DisparityParams) -> (Plane, Plane) {
+    let (w, h) = (disp.width, disp.height);
+    let mut weights: Vec<f64> = (0..w * h)
+        .map(|i| {
+            if disp.data[i].is_finite() {
+                conf.data[i] as f64
+            } else {
+                0.0
+            }
+        })
+        .collect();
+    let mut fit = Plane::filled(w, h, f32::NAN);
+    let mut support = Plane::new(w, h);
+    for pass in 0..2 {
+        let d = |i: usize| {
+            if disp.data[i].is_finite() {
+                disp.data[i] as f64
+            } else {
+                0.0
+            }
+        };
+        let xs = |i: usize| (i % w) as f64;
+        let ys = |i: usize| (i / w) as f64;
+        let wt = &weights;
+        let s_w = Integral::new(w, h, |i| wt[i]);
+        let s_x = Integral::new(w, h, |i| wt[i] * xs(i));
+        let s_y = Integral::new(w, h, |i| wt[i] * ys(i));
+        let s_xx = Integral::new(w, h, |i| wt[i] * xs(i) * xs(i));
+        let s_xy = Integral::new(w, h, |i| wt[i] * xs(i) * ys(i));
+        let s_yy = Integral::new(w, h, |i| wt[i] * ys(i) * ys(i));
+        let s_d = Integral::new(w, h, |i| wt[i] * d(i));
+        let s_xd = Integral::new(w, h, |i| wt[i] * xs(i) * d(i));
+        let s_yd = Integral::new(w, h, |i| wt[i] * ys(i) * d(i));
+        for y in 0..h {
+            for x in 0..w {
+                let i = y * w + x;
+                fit.data[i] = prior.data[i];
+                support.data[i] = 0.0;
+                for &r in &p.fit_radii {
+                    let sw = s_w.window(x, y, r);
+                    if sw < 2.0 {
+                        continue;
+                    }
+                    let (cx, cy) = (x as f64, y as f64);
+                    let sx = s_x.window(x, y, r) - cx * sw;
+                    let sy = s_y.window(x, y, r) - cy * sw;
+                    let sxx = s_xx.window(x, y, r) - 2.0 * cx * s_x.window(x, y, r) + cx * cx * sw;
+                    let syy = s_yy.window(x, y, r) - 2.0 * cy * s_y.window(x, y, r) + cy * cy * sw;
+                    let sxy = s_xy.window(x, y, r) - cx * s_y.window(x, y, r) - cy * s_x.window(x, y, r) + cx * cy * sw;
+                    let sd = s_d.window(x, y, r);
+                    let sxd = s_xd.window(x, y, r) - cx * sd;
+                    let syd = s_yd.window(x, y, r) - cy * sd;
+                    let m = nalgebra::Matrix3::new(sw, sx, sy, sx, sxx, sxy, sy, sxy, syy);
+                    let rhs = nalgebra::Vector3::new(sd, sxd, syd);
+                    // Well-posed only when the weights spread in both directions.
+                    let spread = (sxx / sw - (sx / sw).powi(2)).min(syy / sw - (sy / sw).powi(2));
+                    let a = if spread > 1.0 {
+                        m.lu().solve(&rhs).map(|v| v[0]).unwrap_or(sd / sw)
+                    } else {
+                        sd / sw
+                    };
+                    if a.is_finite() {
+                        fit.data[i] = a as f32;
+                        support.data[i] = sw as f32;
+                    }
+                    break;
+                }
+            }
+        }
+        if pass == 0 {
+            // Reject matches far from the first fit (gross mismatches), then refit.
+            for i in 0..w * h {
+                if weights[i] > 0.0 && (disp.data[i] - fit.data[i]).abs() > 1.0 {
+                    weights[i] = 0.0;
+                }
+            }
+        }
+    }
+    (fit, support)
+}
+
+/// Upsamples a level's disparity (level pixels) to the next finer level (its pixels).
+fn upsample_disparity(src: &Plane, w: usize, h: usize) -> Plane {
+    let mut out = Plane::new(w, h);
+    for y in 0..h {
+        for x in 0..w {
+            let sx = ((x as f64 + 0.5) / 2.0 - 0.5).clamp(0.0, (src.width - 1) as f64);
+            let sy = ((y as f64 + 0.5) / 2.0 - 0.5).clamp(0.0, (src.height - 1) as f64);
+            out.data[y * w + x] = 2.0 * sample_bilinear(&src.data, src.width, src.height, sx, sy).unwrap_or(f32::NAN);
+        }
+    }
+    out
+}
+
+/// Computes the disparity field of a rectified pair (`nir` is the reference view).
+pub fn disparity_coarse_to_fine(nir: &Plane, vis: &Plane, p: &DisparityParams) -> DisparityField {
+    assert_eq!((nir.width, nir.height), (vis.width, vis.height));
+    let mut pyr_n = vec![nir.clone()];
+    let mut pyr_v = vec![vis.clone()];
+    for _ in 0..p.coarsest_level {
+        pyr_n.push(downsample2(pyr_n.last().unwrap()));
+        pyr_v.push(downsample2(pyr_v.last().unwrap()));
+    }
+    let top = p.coarsest_level;
+    let s = (1usize << top) as f64;
+    let (w, h) = (pyr_n[top].width, pyr_n[top].height);
+    let mut prior = Plane::new(w, h);
+    let offsets = (
+        (p.min_disparity / s).floor() as i32 - 1,
+        (p.max_disparity / s).ceil() as i32 + 1,
+    );
+    let (d, c) = match_level(&pyr_n[top], &pyr_v[top], &prior, offsets, p);
+    let (mut est, mut support) = fit_level(&d, &c, &prior, p);
+    for level in (p.finest_level..top).rev() {
+        let (w, h) = (pyr_n[level].width, pyr_n[level].height);
+        prior = upsample_disparity(&est, w, h);
+        let passes = if level == p.finest_level {
+            p.finest_passes.max(1)
+        } else {
+            1
+        };
+        for _ in 0..passes {
+            let r = p.search_radius;
+            let (d, c) = match_level(&pyr_n[level], &pyr_v[level], &prior, (-r, r), p);
+            (est, support) = fit_level(&d, &c, &prior, p);
+            prior = est.clone();
+        }
+    }
+    let scale = (1usize << p.finest_level) as f32;
+    for v in &mut est.data {
+        *v *= scale;
+    }
+    DisparityField {
+        level: p.finest_level,
+        disparity: est,
+        support,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A smooth random-looking texture (sum of sines), sampled at continuous coordinates.
+    fn texture(x: f64, y: f64) -> f32 {
+        let v = (x * 0.071).sin() * (y * 0.053).cos()
+            + 0.6 * (x * 0.23 + y * 0.11).sin()
+            + 0.4 * (x * 0.017 - y * 0.19).cos()
+            + 0.3 * ((x * 0.41).sin() * (y * 0.37).sin());
+        (0.5 + 0.2 * v) as f32
+    }
+
+    #[test]
+    fn recovers_a_slanted_plane_across_a_contrast_change() {
+        let (w, h) = (640, 320);
+        // True disparity: a slanted plane, tens of pixels at the coarsest level.
+        let truth = |x: f64, y: f64| 83.0 + 0.05 * x - 0.03 * y;
+        let mut nir = Plane::new(w, h);
+        let mut vis = Plane::new(w, h);
+        for y in 0..h {
+            for x in 0..w {
+                let (xf, yf) = (x as f64, y as f64);
+                nir.data[y * w + x] = texture(xf, yf);
+                // VIS at x_vis = x_nir + d sees the same point; solve x_nir from x_vis
+                // iteratively for the slanted plane. Different gain, offset and
+                // inverted contrast: brightness constancy does not hold.
+                let mut xn = xf;
+                for _ in 0..20 {
+                    xn = xf - truth(xn, yf);
+                }
+                vis.data[y * w + x] = 0.9 - 1.7 * texture(xn, yf);
+            }
+        }
+        let p = DisparityParams {
+            min_disparity: -50.0,
+            max_disparity: 200.0,
+            coarsest_level: 4,
+            ..Default::default()
+        };
+        let f = disparity_coarse_to_fine(&nir, &vis, &p);
+        let mut err = Vec::new();
+        for y in (20..h - 20).step_by(7) {
+            for x in (20..w - 140).step_by(7) {
+                let d = f.at(x as f64, y as f64) as f64;
+                err.push((d - truth(x as f64, y as f64)).abs());
+            }
+        }
+        err.sort_by(f64::total_cmp);
+        let median = err[err.len() / 2];
+        let p95 = err[err.len() * 95 / 100];
+        assert!(median < 0.15 && p95 < 0.5, "median {median:.3} px, p95 {p95:.3} px");
+    }
+
+    #[test]
+    fn integral_window_sums() {
+        let it = Integral::new(4, 3, |i| i as f64);
+        assert_eq!(it.window(1, 1, 1), (0..12).filter(|i| i % 4 < 3).sum::<usize>() as f64);
+        assert_eq!(it.window(0, 0, 0), 0.0);
+        assert_eq!(it.window(3, 2, 0), 11.0);
+    }
+}

@@ -1,0 +1,185 @@
+//! Stereo rectification of the toed-in rig.
+//!
+//! Both views are rotated to a common orientation whose x axis runs along the baseline
+//! from the VIS (left) to the NIR (right) camera centre and whose z axis is the mean of the
+//! two optical axes. Both rectified views share the focal length and `cy`; each keeps its
+//! own `cx`, chosen so that its raw image centre stays at the rectified image centre. That
+//! removes most of the convergence offset: a point at depth `z_rect` has rectified
+//! disparity `d = x_vis - x_nir = f * B / z_rect + (cx_vis - cx_nir)`, close to 0 near the
+//! convergence distance.
+
+use crate::calib::{CameraModel, RigCalibration};
+use nalgebra::{Matrix3, Vector2, Vector3};
+
+/// The rectifying rotations and rectified intrinsics of the rig.
+#[derive(Clone, Debug)]
+pub struct Rectification {
+    pub rect_from_vis: Matrix3<f64>,
+    pub rect_from_nir: Matrix3<f64>,
+    pub f: f64,
+    pub cx_vis: f64,
+    pub cx_nir: f64,
+    pub cy: f64,
+    /// Size of both rectified images (the NIR image size).
+    pub width: usize,
+    pub height: usize,
+    /// Baseline in metres.
+    pub baseline_m: f64,
+}
+
+impl Rectification {
+    pub fn new(rig: &RigCalibration) -> Self {
+        let r = rig.stereo.rotation();
+        let t = rig.stereo.translation();
+        // In NIR coordinates the VIS centre is at t; the baseline VIS -> NIR is -t.
+        let e1 = (-t).normalize();
+        let axis_nir = Vector3::z();
+        let axis_vis = r * Vector3::z();
+        let mean = (axis_nir + axis_vis).normalize();
+        let e3 = (mean - e1 * mean.dot(&e1)).normalize();
+        let e2 = e3.cross(&e1);
+        let rect_from_nir = Matrix3::from_rows(&[e1.transpose(), e2.transpose(), e3.transpose()]);
+        let rect_from_vis = rect_from_nir * r;
+        let f = 0.5 * (rig.nir.fx + rig.nir.fy);
+        let centre = |cam: &CameraModel, rect_from_cam: &Matrix3<f64>| {
+            let ray = rect_from_cam * cam.ray((cam.width as f64 - 1.0) / 2.0, (cam.height as f64 - 1.0) / 2.0);
+            Vector2::new(ray.x / ray.z, ray.y / ray.z)
+        };
+        let (w, h) = (rig.nir.width, rig.nir.height);
+        let c_nir = centre(&rig.nir, &rect_from_nir);
+        let c_vis = centre(&rig.vis, &rect_from_vis);
+        let half_w = (w as f64 - 1.0) / 2.0;
+        let half_h = (h as f64 - 1.0) / 2.0;
+        Rectification {
+            rect_from_vis,
+            rect_from_nir,
+            f,
+            cx_vis: half_w - f * c_vis.x,
+            cx_nir: half_w - f * c_nir.x,
+            cy: half_h - f * 0.5 * (c_vis.y + c_nir.y),
+            width: w,
+            height: h,
+            baseline_m: t.norm(),
+        }
+    }
+
+    /// Rectified NIR coordinates of raw NIR pixel `(u, v)`.
+    pub fn nir_rect_from_nir_raw(&self, nir: &CameraModel, u: f64, v: f64) -> Vector2<f64> {
+        let r = self.rect_from_nir * nir.ray(u, v);
+        Vector2::new(self.f * r.x / r.z + self.cx_nir, self.f * r.y / r.z + self.cy)
+    }
+
+    /// Raw VIS pixel coordinates of rectified VIS point `(u, v)`.
+    pub fn vis_raw_from_vis_rect(&self, vis: &CameraModel, u: f64, v: f64) -> Option<Vector2<f64>> {
+        let dir = Vector3::new((u - self.cx_vis) / self.f, (v - self.cy) / self.f, 1.0);
+        vis.project(self.rect_from_vis.transpose() * dir)
+    }
+
+    /// Raw NIR pixel coordinates of rectified NIR point `(u, v)`.
+    pub fn nir_raw_from_nir_rect(&self, nir: &CameraModel, u: f64, v: f64) -> Option<Vector2<f64>> {
+        let dir = Vector3::new((u - self.cx_nir) / self.f, (v - self.cy) / self.f, 1.0);
+        nir.project(self.rect_from_nir.transpose() * dir)
+    }
+
+    /// Disparity `x_vis - x_nir` of a point at rectified depth `z_rect`.
+    pub fn disparity_at_depth(&self, z_rect: f64) -> f64 {
+        self.f * self.baseline_m / z_rect + (self.cx_vis - self.cx_nir)
+    }
+
+    /// The point (NIR camera frame, metres) seen at rectified NIR `(u, v)` with disparity `d`.
+    pub fn nir_point_from_disparity(&self, u: f64, v: f64, d: f64) -> Option<Vector3<f64>> {
+        let denom = d - (self.cx_vis - self.cx_nir);
+        if denom <= 1e-9 {
+            return None;
+        }
+        let z = self.f * self.baseline_m / denom;
+        let p_rect = Vector3::new((u - self.cx_nir) * z / self.f, (v - self.cy) * z / self.f, z);
+        Some(self.rect_from_nir.transpose() * p_rect)
+    }
+
+    /// Look-up table of raw coordinates for every rectified pixel of one view: `(x, y)`
+    /// pairs, NaN where the ray does not project.
+    pub fn remap_table(&self, cam: &CameraModel, vis: bool) -> Vec<[f32; 2]> {
+        let mut out = Vec::with_capacity(self.width * self.height);
+        for v in 0..self.height {
+            for u in 0..self.width {
+                let p = if vis {
+                    self.vis_raw_from_vis_rect(cam, u as f64, v as f64)
+                } else {
+                    self.nir_raw_from_nir_rect(cam, u as f64, v as f64)
+                };
+                out.push(p.map(|p| [p.x as f32, p.y as f32]).unwrap_or([f32::NAN; 2]));
+            }
+        }
+        out
+    }
+}
+
+/// Resamples `src` (raw view) into the rectified view with a table from
+/// [`Rectification::remap_table`]; NaN outside the source.
+pub fn remap_bilinear(src: &[f32], src_w: usize, src_h: usize, table: &[[f32; 2]], dst: &mut [f32]) {
+    assert_eq!(table.len(), dst.len());
+    for (o, &[x, y]) in dst.iter_mut().zip(table) {
+        *o = crate::image::sample_bilinear(src, src_w, src_h, x as f64, y as f64).unwrap_or(f32::NAN);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::calib::{rotation_axis_angle, rows, StereoExtrinsics};
+
+    pub(crate) fn toed_in_rig() -> RigCalibration {
+        let cam = |dist| CameraModel {
+            width: 2045,
+            height: 1085,
+            fx: 13636.0,
+            fy: 13636.0,
+            cx: 1024.0,
+            cy: 540.0,
+            dist,
+        };
+        let theta = (0.03f64 / 0.3).atan();
+        // Rig frame: VIS at x = -3 cm, NIR at +3 cm, both looking at (0, 0, 0.3).
+        let rig_from_vis = rotation_axis_angle(Vector3::y(), theta) * rotation_axis_angle(Vector3::z(), 0.002);
+        let rig_from_nir = rotation_axis_angle(Vector3::y(), -theta) * rotation_axis_angle(Vector3::x(), 0.001);
+        let (c_vis, c_nir) = (Vector3::new(-0.03, 0.0, 0.0), Vector3::new(0.03, 0.0, 0.0));
+        let r = rig_from_nir.transpose() * rig_from_vis;
+        let t = rig_from_nir.transpose() * (c_vis - c_nir);
+        RigCalibration {
+            id: "test".into(),
+            vis: cam([0.1, 0.0, 0.0, 0.0, 0.0]),
+            nir: cam([-0.05, 0.0, 0.0, 0.0, 0.0]),
+            stereo: StereoExtrinsics {
+                rotation_nir_from_vis: rows(&r),
+                translation_nir_from_vis_m: [t.x, t.y, t.z],
+            },
+        }
+    }
+
+    #[test]
+    fn rectified_rows_align_and_disparity_gives_depth() {
+        let rig = toed_in_rig();
+        let rect = Rectification::new(&rig);
+        let r = rig.stereo.rotation();
+        let t = rig.stereo.translation();
+        for &(u, v, z) in &[(100.0, 100.0, 0.28), (1800.0, 900.0, 0.31), (1022.0, 542.0, 0.3)] {
+            // A point seen by NIR pixel (u, v) at NIR depth z.
+            let p_nir = rig.nir.ray(u, v) * z;
+            let p_vis = r.transpose() * (p_nir - t);
+            let q = rig.vis.project(p_vis).unwrap();
+            let n_rect = rect.nir_rect_from_nir_raw(&rig.nir, u, v);
+            let vr = rect.rect_from_vis * rig.vis.ray(q.x, q.y);
+            let (ul, vl) = (rect.f * vr.x / vr.z + rect.cx_vis, rect.f * vr.y / vr.z + rect.cy);
+            assert!((vl - n_rect.y).abs() < 1e-6, "rows differ: {vl} vs {}", n_rect.y);
+            let d = ul - n_rect.x;
+            let back = rect.nir_point_from_disparity(n_rect.x, n_rect.y, d).unwrap();
+            assert!((back - p_nir).norm() < 1e-9, "{back:?} vs {p_nir:?}");
+            let q2 = rect.vis_raw_from_vis_rect(&rig.vis, ul, vl).unwrap();
+            assert!((q2 - q).norm() < 1e-6);
+        }
+        // The convergence offset is removed: disparity near 0 at the convergence distance.
+        let d30 = rect.disparity_at_depth(0.3);
+        assert!(d30.abs() < 60.0, "disparity at 30 cm = {d30}");
+    }
+}
