@@ -37,6 +37,14 @@ pub struct DisparityParams {
     /// A match counts only if no rival candidate (two or more away) comes within this of
     /// its |ZNCC|.
     pub uniqueness_margin: f32,
+    /// Ridge weight on the fitted residual slopes, relative to a window's total weight
+    /// times its radius squared.
+    pub slope_ridge: f64,
+    /// Total match confidence a fit window needs before its fit is used (else the next
+    /// larger radius is tried).
+    pub min_support: f64,
+    /// A window must vary by this many times the image's noise floor to be matched.
+    pub texture_factor: f32,
     /// Matching passes at the finest level (each re-warps by the previous estimate).
     pub finest_passes: usize,
 }
@@ -49,10 +57,13 @@ impl Default for DisparityParams {
             coarsest_level: 5,
             finest_level: 1,
             window_radius: 4,
-            search_radius: 2,
-            fit_radii: [6, 24, 96],
+            search_radius: 4,
+            fit_radii: [8, 32, 128],
             min_similarity: 0.5,
             uniqueness_margin: 0.05,
+            texture_factor: 3.0,
+            min_support: 10.0,
+            slope_ridge: 0.05,
             finest_passes: 2,
         }
     }
@@ -67,6 +78,10 @@ pub struct DisparityField {
     /// Total match confidence that supported each pixel's fit at the finest level
     /// (0 where the estimate is only inherited from a coarser level).
     pub support: Plane,
+    /// The raw matches at the finest level (full-resolution pixels, NaN where none) and
+    /// their confidence, for diagnostics.
+    pub matches: Plane,
+    pub confidence: Plane,
 }
 
 impl DisparityField {
@@ -170,6 +185,33 @@ fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: 
     let w_sum = Integral::new(w, h, |i| fin(warped[i]));
     let w_sq = Integral::new(w, h, |i| fin(warped[i]).powi(2));
     let w_bad = Integral::new(w, h, |i| bad(warped[i]));
+    // Texture gate: a window counts only if both images vary well above the noise floor
+    // there. Demosaicked noise is spatially correlated, so noise alone can reach a high
+    // |ZNCC|; the floor is the 10th percentile of the local standard deviation (uniform
+    // areas), capped at the median so at least half of a well-textured image passes.
+    let local_sd = |sum: &Integral, sq: &Integral, bad: &Integral| -> Vec<f32> {
+        let mut sd = vec![f32::NAN; n];
+        for y in r..h.saturating_sub(r) {
+            for x in r..w.saturating_sub(r) {
+                if bad.window(x, y, r) == 0.0 {
+                    let s = sum.window(x, y, r);
+                    sd[y * w + x] = ((sq.window(x, y, r) - s * s / full).max(0.0) / full).sqrt() as f32;
+                }
+            }
+        }
+        sd
+    };
+    let gate = |sd: &[f32]| -> f32 {
+        let mut v: Vec<f32> = sd.iter().cloned().filter(|v| v.is_finite()).collect();
+        if v.is_empty() {
+            return f32::INFINITY;
+        }
+        v.sort_by(f32::total_cmp);
+        (p.texture_factor * v[v.len() / 10]).min(v[v.len() / 2])
+    };
+    let n_sd = local_sd(&n_sum, &n_sq, &n_bad);
+    let w_sd = local_sd(&w_sum, &w_sq, &w_bad);
+    let (n_gate, w_gate) = (gate(&n_sd), gate(&w_sd));
     let (o_min, o_max) = offsets;
     let count = (o_max - o_min + 1) as usize;
     // zncc[o][pixel]
@@ -191,7 +233,7 @@ fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: 
                     continue;
                 }
                 let xs = xs as usize;
-                if n_bad.window(x, y, r) > 0.0 || w_bad.window(xs, y, r) > 0.0 {
+                if !(n_sd[y * w + x] >= n_gate && w_sd[y * w + xs] >= w_gate) {
                     continue;
                 }
                 let (sn, sw) = (n_sum.window(x, y, r), w_sum.window(xs, y, r));
@@ -205,6 +247,19 @@ fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: 
             }
         }
     }
+    // Horizontal-gradient energy of the reference image: a window's x-shift information
+    // sits where its gradients are, so a match counts in proportion to how much of its
+    // window's gradient energy lies at its centre (pixels beside an edge, whose window
+    // only touches the edge at its border, are biased and get little weight).
+    let gx2 = |i: usize| -> f64 {
+        let x = i % w;
+        if x == 0 || x + 1 >= w {
+            return 0.0;
+        }
+        let g = fin(nir.data[i + 1]) - fin(nir.data[i - 1]);
+        g * g
+    };
+    let g_int = Integral::new(w, h, gx2);
     let mut disp = Plane::filled(w, h, f32::NAN);
     let mut conf = Plane::new(w, h);
     for i in 0..n {
@@ -247,7 +302,15 @@ fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: 
         let delta = (0.5 * (a - c) / curv).clamp(-0.5, 0.5);
         disp.data[i] = prior_d + (o_min + k as i32) as f32 + delta;
         let q = ((s - p.min_similarity) / (1.0 - p.min_similarity)).clamp(0.0, 1.0);
-        conf.data[i] = q * q;
+        let (x, y) = (i % w, i / w);
+        let total = g_int.window(x, y, r);
+        let centre = g_int.window(x, y, 1) * full / 9.0;
+        let centred = if total > 0.0 {
+            (centre / total).min(1.0) as f32
+        } else {
+            0.0
+        };
+        conf.data[i] = q * q * centred * centred;
     }
     (disp, conf)
 }
@@ -255,7 +318,7 @@ fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: 
 /// Confidence-weighted local affine fit of `disp` (two passes, the second without
 /// outliers); falls back to `prior` where no radius has support. Returns the fit and the
 /// support (sum of weights used; 0 where the prior was kept).
-fn fit_level(disp: &Plane, conf: &Plane, prior: &Plane, p: &DisparityParams) -> (Plane, Plane) {
+fn fit_level(disp: &Plane, conf: &Plane, prior: &Plane, range: (f32, f32), p: &DisparityParams) -> (Plane, Plane) {
     let (w, h) = (disp.width, disp.height);
     let mut weights: Vec<f64> = (0..w * h)
         .map(|i| {
@@ -293,12 +356,14 @@ fn fit_level(disp: &Plane, conf: &Plane, prior: &Plane, p: &DisparityParams) -> 
                 let i = y * w + x;
                 fit.data[i] = prior.data[i];
                 support.data[i] = 0.0;
+                let mut fallback: Option<f64> = None;
                 for &r in &p.fit_radii {
                     let sw = s_w.window(x, y, r);
-                    if sw < 2.0 {
+                    if sw < p.min_support {
                         continue;
                     }
                     let (cx, cy) = (x as f64, y as f64);
+                    // Weighted sums with coordinates relative to the window centre.
                     let sx = s_x.window(x, y, r) - cx * sw;
                     let sy = s_y.window(x, y, r) - cy * sw;
                     let sxx = s_xx.window(x, y, r) - 2.0 * cx * s_x.window(x, y, r) + cx * cx * sw;
@@ -307,21 +372,43 @@ fn fit_level(disp: &Plane, conf: &Plane, prior: &Plane, p: &DisparityParams) -> 
                     let sd = s_d.window(x, y, r);
                     let sxd = s_xd.window(x, y, r) - cx * sd;
                     let syd = s_yd.window(x, y, r) - cy * sd;
-                    let m = nalgebra::Matrix3::new(sw, sx, sy, sx, sxx, sxy, sy, sxy, syy);
-                    let rhs = nalgebra::Vector3::new(sd, sxd, syd);
-                    // Well-posed only when the weights spread in both directions.
-                    let spread = (sxx / sw - (sx / sw).powi(2)).min(syy / sw - (sy / sw).powi(2));
-                    let a = if spread > 1.0 {
-                        m.lu().solve(&rhs).map(|v| v[0]).unwrap_or(sd / sw)
-                    } else {
-                        sd / sw
-                    };
-                    if a.is_finite() {
-                        fit.data[i] = a as f32;
-                        support.data[i] = sw as f32;
+                    // Spread of the matches: the smaller eigenvalue of their position covariance.
+                    let (mx, my) = (sx / sw, sy / sw);
+                    let (vxx, vyy, vxy) = (sxx / sw - mx * mx, syy / sw - my * my, sxy / sw - mx * my);
+                    let half_tr = 0.5 * (vxx + vyy);
+                    let lmin = half_tr - (0.25 * (vxx - vyy).powi(2) + vxy * vxy).sqrt();
+                    if lmin >= (r * r) as f64 / 16.0 {
+                        let m = nalgebra::Matrix3::new(sw, sx, sy, sx, sxx, sxy, sy, sxy, syy);
+                        let rhs = nalgebra::Vector3::new(sd, sxd, syd);
+                        if let Some(v) = m.lu().solve(&rhs) {
+                            if v[0].is_finite() {
+                                fit.data[i] = v[0] as f32;
+                                support.data[i] = sw as f32;
+                                fallback = None;
+                                break;
+                            }
+                        }
                     }
-                    break;
+                    if fallback.is_none() {
+                        // Matches only on one side or in a strip: keep the prior's slant and
+                        // take the offset from the matches.
+                        let (bp, cp) = prior_slope(prior, x, y);
+                        let a = (sd - bp * sx - cp * sy) / sw;
+                        if a.is_finite() {
+                            fallback = Some(a);
+                            support.data[i] = sw as f32;
+                        }
+                    }
                 }
+                if let Some(a) = fallback {
+                    fit.data[i] = a as f32;
+                }
+            }
+        }
+        // No estimate may leave the searched disparity interval (extrapolation at borders).
+        for v in &mut fit.data {
+            if v.is_finite() {
+                *v = v.clamp(range.0, range.1);
             }
         }
         if pass == 0 {
@@ -334,6 +421,27 @@ fn fit_level(disp: &Plane, conf: &Plane, prior: &Plane, p: &DisparityParams) -> 
         }
     }
     (fit, support)
+}
+
+/// Local slope (d/dx, d/dy) of the prior by central differences 4 pixels apart (0 where
+/// unknown).
+fn prior_slope(prior: &Plane, x: usize, y: usize) -> (f64, f64) {
+    let k = 4;
+    let (w, h) = (prior.width, prior.height);
+    let diff = |a: (usize, usize), b: (usize, usize)| {
+        let (va, vb) = (prior.at(a.0, a.1), prior.at(b.0, b.1));
+        let dist = (b.0 as f64 - a.0 as f64) + (b.1 as f64 - a.1 as f64);
+        if va.is_finite() && vb.is_finite() && dist > 0.0 {
+            (vb - va) as f64 / dist
+        } else {
+            0.0
+        }
+    };
+    // Real surfaces change disparity by far less than half a pixel per pixel; a larger
+    // slope is an artefact of extrapolation and must not be propagated.
+    let bx = diff((x.saturating_sub(k), y), ((x + k).min(w - 1), y)).clamp(-0.5, 0.5);
+    let by = diff((x, y.saturating_sub(k)), (x, (y + k).min(h - 1))).clamp(-0.5, 0.5);
+    (bx, by)
 }
 
 /// Upsamples a level's disparity (level pixels) to the next finer level (its pixels).
@@ -367,7 +475,12 @@ pub fn disparity_coarse_to_fine(nir: &Plane, vis: &Plane, p: &DisparityParams) -
         (p.max_disparity / s).ceil() as i32 + 1,
     );
     let (d, c) = match_level(&pyr_n[top], &pyr_v[top], &prior, offsets, p);
-    let (mut est, mut support) = fit_level(&d, &c, &prior, p);
+    let range_at = |level: usize| {
+        let s = (1usize << level) as f64;
+        ((p.min_disparity / s) as f32 - 2.0, (p.max_disparity / s) as f32 + 2.0)
+    };
+    let (mut est, mut support) = fit_level(&d, &c, &prior, range_at(top), p);
+    let (mut last_d, mut last_c) = (d, c);
     for level in (p.finest_level..top).rev() {
         let (w, h) = (pyr_n[level].width, pyr_n[level].height);
         prior = upsample_disparity(&est, w, h);
@@ -379,18 +492,21 @@ pub fn disparity_coarse_to_fine(nir: &Plane, vis: &Plane, p: &DisparityParams) -
         for _ in 0..passes {
             let r = p.search_radius;
             let (d, c) = match_level(&pyr_n[level], &pyr_v[level], &prior, (-r, r), p);
-            (est, support) = fit_level(&d, &c, &prior, p);
+            (est, support) = fit_level(&d, &c, &prior, range_at(level), p);
             prior = est.clone();
+            (last_d, last_c) = (d, c);
         }
     }
     let scale = (1usize << p.finest_level) as f32;
-    for v in &mut est.data {
+    for v in est.data.iter_mut().chain(last_d.data.iter_mut()) {
         *v *= scale;
     }
     DisparityField {
         level: p.finest_level,
         disparity: est,
         support,
+        matches: last_d,
+        confidence: last_c,
     }
 }
 
@@ -454,5 +570,182 @@ mod tests {
         assert_eq!(it.window(1, 1, 1), (0..12).filter(|i| i % 4 < 3).sum::<usize>() as f64);
         assert_eq!(it.window(0, 0, 0), 0.0);
         assert_eq!(it.window(3, 2, 0), 11.0);
+    }
+}
+
+#[cfg(test)]
+mod patch_tests {
+    use super::*;
+
+    /// A chart of uniform patches with dark gaps; the two views see different patch
+    /// intensities (as VIS and NIR do). Interiors carry no texture at all.
+    fn chart(x: f64, y: f64, nir: bool) -> f32 {
+        let (pitch, gap) = (110.0, 16.0);
+        let (cx, cy) = ((x / pitch).floor(), (y / pitch).floor());
+        let (fx, fy) = (x - cx * pitch, y - cy * pitch);
+        if fx < gap || fy < gap {
+            return 0.05;
+        }
+        let k = ((cx * 7.0 + cy * 13.0) as i64).rem_euclid(17) as f32;
+        if nir {
+            0.3 + 0.04 * k
+        } else {
+            0.9 - 0.045 * ((k * 5.0) % 17.0)
+        }
+    }
+
+    #[test]
+    fn textureless_patch_interiors_follow_the_plane() {
+        let (w, h) = (1024, 544);
+        let truth = |x: f64, y: f64| 20.0 - 0.035 * x + 0.01 * y;
+        let mut nir = Plane::new(w, h);
+        let mut vis = Plane::new(w, h);
+        for y in 0..h {
+            for x in 0..w {
+                let (xf, yf) = (x as f64, y as f64);
+                // Pixels integrate over their area (8 x 8 samples), as real ones do.
+                let (mut a, mut b) = (0.0, 0.0);
+                for sy in 0..8 {
+                    for sx in 0..8 {
+                        let (px, py) = (xf - 0.5 + (sx as f64 + 0.5) / 8.0, yf - 0.5 + (sy as f64 + 0.5) / 8.0);
+                        a += chart(px, py, true);
+                        let mut xn = px;
+                        for _ in 0..30 {
+                            xn = px - truth(xn, py);
+                        }
+                        b += chart(xn, py, false);
+                    }
+                }
+                nir.data[y * w + x] = a / 64.0;
+                vis.data[y * w + x] = b / 64.0;
+            }
+        }
+        let p = DisparityParams {
+            min_disparity: -60.0,
+            max_disparity: 60.0,
+            coarsest_level: 4,
+            finest_level: 0,
+            ..Default::default()
+        };
+        let f = disparity_coarse_to_fine(&nir, &vis, &p);
+        let mut err = Vec::new();
+        for y in (30..h - 30).step_by(5) {
+            for x in (60..w - 60).step_by(5) {
+                err.push((f.at(x as f64, y as f64) as f64 - truth(x as f64, y as f64)).abs());
+            }
+        }
+        let mean = err.iter().sum::<f64>() / err.len() as f64;
+        err.sort_by(f64::total_cmp);
+        let (median, p95) = (err[err.len() / 2], err[err.len() * 95 / 100]);
+        eprintln!("chart: mean {mean:.3} median {median:.3} p95 {p95:.3}");
+        assert!(
+            mean < 0.3 && p95 < 0.8,
+            "mean {mean:.3} median {median:.3} p95 {p95:.3}"
+        );
+    }
+}
+
+#[cfg(test)]
+mod level_debug {
+    use super::*;
+
+    #[test]
+    #[ignore]
+    fn per_level_errors() {
+        let (w, h) = (1024, 544);
+        let truth = |x: f64, y: f64| 20.0 - 0.035 * x + 0.01 * y;
+        let chart = |x: f64, y: f64, nir: bool| -> f32 {
+            let (pitch, gap) = (110.0, 16.0);
+            let (cx, cy) = ((x / pitch).floor(), (y / pitch).floor());
+            let (fx, fy) = (x - cx * pitch, y - cy * pitch);
+            if fx < gap || fy < gap {
+                return 0.05;
+            }
+            let k = ((cx * 7.0 + cy * 13.0) as i64).rem_euclid(17) as f32;
+            if nir {
+                0.3 + 0.04 * k
+            } else {
+                0.9 - 0.045 * ((k * 5.0) % 17.0)
+            }
+        };
+        let mut nir = Plane::new(w, h);
+        let mut vis = Plane::new(w, h);
+        for y in 0..h {
+            for x in 0..w {
+                let (xf, yf) = (x as f64, y as f64);
+                // Pixels integrate over their area (8 x 8 samples), as real ones do.
+                let (mut a, mut b) = (0.0, 0.0);
+                for sy in 0..8 {
+                    for sx in 0..8 {
+                        let (px, py) = (xf - 0.5 + (sx as f64 + 0.5) / 8.0, yf - 0.5 + (sy as f64 + 0.5) / 8.0);
+                        a += chart(px, py, true);
+                        let mut xn = px;
+                        for _ in 0..30 {
+                            xn = px - truth(xn, py);
+                        }
+                        b += chart(xn, py, false);
+                    }
+                }
+                nir.data[y * w + x] = a / 64.0;
+                vis.data[y * w + x] = b / 64.0;
+            }
+        }
+        let p = DisparityParams {
+            min_disparity: -60.0,
+            max_disparity: 60.0,
+            coarsest_level: 4,
+            finest_level: 0,
+            ..Default::default()
+        };
+        let mut pyr_n = vec![nir.clone()];
+        let mut pyr_v = vec![vis.clone()];
+        for _ in 0..p.coarsest_level {
+            pyr_n.push(downsample2(pyr_n.last().unwrap()));
+            pyr_v.push(downsample2(pyr_v.last().unwrap()));
+        }
+        let stats = |name: &str, level: usize, pl: &Plane| {
+            let s = (1usize << level) as f64;
+            let mut e = vec![];
+            for y in 0..pl.height {
+                for x in 0..pl.width {
+                    let v = pl.data[y * pl.width + x];
+                    if v.is_finite() {
+                        let (fx, fy) = ((x as f64 + 0.5) * s - 0.5, (y as f64 + 0.5) * s - 0.5);
+                        if fx > 60.0 && fx < 964.0 && fy > 30.0 && fy < 514.0 {
+                            e.push((v as f64 * s - truth(fx, fy)).abs());
+                        }
+                    }
+                }
+            }
+            e.sort_by(f64::total_cmp);
+            if !e.is_empty() {
+                eprintln!(
+                    "level {level} {name}: n {} median {:.3} p90 {:.3} max {:.3}",
+                    e.len(),
+                    e[e.len() / 2],
+                    e[e.len() * 9 / 10],
+                    e[e.len() - 1]
+                );
+            }
+        };
+        let top = p.coarsest_level;
+        let s = (1usize << top) as f64;
+        let mut prior = Plane::new(pyr_n[top].width, pyr_n[top].height);
+        let offsets = (
+            (p.min_disparity / s).floor() as i32 - 1,
+            (p.max_disparity / s).ceil() as i32 + 1,
+        );
+        let (d, c) = match_level(&pyr_n[top], &pyr_v[top], &prior, offsets, &p);
+        stats("raw", top, &d);
+        let (mut est, _) = fit_level(&d, &c, &prior, (-100.0, 100.0), &p);
+        stats("fit", top, &est);
+        for level in (p.finest_level..top).rev() {
+            prior = upsample_disparity(&est, pyr_n[level].width, pyr_n[level].height);
+            stats("prior", level, &prior);
+            let (d, c) = match_level(&pyr_n[level], &pyr_v[level], &prior, (-2, 2), &p);
+            stats("raw", level, &d);
+            (est, _) = fit_level(&d, &c, &prior, (-100.0, 100.0), &p);
+            stats("fit", level, &est);
+        }
     }
 }

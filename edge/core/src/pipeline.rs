@@ -133,6 +133,8 @@ pub struct FusedFrame {
     /// Per pixel: x, y of the same surface point on the VIS sensor grid, and 1 where it
     /// is estimated visible to the VIS camera, else 0.
     pub correspondence: Vec<f32>,
+    /// The rectified disparity field behind `correspondence` and `depth_m`.
+    pub disparity: DisparityField,
     pub timings: StageTimings,
 }
 
@@ -336,11 +338,10 @@ impl Pipeline {
         timings.lap("grey+rectify", &mut t);
         let field = disparity_coarse_to_fine(&nir_rect, &vis_rect, &self.config.disparity);
         timings.lap("disparity", &mut t);
-        let frame = self.fuse(&field, timings, t);
-        Ok(frame)
+        Ok(self.fuse(field, timings, t))
     }
 
-    fn fuse(&self, field: &DisparityField, mut timings: StageTimings, mut t: Instant) -> FusedFrame {
+    fn fuse(&self, field: DisparityField, mut timings: StageTimings, mut t: Instant) -> FusedFrame {
         let (nw, nh) = (self.nir.filter_area.width, self.nir.filter_area.height);
         let (vw, vh) = (self.vis.filter_area.width, self.vis.filter_area.height);
         let n = nw * nh;
@@ -430,6 +431,7 @@ impl Pipeline {
             mask,
             depth_m: depth,
             correspondence: corr,
+            disparity: field,
             timings,
         }
     }
