@@ -218,8 +218,8 @@ impl SceneModel {
     fn tissue_height(&self, u: f64, v: f64, frame: u64) -> (f64, f64, f64) {
         let tau = 2.0 * std::f64::consts::PI;
         let breathe = 1.0 + self.scene.motion.rotate_deg_per_frame * frame as f64;
-        let (a1, l1x, l1y) = (0.0012 * breathe, 0.014, 0.011);
-        let (a2, l2) = (0.0008, 0.023);
+        let (a1, l1x, l1y) = (0.0006 * breathe, 0.022, 0.017);
+        let (a2, l2) = (0.0004, 0.035);
         let (s1x, c1y) = ((tau * u / l1x + 0.3).sin(), (tau * v / l1y).cos());
         let s2 = (tau * (u + v) / l2).sin();
         let h = a1 * s1x * c1y + a2 * s2;

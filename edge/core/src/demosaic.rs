@@ -130,3 +130,123 @@ mod tests {
         assert_eq!(cube.band(5)[(1 + 4) * w + 1 + 8], src[(1 + 4) * w + 1 + 8]);
     }
 }
+
+/// Box filter of odd size `2 * r + 1` (clipped at the borders), separable.
+fn box_filter(src: &[f32], width: usize, height: usize, rx: usize, ry: usize, dst: &mut [f32]) {
+    let mut tmp = vec![0f32; src.len()];
+    for y in 0..height {
+        let row = &src[y * width..(y + 1) * width];
+        let mut prefix = vec![0f64; width + 1];
+        for x in 0..width {
+            prefix[x + 1] = prefix[x] + row[x] as f64;
+        }
+        for x in 0..width {
+            let (a, b) = (x.saturating_sub(rx), (x + rx + 1).min(width));
+            tmp[y * width + x] = ((prefix[b] - prefix[a]) / (b - a) as f64) as f32;
+        }
+    }
+    let mut prefix = vec![0f64; height + 1];
+    for x in 0..width {
+        for y in 0..height {
+            prefix[y + 1] = prefix[y] + tmp[y * width + x] as f64;
+        }
+        for y in 0..height {
+            let (a, b) = (y.saturating_sub(ry), (y + ry + 1).min(height));
+            dst[y * width + x] = ((prefix[b] - prefix[a]) / (b - a) as f64) as f32;
+        }
+    }
+}
+
+/// Regularisation of the spectral ratios (reflectance units).
+const RATIO_EPS: f32 = 0.01;
+
+/// Pseudo-panchromatic spectral-ratio demosaicing.
+///
+/// Bilinear interpolation smears every band's edges over twice the pattern period. Yet
+/// most edges in real scenes change brightness in all bands together, and the raw mosaic
+/// itself records such an edge at full resolution. This method:
+/// 1. demosaics bilinearly (`dst` as scratch) and takes the mean of the bands as a
+///    low-pass pseudo-panchromatic image (PPI);
+/// 2. smooths every band and the PPI with the same box of one pattern period, so their
+///    ratio `rho_k = S(band_k) / S(PPI)` (each pixel's spectral shape) no longer depends
+///    on where each band's samples sit;
+/// 3. estimates a full-resolution PPI from each raw pixel, `PPI(j) = raw(j) / rho_b(j)`
+///    for the pixel's own band `b`;
+/// 4. returns `band_k(j) = PPI(j) * rho_k(j)`, which reproduces every raw sample exactly.
+///
+/// Where spectral shape is locally constant (shading, brightness edges) edges come out
+/// at full resolution; across colour edges it degrades towards bilinear.
+pub fn cube_from_mosaic_ppi_ratio(src: &[f32], width: usize, height: usize, pattern_w: usize, pattern_h: usize, dst: &mut Cube) {
+    cube_from_mosaic_bilinear(src, width, height, pattern_w, pattern_h, dst);
+    let n = width * height;
+    let bands = dst.bands;
+    let mut ppi = vec![0f32; n];
+    for b in 0..bands {
+        for (p, v) in ppi.iter_mut().zip(dst.band(b)) {
+            *p += v / bands as f32;
+        }
+    }
+    let (rx, ry) = (pattern_w * 3, pattern_h * 3);
+    let mut s_ppi = vec![0f32; n];
+    box_filter(&ppi, width, height, rx, ry, &mut s_ppi);
+    let mut smooth = vec![0f32; n];
+    // rho_k for every band, stored in dst.
+    for b in 0..bands {
+        box_filter(dst.band(b), width, height, rx, ry, &mut smooth);
+        for ((o, s), sp) in dst.band_mut(b).iter_mut().zip(&smooth).zip(&s_ppi) {
+            *o = (s + RATIO_EPS) / (sp + RATIO_EPS);
+        }
+    }
+    // Full-resolution PPI from each raw pixel and its own band's ratio.
+    for y in 0..height {
+        for x in 0..width {
+            let i = y * width + x;
+            let own = (y % pattern_h) * pattern_w + (x % pattern_w);
+            let rho = dst.data[own * n + i];
+            ppi[i] = (src[i] + RATIO_EPS) / rho - RATIO_EPS;
+        }
+    }
+    for b in 0..bands {
+        for (o, p) in dst.band_mut(b).iter_mut().zip(&ppi) {
+            *o = (p + RATIO_EPS) * *o - RATIO_EPS;
+        }
+    }
+}
+
+#[cfg(test)]
+mod ppi_tests {
+    use super::*;
+
+    #[test]
+    fn ratio_method_keeps_samples_flat_fields_and_sharpens_grey_edges() {
+        let (w, h, p) = (60, 40, 5);
+        // Spectrally constant shape (band k has gain g_k), brightness step at x = 31.
+        let gain = |k: usize| 0.6 + 0.03 * k as f32;
+        let scene = |x: usize, k: usize| if x < 31 { 0.8 * gain(k) } else { 0.05 * gain(k) };
+        let src: Vec<f32> = (0..w * h).map(|i| scene(i % w, ((i / w) % p) * p + (i % w) % p)).collect();
+        let mut a = Cube::new(w, h, p * p);
+        let mut b = Cube::new(w, h, p * p);
+        cube_from_mosaic_bilinear(&src, w, h, p, p, &mut a);
+        cube_from_mosaic_ppi_ratio(&src, w, h, p, p, &mut b);
+        let err = |c: &Cube| {
+            let mut s = 0.0;
+            for k in 0..p * p {
+                for y in 5..h - 5 {
+                    for x in 5..w - 5 {
+                        s += (c.band(k)[y * w + x] - scene(x, k)).powi(2);
+                    }
+                }
+            }
+            (s / (p * p * (h - 10) * (w - 10)) as f32).sqrt()
+        };
+        let (e_bil, e_ppi) = (err(&a), err(&b));
+        assert!(e_ppi < 0.2 * e_bil, "bilinear {e_bil:.4}, ppi-ratio {e_ppi:.4}");
+        for i in 0..w * h {
+            let own = ((i / w) % p) * p + (i % w) % p;
+            assert!((b.band(own)[i] - src[i]).abs() < 1e-5, "raw samples are kept");
+        }
+        let flat = vec![0.3f32; w * h];
+        cube_from_mosaic_ppi_ratio(&flat, w, h, p, p, &mut b);
+        assert!(b.data.iter().all(|v| (v - 0.3).abs() < 1e-5));
+    }
+}

@@ -322,9 +322,9 @@ impl Pipeline {
         );
         timings.lap("reflectance", &mut t);
         let (pw, ph) = (self.vis.pattern_width, self.vis.pattern_height);
-        cube_from_mosaic_bilinear(&self.vis_refl, vw, vh, pw, ph, &mut self.vis_cube);
+        crate::demosaic::cube_from_mosaic_ppi_ratio(&self.vis_refl, vw, vh, pw, ph, &mut self.vis_cube);
         let (pw, ph) = (self.nir.pattern_width, self.nir.pattern_height);
-        cube_from_mosaic_bilinear(&self.nir_refl, nw, nh, pw, ph, &mut self.nir_cube);
+        crate::demosaic::cube_from_mosaic_ppi_ratio(&self.nir_refl, nw, nh, pw, ph, &mut self.nir_cube);
         timings.lap("demosaic", &mut t);
         let mut vis_grey = Plane::new(vw, vh);
         let mut nir_grey = Plane::new(nw, nh);
