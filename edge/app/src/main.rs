@@ -1,5 +1,6 @@
 //! `specfuse-edge`: the edge process.
 
+mod live;
 mod recording;
 
 use std::path::PathBuf;
@@ -28,6 +29,25 @@ enum Cmd {
         #[arg(long)]
         calibration: Option<PathBuf>,
     },
+    /// Live mode: acquire from the cameras, fuse, and stream to a host.
+    Run {
+        /// Address to serve the stream on (port 0 picks a free port; the address is printed).
+        #[arg(long, default_value = "127.0.0.1:7878")]
+        listen: String,
+        /// Camera source: `sim:SCENE` for the in-process simulated cameras (SCENE a
+        /// built-in name or a scene TOML file).
+        #[arg(long, default_value = "sim:tissue")]
+        source: String,
+        /// Frame pairs to acquire before ending the stream.
+        #[arg(long, default_value_t = 10)]
+        frames: u64,
+        /// Pace the simulated cameras at this rate (default: as fast as they render).
+        #[arg(long)]
+        fps: Option<f64>,
+        /// Reference data folder for the simulator (default: shared/data beside the repository).
+        #[arg(long)]
+        data: Option<PathBuf>,
+    },
 }
 
 fn main() -> Result<()> {
@@ -37,6 +57,24 @@ fn main() -> Result<()> {
             out,
             calibration,
         } => process(&input, &out, calibration.as_deref()),
+        Cmd::Run {
+            listen,
+            source,
+            frames,
+            fps,
+            data,
+        } => {
+            let Some(scene) = source.strip_prefix("sim:") else {
+                anyhow::bail!(
+                    "--source {source:?}: only the in-process simulator (sim:SCENE) is available in this build; \
+                     USB3 Vision cameras come with the camera I/O layer"
+                );
+            };
+            let data = hil_sim::data::locate(data.as_deref())?;
+            let scene = hil_sim::scene::Scene::resolve(scene)?;
+            let sim = hil_sim::render::Simulator::new(&scene, &data)?;
+            live::run(sim, &live::RunOptions { listen, frames, fps })
+        }
     }
 }
 

@@ -176,7 +176,14 @@ const RATIO_EPS: f32 = 0.01;
 ///
 /// Where spectral shape is locally constant (shading, brightness edges) edges come out
 /// at full resolution; across colour edges it degrades towards bilinear.
-pub fn cube_from_mosaic_ppi_ratio(src: &[f32], width: usize, height: usize, pattern_w: usize, pattern_h: usize, dst: &mut Cube) {
+pub fn cube_from_mosaic_ppi_ratio(
+    src: &[f32],
+    width: usize,
+    height: usize,
+    pattern_w: usize,
+    pattern_h: usize,
+    dst: &mut Cube,
+) {
     cube_from_mosaic_bilinear(src, width, height, pattern_w, pattern_h, dst);
     let n = width * height;
     let bands = dst.bands;
@@ -223,7 +230,9 @@ mod ppi_tests {
         // Spectrally constant shape (band k has gain g_k), brightness step at x = 31.
         let gain = |k: usize| 0.6 + 0.03 * k as f32;
         let scene = |x: usize, k: usize| if x < 31 { 0.8 * gain(k) } else { 0.05 * gain(k) };
-        let src: Vec<f32> = (0..w * h).map(|i| scene(i % w, ((i / w) % p) * p + (i % w) % p)).collect();
+        let src: Vec<f32> = (0..w * h)
+            .map(|i| scene(i % w, ((i / w) % p) * p + (i % w) % p))
+            .collect();
         let mut a = Cube::new(w, h, p * p);
         let mut b = Cube::new(w, h, p * p);
         cube_from_mosaic_bilinear(&src, w, h, p, p, &mut a);

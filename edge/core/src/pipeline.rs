@@ -9,7 +9,6 @@
 use std::time::Instant;
 
 use crate::calib::RigCalibration;
-use crate::demosaic::cube_from_mosaic_bilinear;
 use crate::disparity::{disparity_coarse_to_fine, DisparityField, DisparityParams};
 use crate::image::{sample_bilinear, Cube, Plane};
 use crate::radiometry::reflectance_from_raw;
