@@ -1,1 +1,161 @@
-//! End-to-end tests across processes live in `tests/`.
+//! Scoring of fused frames against the simulator's ground truth, shared by the end-to-end
+//! tests and `cargo xtask bench`. Reads only the files (ENVI, PGM, PFM), like a user's
+//! analysis would.
+
+use std::path::{Path, PathBuf};
+
+use specfuse_proto::files::{read_envi, read_pfm, read_pgm, FileError};
+
+/// Accuracy of one fused frame against ground truth.
+#[derive(Clone, Debug)]
+pub struct FrameScore {
+    /// Mean spectral angle over valid pixels, degrees.
+    pub sam_deg: f64,
+    /// Reflectance RMSE over valid pixels and all bands.
+    pub rmse: f64,
+    /// Median |depth - true depth| over valid pixels, millimetres.
+    pub depth_err_mm: f64,
+    /// Mean end-point error of the NIR-to-VIS correspondence over valid pixels visible in
+    /// the ground truth, VIS pixels.
+    pub epe_px: f64,
+    /// Fraction of pixels the edge marked valid.
+    pub valid: f64,
+    /// Largest wavelength difference between the fused cube and ground truth, nm.
+    pub max_wavelength_diff_nm: f64,
+}
+
+impl std::fmt::Display for FrameScore {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "SAM {:.2} deg, RMSE {:.4}, depth err {:.3} mm, EPE {:.3} px, valid {:.2}",
+            self.sam_deg, self.rmse, self.depth_err_mm, self.epe_px, self.valid
+        )
+    }
+}
+
+/// Scores `result/frame_NNNNNN*` against `truth/frame_NNNNNN/gt_*`.
+pub fn score_frame(truth: &Path, result: &Path, index: u64) -> Result<FrameScore, FileError> {
+    let gt_dir = truth.join(format!("frame_{index:06}"));
+    let stem = |s: &str| PathBuf::from(format!("{}/frame_{index:06}{s}", result.display()));
+    let (gh, gt) = read_envi(&gt_dir.join("gt_fused.hdr"))?;
+    let (oh, out) = read_envi(&stem(".hdr"))?;
+    let mask = read_pgm(&stem("_mask.pgm"))?;
+    let n = gh.samples * gh.lines;
+    assert_eq!((oh.samples, oh.lines, oh.bands), (gh.samples, gh.lines, gh.bands), "cube shapes differ");
+    let max_wl = gh
+        .wavelength
+        .iter()
+        .zip(&oh.wavelength)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0, f64::max);
+    let bands = gh.bands;
+    let (mut sam, mut sq, mut count, mut sam_n) = (0.0f64, 0.0f64, 0usize, 0usize);
+    for i in 0..n {
+        if mask.data[i] == 0 {
+            continue;
+        }
+        let (mut dot, mut ng, mut no, mut ok) = (0.0f64, 0.0f64, 0.0f64, true);
+        for b in 0..bands {
+            let (g, o) = (gt[b * n + i] as f64, out[b * n + i] as f64);
+            if !o.is_finite() || !g.is_finite() {
+                ok = false;
+                break;
+            }
+            dot += g * o;
+            ng += g * g;
+            no += o * o;
+        }
+        if !ok || ng.sqrt() <= 1e-3 {
+            continue;
+        }
+        for b in 0..bands {
+            let d = (gt[b * n + i] - out[b * n + i]) as f64;
+            sq += d * d;
+        }
+        count += bands;
+        sam += (dot / (ng.sqrt() * no.sqrt() + 1e-12)).clamp(-1.0, 1.0).acos().to_degrees();
+        sam_n += 1;
+    }
+    let gd = read_pfm(&gt_dir.join("gt_depth.pfm"))?;
+    let od = read_pfm(&stem("_depth.pfm"))?;
+    let mut derr: Vec<f64> = (0..n)
+        .filter(|&i| mask.data[i] > 0 && gd.data[i].is_finite() && od.data[i].is_finite())
+        .map(|i| ((gd.data[i] - od.data[i]) as f64).abs() * 1e3)
+        .collect();
+    derr.sort_by(f64::total_cmp);
+    let gf = read_pfm(&gt_dir.join("gt_flow.pfm"))?;
+    let of = read_pfm(&stem("_flow.pfm"))?;
+    let (mut epe, mut epe_n) = (0.0, 0usize);
+    for i in 0..n {
+        if mask.data[i] > 0 && gf.data[3 * i + 2] > 0.5 && of.data[3 * i].is_finite() && of.data[3 * i + 1].is_finite() {
+            let dx = (gf.data[3 * i] - of.data[3 * i]) as f64;
+            let dy = (gf.data[3 * i + 1] - of.data[3 * i + 1]) as f64;
+            epe += (dx * dx + dy * dy).sqrt();
+            epe_n += 1;
+        }
+    }
+    let valid = mask.data.iter().filter(|&&m| m > 0).count() as f64 / n as f64;
+    Ok(FrameScore {
+        sam_deg: if sam_n > 0 { sam / sam_n as f64 } else { f64::INFINITY },
+        rmse: if count > 0 { (sq / count as f64).sqrt() } else { f64::INFINITY },
+        depth_err_mm: derr.get(derr.len() / 2).copied().unwrap_or(f64::INFINITY),
+        epe_px: if epe_n > 0 { epe / epe_n as f64 } else { f64::INFINITY },
+        valid,
+        max_wavelength_diff_nm: max_wl,
+    })
+}
+
+/// The tolerances the end-to-end test asserts (the same as `shared/tools/score_fusion.py`).
+pub struct Tolerances {
+    pub sam_deg: f64,
+    pub rmse: f64,
+    pub depth_err_mm: f64,
+    pub epe_px: f64,
+    pub min_valid: f64,
+}
+
+pub const TOLERANCES: Tolerances = Tolerances {
+    sam_deg: 5.0,
+    rmse: 0.03,
+    depth_err_mm: 1.0,
+    epe_px: 1.0,
+    min_valid: 0.6,
+};
+
+impl FrameScore {
+    /// The tolerances this score misses (empty if it holds).
+    pub fn misses(&self, t: &Tolerances) -> Vec<String> {
+        let mut v = Vec::new();
+        if !(self.sam_deg <= t.sam_deg) {
+            v.push(format!("SAM {:.2} > {} deg", self.sam_deg, t.sam_deg));
+        }
+        if !(self.rmse <= t.rmse) {
+            v.push(format!("RMSE {:.4} > {}", self.rmse, t.rmse));
+        }
+        if !(self.depth_err_mm <= t.depth_err_mm) {
+            v.push(format!("depth error {:.3} > {} mm", self.depth_err_mm, t.depth_err_mm));
+        }
+        if !(self.epe_px <= t.epe_px) {
+            v.push(format!("EPE {:.3} > {} px", self.epe_px, t.epe_px));
+        }
+        if !(self.valid >= t.min_valid) {
+            v.push(format!("valid fraction {:.2} < {}", self.valid, t.min_valid));
+        }
+        if !(self.max_wavelength_diff_nm <= 1.0) {
+            v.push(format!("wavelengths differ by {:.2} nm", self.max_wavelength_diff_nm));
+        }
+        v
+    }
+}
+
+/// Where the workspace's binaries are: `$SPECFUSE_BIN_DIR`, else `target/debug` (or the
+/// profile folder the tests run from).
+pub fn bin_dir() -> PathBuf {
+    if let Some(d) = std::env::var_os("SPECFUSE_BIN_DIR") {
+        return PathBuf::from(d);
+    }
+    // tests run from target/<profile>/deps/
+    let exe = std::env::current_exe().expect("test executable path");
+    exe.parent().and_then(|p| p.parent()).map(Path::to_path_buf).expect("target/<profile>")
+}

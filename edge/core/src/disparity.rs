@@ -45,6 +45,10 @@ pub struct DisparityParams {
     pub min_support: f64,
     /// A window must vary by this many times the image's noise floor to be matched.
     pub texture_factor: f32,
+    /// Radius of the box whose mean is removed from both images before matching (0: none).
+    pub highpass_radius: usize,
+    /// |ZNCC| curvature at which a peak counts half (sharper peaks count more).
+    pub peak_curvature: f32,
     /// Matching passes at the finest level (each re-warps by the previous estimate).
     pub finest_passes: usize,
 }
@@ -64,6 +68,8 @@ impl Default for DisparityParams {
             texture_factor: 3.0,
             min_support: 10.0,
             slope_ridge: 0.05,
+            highpass_radius: 4,
+            peak_curvature: 0.1,
             finest_passes: 2,
         }
     }
@@ -75,8 +81,10 @@ pub struct DisparityField {
     pub level: usize,
     /// Disparity in full-resolution pixels on the level grid; NaN where unknown.
     pub disparity: Plane,
-    /// Total match confidence that supported each pixel's fit at the finest level
-    /// (0 where the estimate is only inherited from a coarser level).
+    /// Total match confidence that supported each pixel's fit at the finest level:
+    /// positive where the matches surround the pixel (interpolation), negative where they
+    /// lie on one side only (extrapolation), 0 where the estimate is only inherited from a
+    /// coarser level.
     pub support: Plane,
     /// The raw matches at the finest level (full-resolution pixels, NaN where none) and
     /// their confidence, for diagnostics.
@@ -103,6 +111,25 @@ impl DisparityField {
         let yl = (((y + 0.5) / s - 0.5).round().max(0.0) as usize).min(h - 1);
         self.support.at(xl, yl)
     }
+}
+
+/// `src` minus its local mean over a `(2r+1)^2` box (NaN-aware; NaN stays NaN).
+pub fn highpass(src: &Plane, r: usize) -> Plane {
+    let (w, h) = (src.width, src.height);
+    let fin = |i: usize| if src.data[i].is_finite() { src.data[i] as f64 } else { 0.0 };
+    let sum = Integral::new(w, h, fin);
+    let cnt = Integral::new(w, h, |i| if src.data[i].is_finite() { 1.0 } else { 0.0 });
+    let mut out = Plane::filled(w, h, f32::NAN);
+    for y in 0..h {
+        for x in 0..w {
+            let v = src.data[y * w + x];
+            let c = cnt.window(x, y, r);
+            if v.is_finite() && c > 0.0 {
+                out.data[y * w + x] = v - (sum.window(x, y, r) / c) as f32;
+            }
+        }
+    }
+    out
 }
 
 /// Halves an image with a 2x2 mean of the finite samples (NaN where none is finite).
@@ -310,7 +337,10 @@ fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: 
         } else {
             0.0
         };
-        conf.data[i] = q * q * centred * centred;
+        // Peak sharpness: a smooth ramp correlates well at every shift, so only a curved
+        // peak localises the match.
+        let sharp = -curv / (-curv + p.peak_curvature);
+        conf.data[i] = q * q * centred * centred * sharp;
     }
     (disp, conf)
 }
@@ -396,7 +426,8 @@ fn fit_level(disp: &Plane, conf: &Plane, prior: &Plane, range: (f32, f32), p: &D
                         let a = (sd - bp * sx - cp * sy) / sw;
                         if a.is_finite() {
                             fallback = Some(a);
-                            support.data[i] = sw as f32;
+                            // Negative: extrapolated from matches on one side only.
+                            support.data[i] = -(sw as f32);
                         }
                     }
                 }
@@ -465,6 +496,13 @@ pub fn disparity_coarse_to_fine(nir: &Plane, vis: &Plane, p: &DisparityParams) -
     for _ in 0..p.coarsest_level {
         pyr_n.push(downsample2(pyr_n.last().unwrap()));
         pyr_v.push(downsample2(pyr_v.last().unwrap()));
+    }
+    // Match local structure, not brightness: the two spectral ranges see different smooth
+    // variations (shading of chromophores, oxygenation) but share edges and vessels.
+    if p.highpass_radius > 0 {
+        for img in pyr_n.iter_mut().chain(pyr_v.iter_mut()) {
+            *img = highpass(img, p.highpass_radius);
+        }
     }
     let top = p.coarsest_level;
     let s = (1usize << top) as f64;

@@ -353,7 +353,8 @@ impl Pipeline {
             let [ur, v] = self.nir_rect_of_raw[i];
             corr[3 * i + 2] = 0.0;
             let d = field.at(ur as f64, v as f64);
-            if !d.is_finite() {
+            // Only disparities interpolated between surrounding matches are trusted.
+            if !d.is_finite() || field.support_at(ur as f64, v as f64) <= 0.0 {
                 continue;
             }
             let (ur, v, d) = (ur as f64, v as f64, d as f64);
