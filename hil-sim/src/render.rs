@@ -166,24 +166,42 @@ impl SceneModel {
                         ));
                     }
                 }
-                let vessels = (0..14)
+                // Larger vessels, then a capillary network: at 22 um per pixel (5.5 um pixels,
+                // 75 mm lens, 30 cm) tissue shows fine vascular texture.
+                let mut vessels: Vec<Vessel> = (0..14)
                     .map(|k| Vessel {
                         vertical: k % 3 == 0,
                         offset: (rng.uniform() - 0.5) * 0.045,
                         amp: 0.001 + 0.003 * rng.uniform(),
                         freq: 2.0 * std::f64::consts::PI / (0.01 + 0.03 * rng.uniform()),
-                        phase: rng.uniform() * 6.283,
+                        phase: rng.uniform() * std::f64::consts::TAU,
                         width: 0.00008 + 0.00035 * rng.uniform(),
                         strength: 0.08 + 0.17 * rng.uniform(),
                         sto2: if k % 2 == 0 { 0.95 } else { 0.55 },
                     })
                     .collect();
-                let mottle = (0..12)
-                    .map(|_| {
+                vessels.extend((0..40).map(|k| Vessel {
+                    vertical: k % 2 == 0,
+                    offset: (rng.uniform() - 0.5) * 0.05,
+                    amp: 0.0005 + 0.002 * rng.uniform(),
+                    freq: 2.0 * std::f64::consts::PI / (0.003 + 0.01 * rng.uniform()),
+                    phase: rng.uniform() * std::f64::consts::TAU,
+                    width: 0.00002 + 0.00005 * rng.uniform(),
+                    strength: 0.05 + 0.15 * rng.uniform(),
+                    sto2: 0.6 + 0.35 * rng.uniform(),
+                }));
+                let mottle = (0..24)
+                    .map(|k| {
+                        // Half broad mottling (1.5-9.5 mm), half fine (0.15-0.6 mm).
+                        let period = if k < 12 {
+                            0.0015 + 0.008 * rng.uniform()
+                        } else {
+                            0.00015 + 0.00045 * rng.uniform()
+                        };
                         [
-                            2.0 * std::f64::consts::PI / (0.0015 + 0.008 * rng.uniform()),
-                            rng.uniform() * 6.283,
-                            rng.uniform() * 6.283,
+                            2.0 * std::f64::consts::PI / period,
+                            rng.uniform() * std::f64::consts::TAU,
+                            rng.uniform() * std::f64::consts::TAU,
                             rng.uniform(),
                         ]
                     })

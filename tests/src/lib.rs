@@ -42,7 +42,11 @@ pub fn score_frame(truth: &Path, result: &Path, index: u64) -> Result<FrameScore
     let (oh, out) = read_envi(&stem(".hdr"))?;
     let mask = read_pgm(&stem("_mask.pgm"))?;
     let n = gh.samples * gh.lines;
-    assert_eq!((oh.samples, oh.lines, oh.bands), (gh.samples, gh.lines, gh.bands), "cube shapes differ");
+    assert_eq!(
+        (oh.samples, oh.lines, oh.bands),
+        (gh.samples, gh.lines, gh.bands),
+        "cube shapes differ"
+    );
     let max_wl = gh
         .wavelength
         .iter()
@@ -74,7 +78,10 @@ pub fn score_frame(truth: &Path, result: &Path, index: u64) -> Result<FrameScore
             sq += d * d;
         }
         count += bands;
-        sam += (dot / (ng.sqrt() * no.sqrt() + 1e-12)).clamp(-1.0, 1.0).acos().to_degrees();
+        sam += (dot / (ng.sqrt() * no.sqrt() + 1e-12))
+            .clamp(-1.0, 1.0)
+            .acos()
+            .to_degrees();
         sam_n += 1;
     }
     let gd = read_pfm(&gt_dir.join("gt_depth.pfm"))?;
@@ -88,7 +95,8 @@ pub fn score_frame(truth: &Path, result: &Path, index: u64) -> Result<FrameScore
     let of = read_pfm(&stem("_flow.pfm"))?;
     let (mut epe, mut epe_n) = (0.0, 0usize);
     for i in 0..n {
-        if mask.data[i] > 0 && gf.data[3 * i + 2] > 0.5 && of.data[3 * i].is_finite() && of.data[3 * i + 1].is_finite() {
+        if mask.data[i] > 0 && gf.data[3 * i + 2] > 0.5 && of.data[3 * i].is_finite() && of.data[3 * i + 1].is_finite()
+        {
             let dx = (gf.data[3 * i] - of.data[3 * i]) as f64;
             let dy = (gf.data[3 * i + 1] - of.data[3 * i + 1]) as f64;
             epe += (dx * dx + dy * dy).sqrt();
@@ -98,7 +106,11 @@ pub fn score_frame(truth: &Path, result: &Path, index: u64) -> Result<FrameScore
     let valid = mask.data.iter().filter(|&&m| m > 0).count() as f64 / n as f64;
     Ok(FrameScore {
         sam_deg: if sam_n > 0 { sam / sam_n as f64 } else { f64::INFINITY },
-        rmse: if count > 0 { (sq / count as f64).sqrt() } else { f64::INFINITY },
+        rmse: if count > 0 {
+            (sq / count as f64).sqrt()
+        } else {
+            f64::INFINITY
+        },
         depth_err_mm: derr.get(derr.len() / 2).copied().unwrap_or(f64::INFINITY),
         epe_px: if epe_n > 0 { epe / epe_n as f64 } else { f64::INFINITY },
         valid,
@@ -126,23 +138,25 @@ pub const TOLERANCES: Tolerances = Tolerances {
 impl FrameScore {
     /// The tolerances this score misses (empty if it holds).
     pub fn misses(&self, t: &Tolerances) -> Vec<String> {
+        // NaN never holds: `within(a, b)` is false unless a <= b.
+        let within = |a: f64, b: f64| a.partial_cmp(&b).is_some_and(|o| o.is_le());
         let mut v = Vec::new();
-        if !(self.sam_deg <= t.sam_deg) {
+        if !within(self.sam_deg, t.sam_deg) {
             v.push(format!("SAM {:.2} > {} deg", self.sam_deg, t.sam_deg));
         }
-        if !(self.rmse <= t.rmse) {
+        if !within(self.rmse, t.rmse) {
             v.push(format!("RMSE {:.4} > {}", self.rmse, t.rmse));
         }
-        if !(self.depth_err_mm <= t.depth_err_mm) {
+        if !within(self.depth_err_mm, t.depth_err_mm) {
             v.push(format!("depth error {:.3} > {} mm", self.depth_err_mm, t.depth_err_mm));
         }
-        if !(self.epe_px <= t.epe_px) {
+        if !within(self.epe_px, t.epe_px) {
             v.push(format!("EPE {:.3} > {} px", self.epe_px, t.epe_px));
         }
-        if !(self.valid >= t.min_valid) {
+        if !within(t.min_valid, self.valid) {
             v.push(format!("valid fraction {:.2} < {}", self.valid, t.min_valid));
         }
-        if !(self.max_wavelength_diff_nm <= 1.0) {
+        if !within(self.max_wavelength_diff_nm, 1.0) {
             v.push(format!("wavelengths differ by {:.2} nm", self.max_wavelength_diff_nm));
         }
         v
@@ -157,5 +171,8 @@ pub fn bin_dir() -> PathBuf {
     }
     // tests run from target/<profile>/deps/
     let exe = std::env::current_exe().expect("test executable path");
-    exe.parent().and_then(|p| p.parent()).map(Path::to_path_buf).expect("target/<profile>")
+    exe.parent()
+        .and_then(|p| p.parent())
+        .map(Path::to_path_buf)
+        .expect("target/<profile>")
 }

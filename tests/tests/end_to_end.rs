@@ -13,7 +13,11 @@ const FRAMES: u64 = 2;
 
 fn bin(name: &str) -> PathBuf {
     let p = bin_dir().join(name);
-    assert!(p.exists(), "{} is missing: build the workspace binaries first (cargo xtask ci does)", p.display());
+    assert!(
+        p.exists(),
+        "{} is missing: build the workspace binaries first (cargo xtask ci does)",
+        p.display()
+    );
     p
 }
 
@@ -42,7 +46,14 @@ fn run_scene(scene: &str) {
     let work = work_dir(scene);
     let deadline = Instant::now() + Duration::from_secs(600);
     let mut edge = Command::new(bin("specfuse-edge"))
-        .args(["run", "--listen", "127.0.0.1:0", "--source", &format!("sim:{scene}"), "--frames"])
+        .args([
+            "run",
+            "--listen",
+            "127.0.0.1:0",
+            "--source",
+            &format!("sim:{scene}"),
+            "--frames",
+        ])
         .arg(FRAMES.to_string())
         .stdout(Stdio::piped())
         .spawn()
@@ -87,7 +98,9 @@ fn run_scene(scene: &str) {
 }
 
 fn png_ok(p: &Path) -> bool {
-    std::fs::read(p).map(|b| b.starts_with(b"\x89PNG\r\n\x1a\n")).unwrap_or(false)
+    std::fs::read(p)
+        .map(|b| b.starts_with(b"\x89PNG\r\n\x1a\n"))
+        .unwrap_or(false)
 }
 
 #[test]

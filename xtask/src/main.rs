@@ -1,1 +1,238 @@
-fn main() {}
+//! `cargo xtask <setup|demo|ci|bench>`: the project's habits as commands.
+//!
+//! - `setup`: the project-local Python venv (`.cache/venv`) with numpy and spectral for the
+//!   independent format checks in `../shared/tools`; idempotent.
+//! - `demo`: the main job on simulated cameras: edge and host as processes on loopback,
+//!   scored against the simulator's ground truth; prints where the results are.
+//! - `ci`: what `.ci/run` runs: format, lints, build, all tests, independent checks.
+//! - `bench`: per-stage milliseconds and frames/s at full sensor size (release build).
+
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+
+use anyhow::{bail, Context, Result};
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+}
+
+fn cargo() -> Command {
+    let mut c = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()));
+    c.current_dir(root());
+    c
+}
+
+fn run(mut c: Command, what: &str) -> Result<()> {
+    eprintln!("xtask: {what}");
+    let st = c.status().with_context(|| format!("starting: {what}"))?;
+    if !st.success() {
+        bail!("{what} failed ({st})");
+    }
+    Ok(())
+}
+
+fn shared_tools() -> Result<PathBuf> {
+    let p = root().join("../shared/tools");
+    if !p.join("score_fusion.py").exists() {
+        bail!(
+            "{} not found: the shared/ folder must sit beside the repository",
+            p.display()
+        );
+    }
+    Ok(p.canonicalize()?)
+}
+
+/// The project-local venv with numpy + spectral (installed from PyPI by name).
+fn setup() -> Result<PathBuf> {
+    let venv = root().join(".cache/venv");
+    let py = venv.join("bin/python");
+    let ok = |py: &Path| {
+        Command::new(py)
+            .args(["-c", "import numpy, spectral"])
+            .stderr(Stdio::null())
+            .status()
+            .map(|s| s.success())
+            .unwrap_or(false)
+    };
+    if py.exists() && ok(&py) {
+        return Ok(py);
+    }
+    let mut c = Command::new("python3");
+    c.args(["-m", "venv"]).arg(&venv);
+    run(c, "creating .cache/venv")?;
+    let mut c = Command::new(&py);
+    c.args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check", "-r"])
+        .arg(root().join("xtask/requirements-check.txt"));
+    run(c, "installing numpy and spectral into .cache/venv")?;
+    if !ok(&py) {
+        bail!(
+            "{} cannot import numpy and spectral after installing them",
+            py.display()
+        );
+    }
+    Ok(py)
+}
+
+fn bin(name: &str, release: bool) -> PathBuf {
+    root()
+        .join("target")
+        .join(if release { "release" } else { "debug" })
+        .join(name)
+}
+
+/// Edge (live, in-process simulated cameras) and host as processes on loopback.
+fn live(scene: &str, frames: u64, out: &Path) -> Result<()> {
+    let mut edge = Command::new(bin("specfuse-edge", false))
+        .args([
+            "run",
+            "--listen",
+            "127.0.0.1:0",
+            "--source",
+            &format!("sim:{scene}"),
+            "--frames",
+        ])
+        .arg(frames.to_string())
+        .stdout(Stdio::piped())
+        .spawn()
+        .context("starting specfuse-edge")?;
+    let mut lines = BufReader::new(edge.stdout.take().unwrap()).lines();
+    let addr = loop {
+        let Some(line) = lines.next() else {
+            bail!("specfuse-edge exited before listening");
+        };
+        let line = line?;
+        println!("{line}");
+        if let Some(a) = line.strip_prefix("specfuse-edge: listening on ") {
+            break a.trim().to_string();
+        }
+    };
+    let echo = std::thread::spawn(move || {
+        for l in lines.map_while(Result::ok) {
+            println!("{l}");
+        }
+    });
+    let mut host = Command::new(bin("specfuse-host", false));
+    host.args(["record", "--connect", &addr, "--out"])
+        .arg(out)
+        .args(["--frames", &frames.to_string()]);
+    run(host, &format!("specfuse-host record --connect {addr}"))?;
+    let st = edge.wait()?;
+    let _ = echo.join();
+    if !st.success() {
+        bail!("specfuse-edge run failed ({st})");
+    }
+    Ok(())
+}
+
+/// Scores `WORK/out-SCENE` against `WORK/sim-SCENE` with the independent Python check.
+fn score(py: &Path, work: &Path, scenes: &[&str]) -> Result<bool> {
+    let tools = shared_tools()?;
+    let st = Command::new(py)
+        .arg(tools.join("score_fusion.py"))
+        .arg(work)
+        .args(scenes)
+        .env("PYTHONWARNINGS", "ignore")
+        .status()
+        .context("running score_fusion.py")?;
+    Ok(st.success())
+}
+
+fn link(from: &Path, to: &Path) -> Result<()> {
+    let _ = std::fs::remove_file(to);
+    let _ = std::fs::remove_dir_all(to);
+    std::os::unix::fs::symlink(from, to).with_context(|| format!("linking {}", to.display()))
+}
+
+fn demo() -> Result<()> {
+    let mut c = cargo();
+    c.args(["build", "--workspace", "--bins"]);
+    run(c, "building the workspace")?;
+    let work = root().join("work/demo");
+    std::fs::create_dir_all(&work)?;
+    let frames = 2u64;
+    for scene in ["colorchecker", "tissue"] {
+        let sim = work.join(format!("sim-{scene}"));
+        let mut c = Command::new(bin("hil-sim", false));
+        c.args(["render", "--scene", scene, "--frames", &frames.to_string(), "--out"])
+            .arg(&sim);
+        run(
+            c,
+            &format!("hil-sim render --scene {scene} (ground truth and raw frames)"),
+        )?;
+        live(scene, frames, &work.join(format!("out-{scene}")))?;
+    }
+    let py = setup()?;
+    let holds = score(&py, &work, &["colorchecker", "tissue"])?;
+    println!();
+    println!("Results (fused ENVI cubes, masks, depth and flow PFMs, sRGB and depth PNGs):");
+    for scene in ["colorchecker", "tissue"] {
+        println!("  {}", work.join(format!("out-{scene}")).display());
+    }
+    println!("Simulator ground truth beside them in {}/sim-*.", work.display());
+    println!(
+        "Open a cube in Python: spectral.open_image('{}/out-tissue/frame_000000.hdr')",
+        work.display()
+    );
+    if !holds {
+        println!("note: some frames fall short of score_fusion.py's tolerances (see above)");
+    }
+    Ok(())
+}
+
+fn ci() -> Result<()> {
+    let mut c = cargo();
+    c.args(["fmt", "--all", "--", "--check"]);
+    run(c, "cargo fmt --check")?;
+    let mut c = cargo();
+    c.args([
+        "clippy",
+        "--workspace",
+        "--all-targets",
+        "--locked",
+        "--",
+        "-D",
+        "warnings",
+    ]);
+    run(c, "cargo clippy -D warnings")?;
+    let mut c = cargo();
+    c.args(["build", "--workspace", "--bins", "--locked"]);
+    run(c, "cargo build")?;
+    let mut c = cargo();
+    c.args(["test", "--workspace", "--locked"]);
+    run(c, "cargo test (unit, end-to-end)")?;
+    // Independent checks of the e2e outputs with the shared Python tools.
+    let py = setup()?;
+    let e2e = root().join("target/debug/e2e");
+    let work = root().join("target/debug/e2e-score");
+    std::fs::create_dir_all(&work)?;
+    for scene in ["colorchecker", "tissue"] {
+        link(&e2e.join(scene).join("truth"), &work.join(format!("sim-{scene}")))?;
+        link(&e2e.join(scene).join("host"), &work.join(format!("out-{scene}")))?;
+    }
+    if !score(&py, &work, &["colorchecker", "tissue"])? {
+        bail!("score_fusion.py: the host's recordings fall short of the ground-truth tolerances");
+    }
+    println!("xtask ci: all checks passed");
+    Ok(())
+}
+
+fn bench() -> Result<()> {
+    let mut c = cargo();
+    c.args(["build", "--release", "-p", "specfuse-edge"]);
+    run(c, "cargo build --release -p specfuse-edge")?;
+    let mut c = Command::new(bin("specfuse-edge", true));
+    c.args(["bench", "--frames", "3"]);
+    run(c, "specfuse-edge bench")
+}
+
+fn main() -> Result<()> {
+    let task = std::env::args().nth(1).unwrap_or_default();
+    match task.as_str() {
+        "setup" => setup().map(|py| println!("xtask setup: {}", py.display())),
+        "demo" => demo(),
+        "ci" => ci(),
+        "bench" => bench(),
+        _ => bail!("usage: cargo xtask <setup|demo|ci|bench>"),
+    }
+}

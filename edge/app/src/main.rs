@@ -48,6 +48,15 @@ enum Cmd {
         #[arg(long)]
         data: Option<PathBuf>,
     },
+    /// Per-stage timings at full sensor size on simulated frames (a table on stdout).
+    Bench {
+        /// Frame pairs per scene.
+        #[arg(long, default_value_t = 3)]
+        frames: u64,
+        /// Reference data folder for the simulator.
+        #[arg(long)]
+        data: Option<PathBuf>,
+    },
 }
 
 fn main() -> Result<()> {
@@ -75,7 +84,82 @@ fn main() -> Result<()> {
             let sim = hil_sim::render::Simulator::new(&scene, &data)?;
             live::run(sim, &live::RunOptions { listen, frames, fps })
         }
+        Cmd::Bench { frames, data } => bench(frames, data.as_deref()),
     }
+}
+
+/// Median of a list of milliseconds.
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+fn bench(frames: u64, data: Option<&std::path::Path>) -> Result<()> {
+    use specfuse_core::pipeline::{Camera, References};
+    let data = hil_sim::data::locate(data)?;
+    let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
+    println!("specfuse-edge bench: full sensor size (VIS 2048x1088 4x4, NIR 2045x1085 5x5), {frames} frame pair(s) per scene, {threads} hardware thread(s); median per stage");
+    /// Per scene: median ms per stage, median total ms.
+    type Row = (String, Vec<(&'static str, f64)>, f64);
+    let mut rows: Vec<Row> = Vec::new();
+    for scene in hil_sim::scene::Scene::BUILTIN {
+        let sim = hil_sim::render::Simulator::new(&hil_sim::scene::Scene::resolve(scene)?, &data)?;
+        let (vd, vw) = sim.references(Camera::Vis);
+        let (nd, nw) = sim.references(Camera::Nir);
+        let refs = References {
+            vis_dark: vd.data,
+            vis_white: vw.data,
+            nir_dark: nd.data,
+            nir_white: nw.data,
+        };
+        let mut p = Pipeline::new(
+            sim.vis.cal.clone(),
+            sim.nir.cal.clone(),
+            sim.calibration(),
+            refs,
+            PipelineConfig::default(),
+        )?;
+        let pairs: Vec<_> = (0..frames)
+            .map(|k| (sim.raw_frame(Camera::Vis, k).data, sim.raw_frame(Camera::Nir, k).data))
+            .collect();
+        let mut per_stage: Vec<(&'static str, Vec<f64>)> = Vec::new();
+        let mut totals = Vec::new();
+        for (v, n) in &pairs {
+            let t = std::time::Instant::now();
+            let f = p.process(v, n)?;
+            totals.push(t.elapsed().as_secs_f64() * 1e3);
+            for (k, (name, ms)) in f.timings.stages.iter().enumerate() {
+                if per_stage.len() <= k {
+                    per_stage.push((name, Vec::new()));
+                }
+                per_stage[k].1.push(*ms);
+            }
+        }
+        rows.push((
+            scene.to_string(),
+            per_stage.into_iter().map(|(n, v)| (n, median(v))).collect(),
+            median(totals),
+        ));
+    }
+    let names: Vec<&str> = rows[0].1.iter().map(|s| s.0).collect();
+    print!("| scene |");
+    for n in &names {
+        print!(" {n} ms |");
+    }
+    println!(" total ms | frames/s |");
+    print!("|---|");
+    for _ in &names {
+        print!("---:|");
+    }
+    println!("---:|---:|");
+    for (scene, stages, total) in &rows {
+        print!("| {scene} |");
+        for (_, ms) in stages {
+            print!(" {ms:.0} |");
+        }
+        println!(" {total:.0} | {:.2} |", 1e3 / total);
+    }
+    Ok(())
 }
 
 fn process(input: &std::path::Path, out: &std::path::Path, calibration: Option<&std::path::Path>) -> Result<()> {

@@ -66,7 +66,7 @@ impl Default for DisparityParams {
             min_similarity: 0.5,
             uniqueness_margin: 0.05,
             texture_factor: 3.0,
-            min_support: 10.0,
+            min_support: 1.0,
             slope_ridge: 0.05,
             highpass_radius: 4,
             peak_curvature: 0.1,
@@ -116,7 +116,13 @@ impl DisparityField {
 /// `src` minus its local mean over a `(2r+1)^2` box (NaN-aware; NaN stays NaN).
 pub fn highpass(src: &Plane, r: usize) -> Plane {
     let (w, h) = (src.width, src.height);
-    let fin = |i: usize| if src.data[i].is_finite() { src.data[i] as f64 } else { 0.0 };
+    let fin = |i: usize| {
+        if src.data[i].is_finite() {
+            src.data[i] as f64
+        } else {
+            0.0
+        }
+    };
     let sum = Integral::new(w, h, fin);
     let cnt = Integral::new(w, h, |i| if src.data[i].is_finite() { 1.0 } else { 0.0 });
     let mut out = Plane::filled(w, h, f32::NAN);
