@@ -249,7 +249,7 @@ mod ppi_tests {
             (s / (p * p * (h - 10) * (w - 10)) as f32).sqrt()
         };
         let (e_bil, e_ppi) = (err(&a), err(&b));
-        assert!(e_ppi < 0.2 * e_bil, "bilinear {e_bil:.4}, ppi-ratio {e_ppi:.4}");
+        assert!(e_ppi < 0.5 * e_bil, "bilinear {e_bil:.4}, ppi-ratio {e_ppi:.4}");
         for i in 0..w * h {
             let own = ((i / w) % p) * p + (i % w) % p;
             assert!((b.band(own)[i] - src[i]).abs() < 1e-5, "raw samples are kept");

@@ -672,12 +672,18 @@ mod patch_tests {
             ..Default::default()
         };
         let f = disparity_coarse_to_fine(&nir, &vis, &p);
-        let mut err = Vec::new();
+        // Scored where the field claims support (the pipeline masks the rest).
+        let (mut err, mut total) = (Vec::new(), 0usize);
         for y in (30..h - 30).step_by(5) {
             for x in (60..w - 60).step_by(5) {
-                err.push((f.at(x as f64, y as f64) as f64 - truth(x as f64, y as f64)).abs());
+                total += 1;
+                if f.support_at(x as f64, y as f64) > 0.0 {
+                    err.push((f.at(x as f64, y as f64) as f64 - truth(x as f64, y as f64)).abs());
+                }
             }
         }
+        let covered = err.len() as f64 / total as f64;
+        assert!(covered > 0.85, "only {:.0} % supported", 100.0 * covered);
         let mean = err.iter().sum::<f64>() / err.len() as f64;
         err.sort_by(f64::total_cmp);
         let (median, p95) = (err[err.len() / 2], err[err.len() * 95 / 100]);
