@@ -26,7 +26,7 @@ pub struct RecordArgs {
     #[arg(long, value_name = "N", value_parser = clap::value_parser!(u64).range(1..))]
     pub frames: Option<u64>,
     /// Seconds to wait for the connection, and for each message once connected.
-    #[arg(long = "timeout-s", value_name = "S", default_value_t = 10.0)]
+    #[arg(long = "timeout-s", value_name = "S", default_value_t = 60.0)]
     pub timeout_s: f64,
 }
 

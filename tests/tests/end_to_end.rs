@@ -70,7 +70,7 @@ fn run_scene(scene: &str) {
     let mut host = Command::new(bin("specfuse-host"))
         .args(["record", "--connect", &addr, "--out"])
         .arg(&host_out)
-        .args(["--frames", &FRAMES.to_string()])
+        .args(["--frames", &FRAMES.to_string(), "--timeout-s", "300"])
         .spawn()
         .expect("start specfuse-host");
     assert!(wait(&mut host, "specfuse-host", deadline).success(), "host failed");

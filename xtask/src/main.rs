@@ -113,9 +113,12 @@ fn live(scene: &str, frames: u64, out: &Path) -> Result<()> {
         }
     });
     let mut host = Command::new(bin("specfuse-host", false));
-    host.args(["record", "--connect", &addr, "--out"])
-        .arg(out)
-        .args(["--frames", &frames.to_string()]);
+    host.args(["record", "--connect", &addr, "--out"]).arg(out).args([
+        "--frames",
+        &frames.to_string(),
+        "--timeout-s",
+        "300",
+    ]);
     run(host, &format!("specfuse-host record --connect {addr}"))?;
     let st = edge.wait()?;
     let _ = echo.join();
