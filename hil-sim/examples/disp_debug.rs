@@ -1,4 +1,7 @@
-//! Diagnostics: compares the edge's disparity field with the simulator's truth.
+//! Diagnostics: compares the edge's disparity field with the simulator's truth, per
+//! level-grid pixel (`x y d_true d_fit d_raw confidence` lines) and as summary statistics.
+//!
+//! `cargo run -p hil-sim --example disp_debug -- SCENE [OUT.txt]`
 use std::io::Write;
 
 use hil_sim::{data, render::Simulator, scene::Scene};
@@ -31,7 +34,11 @@ fn main() -> anyhow::Result<()> {
     let (lw, lh) = (field.disparity.width, field.disparity.height);
     let s = (1usize << field.level) as f64;
     // Truth on the level grid: rect NIR (u, v) -> raw NIR -> gt flow -> VIS rect.
-    let mut out = std::fs::File::create("/tmp/w/disp_debug.txt")?;
+    let out_path = std::env::args()
+        .nth(2)
+        .map(std::path::PathBuf::from)
+        .unwrap_or_else(|| std::env::temp_dir().join("disp_debug.txt"));
+    let mut out = std::fs::File::create(&out_path)?;
     let (w, _h) = (gt.width, gt.height);
     let mut errs_fit = vec![];
     let mut errs_raw = vec![];
