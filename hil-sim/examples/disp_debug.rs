@@ -5,20 +5,13 @@
 use std::io::Write;
 
 use hil_sim::{data, render::Simulator, scene::Scene};
-use specfuse_core::pipeline::{Camera, Pipeline, PipelineConfig, References};
+use specfuse_core::pipeline::{Camera, Pipeline, PipelineConfig};
 
 fn main() -> anyhow::Result<()> {
     let name = std::env::args().nth(1).unwrap_or("colorchecker".into());
     let data = data::locate(None)?;
     let sim = Simulator::new(&Scene::resolve(&name)?, &data)?;
-    let (vd, vw) = sim.references(Camera::Vis);
-    let (nd, nw) = sim.references(Camera::Nir);
-    let refs = References {
-        vis_dark: vd.data,
-        vis_white: vw.data,
-        nir_dark: nd.data,
-        nir_white: nw.data,
-    };
+    let refs = sim.pipeline_references();
     let rig = sim.calibration();
     let mut p = Pipeline::new(
         sim.vis.cal.clone(),

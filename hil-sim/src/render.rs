@@ -629,6 +629,18 @@ impl Simulator {
         )
     }
 
+    /// Both cameras' dark and white references in the form the pipeline takes.
+    pub fn pipeline_references(&self) -> specfuse_core::pipeline::References {
+        let (vis_dark, vis_white) = self.references(Camera::Vis);
+        let (nir_dark, nir_white) = self.references(Camera::Nir);
+        specfuse_core::pipeline::References {
+            vis_dark: vis_dark.data,
+            vis_white: vis_white.data,
+            nir_dark: nir_dark.data,
+            nir_white: nir_white.data,
+        }
+    }
+
     /// Ground truth of frame `frame` on the NIR grid.
     pub fn ground_truth(&self, frame: u64) -> GroundTruth {
         let (w, h) = (self.nir_cam.model.width, self.nir_cam.model.height);

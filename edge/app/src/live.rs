@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use anyhow::{Context, Result};
 use crossbeam_channel::{bounded, Receiver, Sender, TrySendError};
 use hil_sim::render::Simulator;
-use specfuse_core::pipeline::{Camera, FusedFrame, Pipeline, PipelineConfig, References};
+use specfuse_core::pipeline::{Camera, FusedFrame, Pipeline, PipelineConfig};
 use specfuse_proto::net::{server_handshake, MessageWriter};
 use specfuse_proto::{
     quantize_reflectance, Codec, CubeFrame, FloatFrame, MaskFrame, Message, StreamDescriptor, StreamStats,
@@ -67,14 +67,7 @@ pub fn run(sim: Simulator, opts: &RunOptions) -> Result<()> {
     let listener = TcpListener::bind(&opts.listen).with_context(|| format!("cannot listen on {}", opts.listen))?;
     let addr = listener.local_addr()?;
     println!("specfuse-edge: listening on {addr}");
-    let (vd, vw) = sim.references(Camera::Vis);
-    let (nd, nw) = sim.references(Camera::Nir);
-    let refs = References {
-        vis_dark: vd.data,
-        vis_white: vw.data,
-        nir_dark: nd.data,
-        nir_white: nw.data,
-    };
+    let refs = sim.pipeline_references();
     let rig = sim.calibration();
     let calibration_id = rig.id.clone();
     let mut pipeline = Pipeline::new(

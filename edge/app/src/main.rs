@@ -95,7 +95,7 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 fn bench(frames: u64, data: Option<&std::path::Path>) -> Result<()> {
-    use specfuse_core::pipeline::{Camera, References};
+    use specfuse_core::pipeline::Camera;
     let data = hil_sim::data::locate(data)?;
     let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     println!("specfuse-edge bench: full sensor size (VIS 2048x1088 4x4, NIR 2045x1085 5x5), {frames} frame pair(s) per scene, {threads} hardware thread(s); median per stage");
@@ -104,14 +104,7 @@ fn bench(frames: u64, data: Option<&std::path::Path>) -> Result<()> {
     let mut rows: Vec<Row> = Vec::new();
     for scene in hil_sim::scene::Scene::BUILTIN {
         let sim = hil_sim::render::Simulator::new(&hil_sim::scene::Scene::resolve(scene)?, &data)?;
-        let (vd, vw) = sim.references(Camera::Vis);
-        let (nd, nw) = sim.references(Camera::Nir);
-        let refs = References {
-            vis_dark: vd.data,
-            vis_white: vw.data,
-            nir_dark: nd.data,
-            nir_white: nw.data,
-        };
+        let refs = sim.pipeline_references();
         let mut p = Pipeline::new(
             sim.vis.cal.clone(),
             sim.nir.cal.clone(),
