@@ -77,7 +77,8 @@ pub fn run(sim: Simulator, opts: &RunOptions) -> Result<()> {
         refs,
         PipelineConfig::default(),
     )
-    .context("setting up the pipeline")?;
+    .context("setting up the pipeline")?
+    .with_join(crate::par::threads);
     let (width, height) = pipeline.size();
     let descriptor = StreamDescriptor {
         width: width as u32,

@@ -1,6 +1,16 @@
 //! `specfuse-edge`: the edge process.
 
 mod live;
+mod par;
+
+/// Prints a line to stdout, ignoring a closed pipe (`specfuse-edge process ... | head`
+/// must not abort a run whose files are still being written).
+macro_rules! say {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        let _ = writeln!(std::io::stdout().lock(), $($arg)*);
+    }};
+}
 mod recording;
 
 use std::path::PathBuf;
@@ -111,7 +121,8 @@ fn bench(frames: u64, data: Option<&std::path::Path>) -> Result<()> {
             sim.calibration(),
             refs,
             PipelineConfig::default(),
-        )?;
+        )?
+        .with_join(par::threads);
         let pairs: Vec<_> = (0..frames)
             .map(|k| (sim.raw_frame(Camera::Vis, k).data, sim.raw_frame(Camera::Nir, k).data))
             .collect();
@@ -167,7 +178,8 @@ fn process(input: &std::path::Path, out: &std::path::Path, calibration: Option<&
     let calib_id = run.rig.id.clone();
     let (vis, nir) = (run.vis.clone(), run.nir.clone());
     let mut pipeline = Pipeline::new(run.vis, run.nir, run.rig, run.refs, PipelineConfig::default())
-        .with_context(|| format!("setting up the pipeline for {}", input.display()))?;
+        .with_context(|| format!("setting up the pipeline for {}", input.display()))?
+        .with_join(par::threads);
     for (k, dir) in frames {
         let vis_raw = recording::read_raw(&dir.join("vis_raw.pgm"), &vis)?;
         let nir_raw = recording::read_raw(&dir.join("nir_raw.pgm"), &nir)?;
@@ -183,13 +195,13 @@ fn process(input: &std::path::Path, out: &std::path::Path, calibration: Option<&
             .iter()
             .map(|(n, ms)| format!("{n} {ms:.0} ms"))
             .collect();
-        println!(
+        say!(
             "frame {k:06}: valid {:.1} %, {} bands, {}",
             100.0 * frame.valid_fraction(),
             frame.bands.len(),
             stages.join(", ")
         );
     }
-    println!("specfuse-edge: results in {}", out.display());
+    say!("specfuse-edge: results in {}", out.display());
     Ok(())
 }

@@ -10,7 +10,7 @@ use std::time::Instant;
 
 use crate::calib::RigCalibration;
 use crate::disparity::{disparity_coarse_to_fine, DisparityField, DisparityParams};
-use crate::image::{sample_bilinear, Cube, Plane};
+use crate::image::{Cube, Plane};
 use crate::radiometry::reflectance_from_raw;
 use crate::rectify::{remap_bilinear, Rectification};
 use crate::sensor::SensorCalibration;
@@ -143,23 +143,82 @@ impl FusedFrame {
     }
 }
 
+/// Runs two pieces of work, possibly at the same time. The pipeline never starts threads
+/// itself; the caller passes a join that may (see [`sequential_join`]).
+pub type Join = fn(&mut (dyn FnMut() + Send), &mut (dyn FnMut() + Send));
+
+/// A [`Join`] that runs `a` then `b` on the calling thread.
+pub fn sequential_join(a: &mut (dyn FnMut() + Send), b: &mut (dyn FnMut() + Send)) {
+    a();
+    b();
+}
+
+/// Per-camera state: sensor, references, buffers and the rectification table.
+struct View {
+    sensor: SensorCalibration,
+    dark: Vec<u16>,
+    white: Vec<u16>,
+    refl: Vec<f32>,
+    cube: Cube,
+    grey: Plane,
+    /// Raw coordinates of every rectified pixel.
+    remap: Vec<[f32; 2]>,
+    rect: Plane,
+    /// Milliseconds of this view's stages in the last frame.
+    timings: StageTimings,
+}
+
+impl View {
+    fn new(
+        sensor: SensorCalibration,
+        dark: Vec<u16>,
+        white: Vec<u16>,
+        remap: Vec<[f32; 2]>,
+        rect_size: (usize, usize),
+    ) -> Self {
+        let (w, h) = (sensor.filter_area.width, sensor.filter_area.height);
+        View {
+            refl: vec![0.0; w * h],
+            cube: Cube::new(w, h, sensor.pattern_len()),
+            grey: Plane::new(w, h),
+            rect: Plane::new(rect_size.0, rect_size.1),
+            sensor,
+            dark,
+            white,
+            remap,
+            timings: StageTimings::default(),
+        }
+    }
+
+    /// Reflectance, demosaicing, grey image and its rectification for one raw frame.
+    fn prepare(&mut self, raw: &[u16]) {
+        let (w, h) = (self.sensor.filter_area.width, self.sensor.filter_area.height);
+        let mut timings = StageTimings::default();
+        let mut t = Instant::now();
+        let saturation = ((1u32 << self.sensor.bit_depth) - 1) as u16;
+        reflectance_from_raw(raw, &self.dark, &self.white, saturation, &mut self.refl);
+        timings.lap("reflectance", &mut t);
+        let (pw, ph) = (self.sensor.pattern_width, self.sensor.pattern_height);
+        crate::demosaic::cube_from_mosaic_ppi_ratio(&self.refl, w, h, pw, ph, &mut self.cube);
+        timings.lap("demosaic", &mut t);
+        grey_from_cube(&self.cube, &mut self.grey);
+        remap_bilinear(&self.grey.data, w, h, &self.remap, &mut self.rect.data);
+        timings.lap("grey+rectify", &mut t);
+        self.timings = timings;
+    }
+}
+
 /// The pipeline for one rig: built once (tables, buffers), then run per frame pair.
 pub struct Pipeline {
-    vis: SensorCalibration,
-    nir: SensorCalibration,
+    vis: View,
+    nir: View,
     rig: RigCalibration,
     rect: Rectification,
-    refs: References,
     config: PipelineConfig,
     bands: Vec<FusedBand>,
     /// Rectified NIR coordinates of every raw NIR pixel.
     nir_rect_of_raw: Vec<[f32; 2]>,
-    vis_remap: Vec<[f32; 2]>,
-    nir_remap: Vec<[f32; 2]>,
-    vis_refl: Vec<f32>,
-    nir_refl: Vec<f32>,
-    vis_cube: Cube,
-    nir_cube: Cube,
+    join: Join,
 }
 
 fn check_size(what: &str, got: (usize, usize), want: (usize, usize), hint: &'static str) -> Result<(), PipelineError> {
@@ -253,22 +312,30 @@ impl Pipeline {
         let vis_remap = rect.remap_table(&rig.vis, true);
         let nir_remap = rect.remap_table(&rig.nir, false);
         let bands = fused_bands(&vis, &nir);
+        let rect_size = (rect.width, rect.height);
+        let References {
+            vis_dark,
+            vis_white,
+            nir_dark,
+            nir_white,
+        } = refs;
         Ok(Pipeline {
-            vis_cube: Cube::new(vis_size.0, vis_size.1, vis.pattern_len()),
-            nir_cube: Cube::new(nir_size.0, nir_size.1, nir.pattern_len()),
-            vis_refl: vec![0.0; vis_size.0 * vis_size.1],
-            nir_refl: vec![0.0; nir_size.0 * nir_size.1],
-            vis,
-            nir,
+            vis: View::new(vis, vis_dark, vis_white, vis_remap, rect_size),
+            nir: View::new(nir, nir_dark, nir_white, nir_remap, rect_size),
             rig,
             rect,
-            refs,
             config,
             bands,
             nir_rect_of_raw,
-            vis_remap,
-            nir_remap,
+            join: sequential_join,
         })
+    }
+
+    /// Lets the pipeline run independent work (the two views, halves of the warp) through
+    /// `join`, e.g. on two threads.
+    pub fn with_join(mut self, join: Join) -> Self {
+        self.join = join;
+        self
     }
 
     pub fn bands(&self) -> &[FusedBand] {
@@ -285,13 +352,13 @@ impl Pipeline {
 
     /// Output size (the NIR active area).
     pub fn size(&self) -> (usize, usize) {
-        (self.nir.filter_area.width, self.nir.filter_area.height)
+        (self.nir.sensor.filter_area.width, self.nir.sensor.filter_area.height)
     }
 
     /// Processes one synchronised frame pair (raw active-area images, DN).
     pub fn process(&mut self, vis_raw: &[u16], nir_raw: &[u16]) -> Result<FusedFrame, PipelineError> {
-        let (vw, vh) = (self.vis.filter_area.width, self.vis.filter_area.height);
-        let (nw, nh) = (self.nir.filter_area.width, self.nir.filter_area.height);
+        let (vw, vh) = (self.vis.sensor.filter_area.width, self.vis.sensor.filter_area.height);
+        let (nw, nh) = (self.nir.sensor.filter_area.width, self.nir.sensor.filter_area.height);
         if vis_raw.len() != vw * vh || nir_raw.len() != nw * nh {
             return Err(PipelineError::Config(format!(
                 "raw frames have {} (vis) and {} (nir) pixels; the sensors' active areas need {} and {}",
@@ -301,48 +368,33 @@ impl Pipeline {
                 nw * nh
             )));
         }
+        let t0 = Instant::now();
+        {
+            let (vis, nir) = (&mut self.vis, &mut self.nir);
+            (self.join)(&mut || vis.prepare(vis_raw), &mut || nir.prepare(nir_raw));
+        }
+        // The two views run side by side: report the slower view's time per stage.
         let mut timings = StageTimings::default();
+        for (a, b) in self.vis.timings.stages.iter().zip(&self.nir.timings.stages) {
+            timings.stages.push((a.0, a.1.max(b.1)));
+        }
+        let views_ms = (Instant::now() - t0).as_secs_f64() * 1e3;
+        let sum: f64 = timings.stages.iter().map(|s| s.1).sum();
+        if sum > 0.0 {
+            // Scale to the wall time of the joint section so the stages add up.
+            for s in &mut timings.stages {
+                s.1 *= views_ms / sum;
+            }
+        }
         let mut t = Instant::now();
-        let vsat = ((1u32 << self.vis.bit_depth) - 1) as u16;
-        let nsat = ((1u32 << self.nir.bit_depth) - 1) as u16;
-        reflectance_from_raw(
-            vis_raw,
-            &self.refs.vis_dark,
-            &self.refs.vis_white,
-            vsat,
-            &mut self.vis_refl,
-        );
-        reflectance_from_raw(
-            nir_raw,
-            &self.refs.nir_dark,
-            &self.refs.nir_white,
-            nsat,
-            &mut self.nir_refl,
-        );
-        timings.lap("reflectance", &mut t);
-        let (pw, ph) = (self.vis.pattern_width, self.vis.pattern_height);
-        crate::demosaic::cube_from_mosaic_ppi_ratio(&self.vis_refl, vw, vh, pw, ph, &mut self.vis_cube);
-        let (pw, ph) = (self.nir.pattern_width, self.nir.pattern_height);
-        crate::demosaic::cube_from_mosaic_ppi_ratio(&self.nir_refl, nw, nh, pw, ph, &mut self.nir_cube);
-        timings.lap("demosaic", &mut t);
-        let mut vis_grey = Plane::new(vw, vh);
-        let mut nir_grey = Plane::new(nw, nh);
-        grey_from_cube(&self.vis_cube, &mut vis_grey);
-        grey_from_cube(&self.nir_cube, &mut nir_grey);
-        let (rw, rh) = (self.rect.width, self.rect.height);
-        let mut vis_rect = Plane::new(rw, rh);
-        let mut nir_rect = Plane::new(rw, rh);
-        remap_bilinear(&vis_grey.data, vw, vh, &self.vis_remap, &mut vis_rect.data);
-        remap_bilinear(&nir_grey.data, nw, nh, &self.nir_remap, &mut nir_rect.data);
-        timings.lap("grey+rectify", &mut t);
-        let field = disparity_coarse_to_fine(&nir_rect, &vis_rect, &self.config.disparity);
+        let field = disparity_coarse_to_fine(&self.nir.rect, &self.vis.rect, &self.config.disparity);
         timings.lap("disparity", &mut t);
         Ok(self.fuse(field, timings, t))
     }
 
     fn fuse(&self, field: DisparityField, mut timings: StageTimings, mut t: Instant) -> FusedFrame {
-        let (nw, nh) = (self.nir.filter_area.width, self.nir.filter_area.height);
-        let (vw, vh) = (self.vis.filter_area.width, self.vis.filter_area.height);
+        let (nw, nh) = (self.nir.sensor.filter_area.width, self.nir.sensor.filter_area.height);
+        let (vw, vh) = (self.vis.sensor.filter_area.width, self.vis.sensor.filter_area.height);
         let n = nw * nh;
         let r = self.rig.stereo.rotation();
         let tr = self.rig.stereo.translation();
@@ -382,6 +434,8 @@ impl Pipeline {
         }
         let tol = self.config.occlusion_tolerance_m as f32;
         let mut mask = vec![0u8; n];
+        // Bilinear taps into the VIS grid, shared by all VIS bands: top-left index and weights.
+        let mut taps = vec![(u32::MAX, 0f32, 0f32); n];
         for i in 0..n {
             let (qx, qy) = (corr[3 * i], corr[3 * i + 1]);
             let visible = match vis_pixel(qx, qy) {
@@ -395,31 +449,30 @@ impl Pipeline {
             corr[3 * i + 2] = if visible { 1.0 } else { 0.0 };
             if visible {
                 mask[i] = 255;
+                let x0 = (qx.floor() as usize).min(vw - 2);
+                let y0 = (qy.floor() as usize).min(vh - 2);
+                taps[i] = ((y0 * vw + x0) as u32, qx - x0 as f32, qy - y0 as f32);
             }
         }
         timings.lap("correspondence", &mut t);
-        // Fused cube.
+        // Fused cube: NIR bands copied, VIS bands warped; the two halves of the band list
+        // go through the join.
         let mut cube = Cube::new(nw, nh, self.bands.len());
-        for (k, band) in self.bands.iter().enumerate() {
-            let out = cube.band_mut(k);
-            match band.camera {
-                Camera::Nir => out.copy_from_slice(self.nir_cube.band(band.index)),
-                Camera::Vis => {
-                    let src = self.vis_cube.band(band.index);
-                    for i in 0..n {
-                        let (qx, qy) = (corr[3 * i], corr[3 * i + 1]);
-                        out[i] = if qx.is_finite() {
-                            sample_bilinear(src, vw, vh, qx as f64, qy as f64).unwrap_or(f32::NAN)
-                        } else {
-                            f32::NAN
-                        };
-                    }
-                }
-            }
+        let half = self.bands.len() / 2;
+        {
+            let (lo, hi) = cube.data.split_at_mut(half * n);
+            let (bands_lo, bands_hi) = self.bands.split_at(half);
+            let (vis_cube, nir_cube, taps) = (&self.vis.cube, &self.nir.cube, &taps);
+            (self.join)(&mut || fill_bands(lo, bands_lo, vis_cube, nir_cube, taps), &mut || {
+                fill_bands(hi, bands_hi, vis_cube, nir_cube, taps)
+            });
         }
-        for i in 0..n {
-            if mask[i] != 0 && (0..cube.bands).any(|b| !cube.data[b * n + i].is_finite()) {
-                mask[i] = 0;
+        // A pixel is valid only if every band has a value there.
+        for b in 0..cube.bands {
+            for (m, v) in mask.iter_mut().zip(cube.band(b)) {
+                if !v.is_finite() {
+                    *m = 0;
+                }
             }
         }
         timings.lap("warp+fuse", &mut t);
@@ -433,6 +486,33 @@ impl Pipeline {
             correspondence: corr,
             disparity: field,
             timings,
+        }
+    }
+}
+
+/// Fills consecutive fused bands: NIR bands copied from the NIR cube, VIS bands sampled
+/// from the VIS cube through the precomputed bilinear taps (NaN where there is no tap).
+fn fill_bands(out: &mut [f32], bands: &[FusedBand], vis: &Cube, nir: &Cube, taps: &[(u32, f32, f32)]) {
+    let n = taps.len();
+    let vw = vis.width;
+    for (k, band) in bands.iter().enumerate() {
+        let dst = &mut out[k * n..(k + 1) * n];
+        match band.camera {
+            Camera::Nir => dst.copy_from_slice(nir.band(band.index)),
+            Camera::Vis => {
+                let src = vis.band(band.index);
+                for (o, &(j, fx, fy)) in dst.iter_mut().zip(taps) {
+                    *o = if j == u32::MAX {
+                        f32::NAN
+                    } else {
+                        let j = j as usize;
+                        let (a, b, c, d) = (src[j], src[j + 1], src[j + vw], src[j + vw + 1]);
+                        let top = a + (b - a) * fx;
+                        let bottom = c + (d - c) * fx;
+                        top + (bottom - top) * fy
+                    };
+                }
+            }
         }
     }
 }
