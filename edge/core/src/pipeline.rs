@@ -2,7 +2,8 @@
 //! correspondence out, all on the NIR camera's sensor grid (its active area).
 //!
 //! Stages: reflectance (dark/white references) -> bilinear demosaicing -> grey images ->
-//! rectification of the grey images -> coarse-to-fine cross-spectral disparity ->
+//! rectification of the grey images -> coarse-to-fine cross-spectral disparity in both
+//! directions (left-right check) ->
 //! NIR-to-VIS correspondence -> warp of the VIS cube into the NIR view -> occlusion test ->
 //! fused cube (bands sorted by wavelength), validity mask, depth.
 
@@ -88,6 +89,8 @@ pub struct PipelineConfig {
     /// A NIR pixel counts as occluded in the VIS view when another surface point that
     /// lands on the same VIS pixel is nearer by more than this.
     pub occlusion_tolerance_m: f64,
+    /// Largest |d_nir + d_vis| (rectified pixels) for a match to pass the left-right check.
+    pub lr_tolerance_px: f32,
 }
 
 impl Default for PipelineConfig {
@@ -96,6 +99,7 @@ impl Default for PipelineConfig {
             depth_range_m: (0.22, 0.40),
             disparity: DisparityParams::default(),
             occlusion_tolerance_m: 0.002,
+            lr_tolerance_px: 1.0,
         }
     }
 }
@@ -387,12 +391,32 @@ impl Pipeline {
             }
         }
         let mut t = Instant::now();
-        let field = disparity_coarse_to_fine(&self.nir.rect, &self.vis.rect, &self.config.disparity);
+        // Disparity with the NIR view as reference, and the reverse (VIS as reference) for
+        // the left-right consistency check; the two run through the join.
+        let forward = &self.config.disparity;
+        let reverse = DisparityParams {
+            min_disparity: -forward.max_disparity,
+            max_disparity: -forward.min_disparity,
+            ..forward.clone()
+        };
+        let (nir_rect, vis_rect) = (&self.nir.rect, &self.vis.rect);
+        let (mut field, mut field_rev) = (None, None);
+        (self.join)(
+            &mut || field = Some(disparity_coarse_to_fine(nir_rect, vis_rect, forward)),
+            &mut || field_rev = Some(disparity_coarse_to_fine(vis_rect, nir_rect, &reverse)),
+        );
+        let (field, field_rev) = (field.expect("join ran a"), field_rev.expect("join ran b"));
         timings.lap("disparity", &mut t);
-        Ok(self.fuse(field, timings, t))
+        Ok(self.fuse(field, &field_rev, timings, t))
     }
 
-    fn fuse(&self, field: DisparityField, mut timings: StageTimings, mut t: Instant) -> FusedFrame {
+    fn fuse(
+        &self,
+        field: DisparityField,
+        reverse: &DisparityField,
+        mut timings: StageTimings,
+        mut t: Instant,
+    ) -> FusedFrame {
         let (nw, nh) = (self.nir.sensor.filter_area.width, self.nir.sensor.filter_area.height);
         let (vw, vh) = (self.vis.sensor.filter_area.width, self.vis.sensor.filter_area.height);
         let n = nw * nh;
@@ -407,6 +431,11 @@ impl Pipeline {
             let d = field.at(ur as f64, v as f64);
             // Only disparities interpolated between surrounding matches are trusted.
             if !d.is_finite() || field.support_at(ur as f64, v as f64) <= 0.0 {
+                continue;
+            }
+            // Left-right consistency: the VIS-referenced field must lead back here.
+            let back = reverse.at((ur + d) as f64, v as f64);
+            if !((d + back).abs() <= self.config.lr_tolerance_px) {
                 continue;
             }
             let (ur, v, d) = (ur as f64, v as f64, d as f64);
