@@ -435,7 +435,9 @@ impl Pipeline {
             }
             // Left-right consistency: the VIS-referenced field must lead back here.
             let back = reverse.at((ur + d) as f64, v as f64);
-            if !((d + back).abs() <= self.config.lr_tolerance_px) {
+            // (NaN fails: an unknown reverse disparity is no confirmation.)
+            let consistent = (d + back).abs() <= self.config.lr_tolerance_px;
+            if !consistent {
                 continue;
             }
             let (ur, v, d) = (ur as f64, v as f64, d as f64);
