@@ -2,17 +2,29 @@
 //!
 //! The VIS and NIR grey images do not obey brightness constancy (different bands see
 //! different reflectance), so the similarity is the absolute zero-mean normalised
-//! cross-correlation |ZNCC| of local windows: invariant to local gain and offset, and to
-//! local contrast inversion. The search is coarse to fine over a Gaussian-like pyramid:
-//! the coarsest level searches the whole disparity range of the configured working
-//! distances; every finer level warps the VIS image by the upsampled estimate and
-//! searches a small residual range. Each level's raw matches are regularised by a
-//! confidence-weighted local affine fit (exact for planes, smooth for tissue-like
-//! surfaces), computed with integral images at growing radii so that textureless areas
-//! inherit the fit of the nearest textured ones; a second fit pass rejects outliers.
+//! cross-correlation |ZNCC| of local windows on high-passed images: invariant to local
+//! gain and offset and to contrast inversion, and blind to the smooth variations
+//! (shading of chromophores, oxygenation) that differ between the two ranges.
+//!
+//! The search is coarse to fine over a 2x2-mean pyramid: the coarsest level searches the
+//! whole disparity range of the configured working distances; every finer level warps the
+//! VIS image by the upsampled estimate and searches a small residual range. A match
+//! counts only if
+//! - both windows vary well above the image's noise floor (texture gate),
+//! - every candidate in the range was scored and the best is unique and not at the end,
+//! and its weight is the product of similarity, of how much of the window's gradient
+//! energy sits at its centre (pixels beside an edge are biased), and of peak sharpness.
+//!
+//! Each level's matches are regularised by a weighted local affine fit computed from
+//! integral images at growing radii: the first radius whose matches surround the pixel
+//! (enough weight, spread in both directions) gives an affine fit (exact for planes);
+//! where matches lie on one side only, the offset comes from them and the slope from the
+//! coarser level (extrapolation, flagged by a negative support). A second pass drops
+//! matches more than a pixel from the first fit.
 //!
 //! Disparity is `x_vis - x_nir` in rectified pixels; the reference grid is the rectified
-//! NIR (right) image.
+//! NIR (right) image. Swapping the images (and negating the range) gives the reverse
+//! field for a left-right check.
 
 use crate::image::{sample_bilinear, Plane};
 
@@ -37,9 +49,6 @@ pub struct DisparityParams {
     /// A match counts only if no rival candidate (two or more away) comes within this of
     /// its |ZNCC|.
     pub uniqueness_margin: f32,
-    /// Ridge weight on the fitted residual slopes, relative to a window's total weight
-    /// times its radius squared.
-    pub slope_ridge: f64,
     /// Total match confidence a fit window needs before its fit is used (else the next
     /// larger radius is tried).
     pub min_support: f64,
@@ -67,7 +76,6 @@ impl Default for DisparityParams {
             uniqueness_margin: 0.05,
             texture_factor: 3.0,
             min_support: 1.0,
-            slope_ridge: 0.05,
             highpass_radius: 4,
             peak_curvature: 0.1,
             finest_passes: 2,
