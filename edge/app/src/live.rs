@@ -4,7 +4,7 @@
 
 use std::io::BufWriter;
 use std::net::{TcpListener, TcpStream};
-use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -36,6 +36,10 @@ pub struct Counters {
     pub dropped: AtomicU64,
     pub processed: AtomicU64,
     pub sent: AtomicU64,
+    /// Set when the stream ends; the other stages stop at their next frame. (Each stage
+    /// holds a receiver clone for drop-oldest, so channel disconnection alone cannot
+    /// stop them.)
+    pub stop: AtomicBool,
 }
 
 /// Sends without blocking; when the channel is full, drops the oldest queued item.
@@ -57,12 +61,14 @@ fn send_dropping_oldest<T>(tx: &Sender<T>, rx: &Receiver<T>, mut item: T, droppe
 /// Options of `specfuse-edge run`.
 pub struct RunOptions {
     pub listen: String,
-    pub frames: u64,
+    /// Frame pairs to acquire; `None` streams until the host disconnects.
+    pub frames: Option<u64>,
     pub fps: Option<f64>,
 }
 
-/// Serves one host: waits for it to connect, then acquires `frames` pairs from the
-/// in-process simulator and streams the fused results.
+/// Serves one host: waits for it to connect, then acquires frame pairs from the
+/// in-process simulator and streams the fused results (`frames` of them, or until the
+/// host disconnects).
 pub fn run(sim: Simulator, opts: &RunOptions) -> Result<()> {
     let listener = TcpListener::bind(&opts.listen).with_context(|| format!("cannot listen on {}", opts.listen))?;
     let addr = listener.local_addr()?;
@@ -107,7 +113,10 @@ pub fn run(sim: Simulator, opts: &RunOptions) -> Result<()> {
         let sim = &sim;
         s.spawn(move || {
             let start = Instant::now();
-            for k in 0..frames {
+            for k in 0..frames.unwrap_or(u64::MAX) {
+                if c.stop.load(Ordering::Relaxed) {
+                    break;
+                }
                 if let Some(f) = fps {
                     let due = start + Duration::from_secs_f64(k as f64 / f);
                     if let Some(wait) = due.checked_duration_since(Instant::now()) {
@@ -135,6 +144,9 @@ pub fn run(sim: Simulator, opts: &RunOptions) -> Result<()> {
         let fused_rx_drop = fused_rx.clone();
         let proc = s.spawn(move || -> Result<()> {
             for pair in pair_rx.iter() {
+                if c.stop.load(Ordering::Relaxed) {
+                    break;
+                }
                 let frame = pipeline
                     .process(&pair.vis, &pair.nir)
                     .with_context(|| format!("processing frame {}", pair.index))?;
@@ -158,8 +170,16 @@ pub fn run(sim: Simulator, opts: &RunOptions) -> Result<()> {
             }
             Ok(())
         });
-        // Network: the calling thread streams to the host.
-        let result = stream_to_host(stream, descriptor, &fused_rx, &counters);
+        // Network: the calling thread streams to the host. Without a frame count the
+        // stream ends when the host leaves, which is then no error.
+        let result = match stream_to_host(stream, descriptor, &fused_rx, &counters) {
+            Err(e) if frames.is_none() && host_left(&e) => {
+                println!("specfuse-edge: host left ({e:#})");
+                Ok(())
+            }
+            r => r,
+        };
+        counters.stop.store(true, Ordering::Relaxed);
         drop(fused_rx);
         proc.join().expect("pipeline thread panicked")?;
         result
@@ -172,6 +192,15 @@ pub fn run(sim: Simulator, opts: &RunOptions) -> Result<()> {
         counters.dropped.load(Ordering::Relaxed)
     );
     Ok(())
+}
+
+/// True if the error is the host closing its connection.
+fn host_left(e: &anyhow::Error) -> bool {
+    use std::io::ErrorKind::{BrokenPipe, ConnectionAborted, ConnectionReset};
+    e.chain().any(|c| {
+        c.downcast_ref::<std::io::Error>()
+            .is_some_and(|io| matches!(io.kind(), BrokenPipe | ConnectionReset | ConnectionAborted))
+    })
 }
 
 fn stream_to_host(

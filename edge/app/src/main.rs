@@ -48,9 +48,9 @@ enum Cmd {
         /// built-in name or a scene TOML file).
         #[arg(long, default_value = "sim:tissue")]
         source: String,
-        /// Frame pairs to acquire before ending the stream.
-        #[arg(long, default_value_t = 10)]
-        frames: u64,
+        /// Frame pairs to acquire before ending the stream (default: until the host leaves).
+        #[arg(long)]
+        frames: Option<u64>,
         /// Pace the simulated cameras at this rate (default: as fast as they render).
         #[arg(long)]
         fps: Option<f64>,

@@ -11,8 +11,9 @@
 //! VIS image by the upsampled estimate and searches a small residual range. A match
 //! counts only if
 //! - both windows vary well above the image's noise floor (texture gate),
-//! - every candidate in the range was scored and the best is unique and not at the end,
-//! and its weight is the product of similarity, of how much of the window's gradient
+//! - every candidate in the range was scored and the best is unique and not at the end.
+//!
+//! Its weight is the product of similarity, of how much of the window's gradient
 //! energy sits at its centre (pixels beside an edge are biased), and of peak sharpness.
 //!
 //! Each level's matches are regularised by a weighted local affine fit computed from
