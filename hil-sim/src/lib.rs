@@ -1,7 +1,10 @@
 #![doc = include_str!("../README.md")]
 
 pub mod data;
+pub mod mosaic;
+pub mod mosaic_io;
 pub mod output;
+pub mod refcube;
 pub mod render;
 pub mod rng;
 pub mod scene;

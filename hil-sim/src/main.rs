@@ -30,6 +30,46 @@ enum Cmd {
         #[arg(long)]
         seed: Option<u64>,
     },
+    /// Simulate a raw mosaic from a hyperspectral ENVI cube (band-integrated with the
+    /// sensor's responses); writes OUT, OUT's `<stem>_white.pgm` and `ref_bands.hdr` beside it.
+    Mosaic {
+        /// ENVI float32 cube with `wavelength` (nm) covering the sensor's responses.
+        #[arg(long)]
+        cube: PathBuf,
+        /// XIMEA sensor calibration file.
+        #[arg(long)]
+        sensor: PathBuf,
+        /// Raw PGM to write (maxval 2^bit_depth - 1 of the sensor).
+        #[arg(long)]
+        out: PathBuf,
+        /// DN of a flat unit spectrum (lowered if the 99th percentile would not fit).
+        #[arg(long, default_value_t = 1000.0)]
+        scale: f64,
+        /// Accept a cube that does not cover the responses (spectrum held at its ends).
+        #[arg(long)]
+        allow_partial_coverage: bool,
+    },
+    /// Write a dense reference cube of a scene (400-1000 nm) as the NIR camera sees it.
+    Cube {
+        /// Built-in scene (colorchecker, tissue) or a scene TOML file.
+        #[arg(long)]
+        scene: String,
+        #[arg(long)]
+        out: PathBuf,
+        /// Wavelength step, nm.
+        #[arg(long, default_value_t = 5)]
+        step_nm: usize,
+        /// Centred window of the NIR sensor, pixels.
+        #[arg(long, default_value_t = 512)]
+        width: usize,
+        #[arg(long, default_value_t = 512)]
+        height: usize,
+        #[arg(long, default_value_t = 0)]
+        frame: u64,
+        /// Reference data folder (default: shared/data beside the repository).
+        #[arg(long)]
+        data: Option<PathBuf>,
+    },
 }
 
 fn main() -> Result<()> {
@@ -60,6 +100,55 @@ fn main() -> Result<()> {
                 scene.name,
                 out.display(),
                 t.elapsed().as_secs_f64()
+            );
+            Ok(())
+        }
+        Cmd::Mosaic {
+            cube,
+            sensor,
+            out,
+            scale,
+            allow_partial_coverage,
+        } => {
+            let s = hil_sim::mosaic_io::write_mosaic(&cube, &sensor, &out, scale, allow_partial_coverage)?;
+            println!(
+                "hil-sim: mosaic {} (maxval {}, flat unit spectrum = {:.1} DN), white {}, reference {} (responses need {:.0}-{:.0} nm)",
+                s.raw.display(),
+                s.maxval,
+                s.scale,
+                s.white.display(),
+                s.reference.display(),
+                s.required_nm.0,
+                s.required_nm.1
+            );
+            Ok(())
+        }
+        Cmd::Cube {
+            scene,
+            out,
+            step_nm,
+            width,
+            height,
+            frame,
+            data,
+        } => {
+            let data = data::locate(data.as_deref())?;
+            let scene = Scene::resolve(&scene)?;
+            let sim = Simulator::new(&scene, &data)?;
+            let c = hil_sim::refcube::reference_cube(&sim, frame, step_nm.max(1), width, height);
+            let desc = format!(
+                "hil-sim reference cube, scene {}, frame {frame}: reflectance x shading (white-referenced), NIR camera centre window",
+                scene.name
+            );
+            hil_sim::mosaic_io::write_reference_cube(&c, &out, desc)?;
+            println!(
+                "hil-sim: cube {} ({}x{}x{}, {:.0}-{:.0} nm)",
+                out.display(),
+                c.width,
+                c.height,
+                c.wavelengths.len(),
+                c.wavelengths[0],
+                c.wavelengths[c.wavelengths.len() - 1]
             );
             Ok(())
         }

@@ -517,7 +517,7 @@ impl Simulator {
     }
 
     /// Relative irradiance at a surface point from the point light (cosine / r^2).
-    fn irradiance(&self, p: Vector3<f64>, n: Vector3<f64>) -> f64 {
+    pub(crate) fn irradiance(&self, p: Vector3<f64>, n: Vector3<f64>) -> f64 {
         let l = self.light - p;
         let r2 = l.norm_squared();
         (n.dot(&l) / r2.sqrt()).max(0.0) / r2
@@ -525,7 +525,7 @@ impl Simulator {
 
     /// Irradiance on the white reference tile (a plane facing the rig at the scene's
     /// distance) where pixel `(u, v)` of `cam` sees it.
-    fn white_irradiance(&self, cam: &RigCamera, u: f64, v: f64) -> f64 {
+    pub(crate) fn white_irradiance(&self, cam: &RigCamera, u: f64, v: f64) -> f64 {
         let (o, d) = cam.ray(u, v);
         let t = (self.model.scene.distance_m - o.z) / d.z;
         self.irradiance(o + d * t, Vector3::new(0.0, 0.0, -1.0))

@@ -1,5 +1,7 @@
 //! `specfuse-edge`: the edge process.
 
+mod calibrate_cmd;
+mod demosaic_cmd;
 mod live;
 mod par;
 
@@ -58,6 +60,8 @@ enum Cmd {
         #[arg(long)]
         data: Option<PathBuf>,
     },
+    /// Stereo calibration of the rig from checkerboard image pairs (writes calibration TOML and a JSON report).
+    Calibrate(calibrate_cmd::CalibrateArgs),
     /// Per-stage timings at full sensor size on simulated frames (a table on stdout).
     Bench {
         /// Frame pairs per scene.
@@ -66,6 +70,30 @@ enum Cmd {
         /// Reference data folder for the simulator.
         #[arg(long)]
         data: Option<PathBuf>,
+    },
+    /// Demosaic one raw mosaic (PGM) into an ENVI cube, bands sorted by wavelength.
+    Demosaic {
+        /// XIMEA sensor calibration file.
+        #[arg(long)]
+        sensor: PathBuf,
+        /// bilinear, wb, ppid or ppi-ratio.
+        #[arg(long, default_value = "ppid")]
+        method: specfuse_core::demosaic::DemosaicMethod,
+        #[arg(long)]
+        input: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        /// Dark reference (PGM); with --dark or --white the cube is reflectance.
+        #[arg(long)]
+        dark: Option<PathBuf>,
+        /// White reference (PGM).
+        #[arg(long)]
+        white: Option<PathBuf>,
+    },
+    /// Evaluation protocols (`eval demosaic`).
+    Eval {
+        #[command(subcommand)]
+        what: demosaic_cmd::EvalCmd,
     },
 }
 
@@ -95,6 +123,16 @@ fn main() -> Result<()> {
             live::run(sim, &live::RunOptions { listen, frames, fps })
         }
         Cmd::Bench { frames, data } => bench(frames, data.as_deref()),
+        Cmd::Calibrate(a) => calibrate_cmd::run(&a),
+        Cmd::Demosaic {
+            sensor,
+            method,
+            input,
+            out,
+            dark,
+            white,
+        } => demosaic_cmd::demosaic_file(&sensor, method, &input, &out, dark.as_deref(), white.as_deref()),
+        Cmd::Eval { what } => what.run(),
     }
 }
 

@@ -1,9 +1,11 @@
 #![doc = include_str!("../README.md")]
 
 pub mod calib;
+pub mod calibrate;
 pub mod demosaic;
 pub mod disparity;
 pub mod image;
+pub mod metrics;
 pub mod pipeline;
 pub mod radiometry;
 pub mod rectify;

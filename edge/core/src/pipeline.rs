@@ -91,6 +91,8 @@ pub struct PipelineConfig {
     pub occlusion_tolerance_m: f64,
     /// Largest |d_nir + d_vis| (rectified pixels) for a match to pass the left-right check.
     pub lr_tolerance_px: f32,
+    /// Demosaicing method of both views.
+    pub demosaic: crate::demosaic::DemosaicMethod,
 }
 
 impl Default for PipelineConfig {
@@ -100,6 +102,7 @@ impl Default for PipelineConfig {
             disparity: DisparityParams::default(),
             occlusion_tolerance_m: 0.002,
             lr_tolerance_px: 1.0,
+            demosaic: crate::demosaic::DemosaicMethod::Ppid,
         }
     }
 }
@@ -170,6 +173,8 @@ struct View {
     rect: Plane,
     /// Milliseconds of this view's stages in the last frame.
     timings: StageTimings,
+    demosaicer: crate::demosaic::Demosaicer,
+    method: crate::demosaic::DemosaicMethod,
 }
 
 impl View {
@@ -179,6 +184,7 @@ impl View {
         white: Vec<u16>,
         remap: Vec<[f32; 2]>,
         rect_size: (usize, usize),
+        method: crate::demosaic::DemosaicMethod,
     ) -> Self {
         let (w, h) = (sensor.filter_area.width, sensor.filter_area.height);
         View {
@@ -191,6 +197,8 @@ impl View {
             white,
             remap,
             timings: StageTimings::default(),
+            demosaicer: Default::default(),
+            method,
         }
     }
 
@@ -203,7 +211,8 @@ impl View {
         reflectance_from_raw(raw, &self.dark, &self.white, saturation, &mut self.refl);
         timings.lap("reflectance", &mut t);
         let (pw, ph) = (self.sensor.pattern_width, self.sensor.pattern_height);
-        crate::demosaic::cube_from_mosaic_ppi_ratio(&self.refl, w, h, pw, ph, &mut self.cube);
+        self.demosaicer
+            .run(self.method, &self.refl, w, h, pw, ph, &mut self.cube);
         timings.lap("demosaic", &mut t);
         grey_from_cube(&self.cube, &mut self.grey);
         remap_bilinear(&self.grey.data, w, h, &self.remap, &mut self.rect.data);
@@ -324,8 +333,8 @@ impl Pipeline {
             nir_white,
         } = refs;
         Ok(Pipeline {
-            vis: View::new(vis, vis_dark, vis_white, vis_remap, rect_size),
-            nir: View::new(nir, nir_dark, nir_white, nir_remap, rect_size),
+            vis: View::new(vis, vis_dark, vis_white, vis_remap, rect_size, config.demosaic),
+            nir: View::new(nir, nir_dark, nir_white, nir_remap, rect_size, config.demosaic),
             rig,
             rect,
             config,

@@ -1,0 +1,306 @@
+//! `specfuse-edge calibrate`: stereo calibration of the rig from checkerboard image pairs.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use serde_json::json;
+use specfuse_core::calibrate::detect::{detect, DetectOptions};
+use specfuse_core::calibrate::mono::MonoOptions;
+use specfuse_core::calibrate::stereo::{self, CameraViews, StereoOptions};
+use specfuse_core::calibrate::Board;
+use specfuse_core::image::Plane;
+
+/// One view's detected corners.
+type Corners = Vec<nalgebra::Vector2<f64>>;
+/// Per image the corners (None: rejected), and the image size.
+type Detected = (Vec<Option<Corners>>, (usize, usize));
+
+#[derive(clap::Args)]
+pub struct CalibrateArgs {
+    /// Left (VIS) images: a glob such as 'calib/left*.png' (JPEG, PNG or PGM), sorted by name.
+    #[arg(long)]
+    left: String,
+    /// Right (NIR) images, same count and order as --left.
+    #[arg(long)]
+    right: String,
+    /// Inner corners, COLSxROWS (e.g. 9x6).
+    #[arg(long)]
+    board: String,
+    /// Square edge length in millimetres.
+    #[arg(long)]
+    square_mm: f64,
+    /// Keep the principal point at the image centre.
+    #[arg(long)]
+    fix_principal_point: bool,
+    /// Keep fy = fx.
+    #[arg(long)]
+    fix_aspect: bool,
+    /// Do not estimate tangential distortion (p1, p2), as the paper does.
+    #[arg(long)]
+    no_tangential: bool,
+    /// Calibration id written into the TOML.
+    #[arg(long, default_value = "checkerboard")]
+    id: String,
+    /// Rig calibration to write (what the pipeline loads).
+    #[arg(long)]
+    out: PathBuf,
+    /// JSON report to write.
+    #[arg(long)]
+    report: Option<PathBuf>,
+}
+
+fn expand(pattern: &str) -> Result<Vec<PathBuf>> {
+    let mut v: Vec<PathBuf> = glob::glob(pattern)
+        .with_context(|| format!("bad glob {pattern:?}"))?
+        .collect::<Result<_, _>>()?;
+    v.sort();
+    if v.is_empty() {
+        bail!("{pattern:?} matches no file");
+    }
+    Ok(v)
+}
+
+/// Reads an 8- or 16-bit grey (or colour, converted) JPEG, PNG or PGM image.
+pub fn read_grey(path: &Path) -> Result<Plane> {
+    let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
+    let ext = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    let luma = |r: f32, g: f32, b: f32| 0.299 * r + 0.587 * g + 0.114 * b;
+    match ext.as_str() {
+        "jpg" | "jpeg" => {
+            let mut dec = jpeg_decoder::Decoder::new(&bytes[..]);
+            let px = dec.decode().with_context(|| format!("decoding {}", path.display()))?;
+            let info = dec.info().context("JPEG info")?;
+            let (w, h) = (info.width as usize, info.height as usize);
+            let data: Vec<f32> = match info.pixel_format {
+                jpeg_decoder::PixelFormat::L8 => px.iter().map(|&v| v as f32).collect(),
+                jpeg_decoder::PixelFormat::L16 => px
+                    .chunks_exact(2)
+                    .map(|c| u16::from_be_bytes([c[0], c[1]]) as f32)
+                    .collect(),
+                jpeg_decoder::PixelFormat::RGB24 => px
+                    .chunks_exact(3)
+                    .map(|c| luma(c[0] as f32, c[1] as f32, c[2] as f32))
+                    .collect(),
+                f => bail!("{}: unsupported JPEG pixel format {f:?}", path.display()),
+            };
+            Ok(Plane {
+                width: w,
+                height: h,
+                data,
+            })
+        }
+        "png" => {
+            let mut dec = png::Decoder::new(&bytes[..]);
+            dec.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
+            let mut reader = dec
+                .read_info()
+                .with_context(|| format!("decoding {}", path.display()))?;
+            let mut buf = vec![0; reader.output_buffer_size()];
+            let frame = reader.next_frame(&mut buf)?;
+            let (w, h) = (frame.width as usize, frame.height as usize);
+            let ch = frame.color_type.samples();
+            let buf = &buf[..frame.buffer_size()];
+            let data: Vec<f32> = buf
+                .chunks_exact(ch)
+                .map(|c| {
+                    if ch >= 3 {
+                        luma(c[0] as f32, c[1] as f32, c[2] as f32)
+                    } else {
+                        c[0] as f32
+                    }
+                })
+                .collect();
+            Ok(Plane {
+                width: w,
+                height: h,
+                data,
+            })
+        }
+        "pgm" => {
+            let p =
+                specfuse_proto::files::decode_pgm(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+            Ok(Plane {
+                width: p.width,
+                height: p.height,
+                data: p.data.iter().map(|&v| v as f32).collect(),
+            })
+        }
+        _ => bail!("{}: unsupported image type (JPEG, PNG or PGM)", path.display()),
+    }
+}
+
+fn parse_board(s: &str, square_mm: f64) -> Result<Board> {
+    let (a, b) = s
+        .split_once(['x', 'X'])
+        .with_context(|| format!("--board {s:?}: expected COLSxROWS, e.g. 9x6"))?;
+    let (a, b): (usize, usize) = (a.trim().parse()?, b.trim().parse()?);
+    if a < 2 || b < 2 || square_mm.is_nan() || square_mm <= 0.0 {
+        bail!("--board needs at least 2x2 inner corners and --square-mm > 0");
+    }
+    Ok(Board::new(a, b, square_mm * 1e-3))
+}
+
+pub fn run(a: &CalibrateArgs) -> Result<()> {
+    let board = parse_board(&a.board, a.square_mm)?;
+    let (lp, rp) = (expand(&a.left)?, expand(&a.right)?);
+    if lp.len() != rp.len() {
+        bail!(
+            "--left matches {} images, --right {}; they must pair up",
+            lp.len(),
+            rp.len()
+        );
+    }
+    let opt = DetectOptions::default();
+    let det = |paths: &[PathBuf], side: &str| -> Result<Detected> {
+        let mut out = Vec::new();
+        let mut size = None;
+        for p in paths {
+            let img = read_grey(p)?;
+            match size {
+                None => size = Some((img.width, img.height)),
+                Some(s) if s != (img.width, img.height) => {
+                    bail!(
+                        "{}: {}x{} differs from the first {side} image's {}x{}",
+                        p.display(),
+                        img.width,
+                        img.height,
+                        s.0,
+                        s.1
+                    )
+                }
+                _ => {}
+            }
+            match detect(&img, &board, &opt) {
+                Ok(d) => out.push(Some(d.corners)),
+                Err(e) => {
+                    println!("  {side} {}: rejected: {e}", p.display());
+                    out.push(None);
+                }
+            }
+        }
+        Ok((out, size.unwrap()))
+    };
+    let (lv, ls) = det(&lp, "left")?;
+    let (rv, rs) = det(&rp, "right")?;
+    let found = |v: &[Option<_>]| v.iter().filter(|x| x.is_some()).count();
+    println!(
+        "specfuse-edge calibrate: board {}x{} inner corners, {} mm squares; left {}x{}: {}/{} detected, right {}x{}: {}/{} detected",
+        board.cols, board.rows, a.square_mm, ls.0, ls.1, found(&lv), lv.len(), rs.0, rs.1, found(&rv), rv.len()
+    );
+    let sopt = StereoOptions {
+        mono: MonoOptions {
+            fix_principal_point: a.fix_principal_point,
+            fix_aspect: a.fix_aspect.then_some(1.0),
+            tangential: !a.no_tangential,
+            ..MonoOptions::default()
+        },
+        ..StereoOptions::default()
+    };
+    let cv = |v, s: (usize, usize)| CameraViews {
+        width: s.0,
+        height: s.1,
+        views: v,
+    };
+    let s = stereo::calibrate(&board, &cv(&lv, ls), &cv(&rv, rs), &a.id, &sopt)?;
+    std::fs::write(&a.out, s.rig.to_toml()).with_context(|| format!("writing {}", a.out.display()))?;
+    let name = |paths: &[PathBuf], j: usize| {
+        paths[j]
+            .file_name()
+            .map(|f| f.to_string_lossy().into_owned())
+            .unwrap_or_default()
+    };
+    let cam = |c: &specfuse_core::calib::CameraModel,
+               m: &specfuse_core::calibrate::mono::MonoCalibration,
+               paths: &[PathBuf],
+               views: &[Option<Corners>]| {
+        let names: Vec<String> = (0..views.len())
+            .filter(|&j| views[j].is_some())
+            .map(|j| name(paths, j))
+            .collect();
+        json!({
+            "rms_px": m.rms_px,
+            "fx": c.fx, "fy": c.fy, "cx": c.cx, "cy": c.cy,
+            "dist": c.dist,
+            "views_used": m.views.len(),
+            "single_camera": {
+                "fx": m.camera.fx, "fy": m.camera.fy, "cx": m.camera.cx, "cy": m.camera.cy, "dist": m.camera.dist,
+                "std_dev": { "fx": m.std_dev[0], "fy": m.std_dev[1], "cx": m.std_dev[2], "cy": m.std_dev[3],
+                             "k1": m.std_dev[4], "k2": m.std_dev[5], "p1": m.std_dev[6], "p2": m.std_dev[7], "k3": m.std_dev[8] },
+            },
+            "views": m.views.iter().zip(&names).map(|(v, n)| json!({
+                "image": n, "rms_px": v.rms_px, "max_px": v.max_px, "outlier": v.outlier,
+            })).collect::<Vec<_>>(),
+        })
+    };
+    let v = &s.validation;
+    let report = json!({
+        "board": { "cols": board.cols, "rows": board.rows, "square_mm": a.square_mm },
+        "left": cam(&s.rig.vis, &s.left, &lp, &lv),
+        "right": cam(&s.rig.nir, &s.right, &rp, &rv),
+        "stereo": {
+            "rms_px": s.rms_px,
+            "baseline_mm": s.baseline_mm(),
+            "rotation_deg": s.rotation_deg(),
+            "convergence_deg": s.convergence_deg(),
+            "rotation_right_from_left": s.rig.stereo.rotation_nir_from_vis,
+            "translation_right_from_left_mm": s.rig.stereo.translation_nir_from_vis_m.map(|x| x * 1e3),
+            "pairs_used": s.pairs_used.iter().map(|&j| name(&lp, j)).collect::<Vec<_>>(),
+            "pairs_dropped": s.pairs_dropped.iter().map(|&j| name(&lp, j)).collect::<Vec<_>>(),
+            "pairs_flipped": s.pairs_flipped.iter().map(|&j| name(&lp, j)).collect::<Vec<_>>(),
+        },
+        "validation": v,
+    });
+    if let Some(r) = &a.report {
+        std::fs::write(r, serde_json::to_string_pretty(&report)?)
+            .with_context(|| format!("writing {}", r.display()))?;
+    }
+    for (side, c, m) in [
+        ("left (VIS)", &s.rig.vis, &s.left),
+        ("right (NIR)", &s.rig.nir, &s.right),
+    ] {
+        println!(
+            "{side}: single-camera RMS {:.3} px over {} views; fx {:.2} fy {:.2} cx {:.2} cy {:.2}; k1 {:.4} k2 {:.4} p1 {:.5} p2 {:.5} k3 {:.4}",
+            m.rms_px, m.views.len(), c.fx, c.fy, c.cx, c.cy, c.dist[0], c.dist[1], c.dist[2], c.dist[3], c.dist[4]
+        );
+        let out: Vec<usize> = m
+            .views
+            .iter()
+            .enumerate()
+            .filter(|(_, v)| v.outlier)
+            .map(|(j, _)| j)
+            .collect();
+        if !out.is_empty() {
+            println!("  outlier views (index among detected): {out:?}");
+        }
+    }
+    println!(
+        "stereo: RMS {:.3} px over {} pairs; baseline {:.2} mm; rotation {:.3} deg; convergence {:.3} deg",
+        s.rms_px,
+        s.pairs_used.len(),
+        s.baseline_mm(),
+        s.rotation_deg(),
+        s.convergence_deg()
+    );
+    println!(
+        "validation: neighbour distance RMS {:.3} mm (max {:.3}); diagonal RMS {:.3} mm (max {:.3}); planarity RMS {:.3} mm (max {:.3})",
+        v.neighbour_distance_rms_mm,
+        v.neighbour_distance_max_mm,
+        v.diagonal_distance_rms_mm,
+        v.diagonal_distance_max_mm,
+        v.planarity_rms_mm,
+        v.planarity_max_mm
+    );
+    println!(
+        "wrote {}{}",
+        a.out.display(),
+        a.report
+            .as_ref()
+            .map(|r| format!(" and {}", r.display()))
+            .unwrap_or_default()
+    );
+    Ok(())
+}

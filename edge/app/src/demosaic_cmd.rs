@@ -1,0 +1,250 @@
+//! `specfuse-edge demosaic` (one raw frame to a cube) and `specfuse-edge eval demosaic`
+//! (the standard evaluation protocol against a hyperspectral cube).
+
+use std::path::Path;
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use hil_sim::mosaic_io::{integrator, read_cube, read_sensor, write_sorted_cube};
+use specfuse_core::demosaic::{DemosaicMethod, Demosaicer};
+use specfuse_core::image::Cube;
+use specfuse_core::metrics;
+use specfuse_core::sensor::SensorCalibration;
+use specfuse_proto::files::{read_pgm, Pgm};
+
+/// Reads a PGM; a full-sensor frame is cut to the filter area, any other size is taken
+/// as the active area itself.
+fn read_active(path: &Path, cal: &SensorCalibration) -> Result<Pgm> {
+    let pgm = read_pgm(path).with_context(|| format!("reading {}", path.display()))?;
+    let fa = cal.filter_area;
+    if (pgm.width, pgm.height) == (cal.width_px, cal.height_px)
+        && (fa.width, fa.height) != (cal.width_px, cal.height_px)
+    {
+        let mut data = Vec::with_capacity(fa.width * fa.height);
+        for y in fa.offset_y..fa.offset_y + fa.height {
+            data.extend_from_slice(&pgm.data[y * pgm.width + fa.offset_x..][..fa.width]);
+        }
+        return Ok(Pgm {
+            width: fa.width,
+            height: fa.height,
+            maxval: pgm.maxval,
+            data,
+        });
+    }
+    if pgm.width < cal.pattern_width || pgm.height < cal.pattern_height {
+        bail!(
+            "{}: {}x{} is smaller than the mosaic pattern",
+            path.display(),
+            pgm.width,
+            pgm.height
+        );
+    }
+    Ok(pgm)
+}
+
+/// `specfuse-edge demosaic`.
+pub fn demosaic_file(
+    sensor: &Path,
+    method: DemosaicMethod,
+    input: &Path,
+    out: &Path,
+    dark: Option<&Path>,
+    white: Option<&Path>,
+) -> Result<()> {
+    let cal = read_sensor(sensor)?;
+    let raw = read_active(input, &cal)?;
+    let (w, h) = (raw.width, raw.height);
+    let n = w * h;
+    let reference = |p: Option<&Path>, what: &str| -> Result<Option<Vec<u16>>> {
+        let Some(p) = p else { return Ok(None) };
+        let r = read_active(p, &cal)?;
+        if (r.width, r.height) != (w, h) {
+            bail!(
+                "{what} {}: {}x{}, the raw frame is {w}x{h}",
+                p.display(),
+                r.width,
+                r.height
+            );
+        }
+        Ok(Some(r.data))
+    };
+    let dark = reference(dark, "dark reference")?;
+    let white = reference(white, "white reference")?;
+    let mut src = vec![0f32; n];
+    let (radiometry, unit) = if dark.is_none() && white.is_none() {
+        let inv = 1.0 / raw.maxval.max(1) as f32;
+        for (s, &v) in src.iter_mut().zip(&raw.data) {
+            *s = v as f32 * inv;
+        }
+        (format!("raw DN / {}", raw.maxval), "raw")
+    } else {
+        let dark = dark.unwrap_or_else(|| vec![0; n]);
+        let white = white.unwrap_or_else(|| vec![raw.maxval; n]);
+        specfuse_core::radiometry::reflectance_from_raw(&raw.data, &dark, &white, raw.maxval, &mut src);
+        (
+            "(raw - dark) / (white - dark), saturated pixels NaN".to_string(),
+            "reflectance",
+        )
+    };
+    let mut cube = Cube::new(w, h, cal.pattern_len());
+    let t = Instant::now();
+    Demosaicer::default().run(method, &src, w, h, cal.pattern_width, cal.pattern_height, &mut cube);
+    let ms = t.elapsed().as_secs_f64() * 1e3;
+    write_sorted_cube(
+        out,
+        &cal,
+        w,
+        h,
+        &cube.data,
+        format!(
+            "specfuse-edge demosaic {method} of {} ({unit}: {radiometry}), sensor {}",
+            input.display(),
+            cal.sensor_id
+        ),
+    )?;
+    println!(
+        "specfuse-edge: {} ({w}x{h}x{}, {method}, {ms:.0} ms, {unit})",
+        out.display(),
+        cal.pattern_len()
+    );
+    Ok(())
+}
+
+/// One row of the evaluation table.
+struct Row {
+    method: DemosaicMethod,
+    psnr: f64,
+    ssim: f64,
+    sam: f64,
+    mpix_s: f64,
+    full_ms: f64,
+}
+
+/// Fastest of `runs` timed calls, seconds.
+fn best_of(runs: usize, mut f: impl FnMut()) -> f64 {
+    (0..runs)
+        .map(|_| {
+            let t = Instant::now();
+            f();
+            t.elapsed().as_secs_f64()
+        })
+        .fold(f64::INFINITY, f64::min)
+}
+
+/// `specfuse-edge eval demosaic`.
+pub fn eval_demosaic(cube_path: &Path, sensor: &Path, methods: &[DemosaicMethod], allow_partial: bool) -> Result<()> {
+    let cal = read_sensor(sensor)?;
+    let cube = read_cube(cube_path)?;
+    let bi = integrator(&cal, sensor, &cube, cube_path, allow_partial)?;
+    let (w, h, pw, ph) = (cube.width, cube.height, cal.pattern_width, cal.pattern_height);
+    if w < 11 || h < 11 || w < pw || h < ph {
+        bail!(
+            "{}: {w}x{h} is too small to score (SSIM needs 11x11)",
+            cube_path.display()
+        );
+    }
+    let mut mosaic = vec![0f32; w * h];
+    bi.mosaic(&cube.data, w, h, &mut mosaic);
+    let mut reference = Cube::new(w, h, bi.bands);
+    bi.reference(&cube.data, w, h, &mut reference.data);
+    let peak = metrics::peak(&reference);
+    // A full-sensor mosaic for timing: the evaluation mosaic tiled.
+    let (fw, fh) = (cal.filter_area.width, cal.filter_area.height);
+    let full: Vec<f32> = (0..fw * fh)
+        .map(|i| mosaic[((i / fw) % h) * w + (i % fw) % w])
+        .collect();
+    let mut d = Demosaicer::default();
+    let mut out = Cube::new(w, h, bi.bands);
+    let mut full_out = Cube::new(fw, fh, bi.bands);
+    let mut rows = Vec::new();
+    for &m in methods {
+        let secs = best_of(3, || d.run(m, &mosaic, w, h, pw, ph, &mut out));
+        let full_secs = best_of(2, || d.run(m, &full, fw, fh, pw, ph, &mut full_out));
+        rows.push(Row {
+            method: m,
+            psnr: metrics::psnr(&out, &reference, peak),
+            ssim: metrics::ssim(&out, &reference, peak),
+            sam: metrics::sam_deg(&out, &reference),
+            mpix_s: (w * h) as f64 / secs / 1e6,
+            full_ms: full_secs * 1e3,
+        });
+    }
+    let base = rows
+        .iter()
+        .find(|r| r.method == DemosaicMethod::Bilinear)
+        .map(|r| r.psnr);
+    println!(
+        "specfuse-edge eval demosaic: {} ({w}x{h}, {} bands {:.0}-{:.0} nm) on sensor {} ({pw}x{ph}, responses need {:.0}-{:.0} nm); \
+         reference = band-integrated cube, PSNR peak {peak:.4}, SSIM Gaussian 11x11 sigma 1.5 (mean over bands), one thread",
+        cube_path.display(),
+        cube.wavelengths.len(),
+        cube.wavelengths.iter().copied().fold(f64::INFINITY, f64::min),
+        cube.wavelengths.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+        cal.sensor_id,
+        bi.required_nm.0,
+        bi.required_nm.1
+    );
+    println!("| method | PSNR dB | vs bilinear dB | SSIM | SAM deg | Mpixel/s | ms per {fw}x{fh} frame |");
+    println!("|---|---:|---:|---:|---:|---:|---:|");
+    for r in &rows {
+        let delta = base
+            .map(|b| format!("{:+.2}", r.psnr - b))
+            .unwrap_or_else(|| "-".into());
+        println!(
+            "| {} | {:.2} | {delta} | {:.4} | {:.3} | {:.1} | {:.0} |",
+            r.method, r.psnr, r.ssim, r.sam, r.mpix_s, r.full_ms
+        );
+    }
+    Ok(())
+}
+
+/// Parses `a,b,c` method lists (default: all).
+pub fn parse_methods(list: Option<&str>) -> Result<Vec<DemosaicMethod>> {
+    match list {
+        None => Ok(DemosaicMethod::ALL.to_vec()),
+        Some(s) => s
+            .split(',')
+            .filter(|p| !p.trim().is_empty())
+            .map(|p| p.parse::<DemosaicMethod>().map_err(anyhow::Error::from))
+            .collect(),
+    }
+}
+
+/// `specfuse-edge eval ...`: evaluation protocols.
+#[derive(clap::Subcommand)]
+pub enum EvalCmd {
+    /// Mosaic a hyperspectral cube with a sensor's responses (as `hil-sim mosaic`),
+    /// demosaic with each method and score against the band-integrated reference.
+    Demosaic {
+        /// ENVI float32 cube with `wavelength` (nm) covering the sensor's responses.
+        #[arg(long)]
+        cube: std::path::PathBuf,
+        /// XIMEA sensor calibration file.
+        #[arg(long)]
+        sensor: std::path::PathBuf,
+        /// Comma-separated methods (default: all classic methods).
+        #[arg(long)]
+        methods: Option<String>,
+        /// Accept a cube that does not cover the responses (spectrum held at its ends).
+        #[arg(long)]
+        allow_partial_coverage: bool,
+    },
+}
+
+impl EvalCmd {
+    pub fn run(self) -> Result<()> {
+        match self {
+            EvalCmd::Demosaic {
+                cube,
+                sensor,
+                methods,
+                allow_partial_coverage,
+            } => eval_demosaic(
+                &cube,
+                &sensor,
+                &parse_methods(methods.as_deref())?,
+                allow_partial_coverage,
+            ),
+        }
+    }
+}

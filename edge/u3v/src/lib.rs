@@ -1,0 +1,20 @@
+#![doc = include_str!("../README.md")]
+#![cfg_attr(not(feature = "std"), no_std)]
+
+extern crate alloc;
+#[cfg(all(test, not(feature = "std")))]
+extern crate std;
+
+mod bytes;
+pub mod emulator;
+mod error;
+pub mod gencp;
+pub mod manifest;
+pub mod pfnc;
+pub mod registers;
+pub mod stream;
+pub mod transfer;
+pub mod transport;
+pub mod usb;
+
+pub use error::Error;
