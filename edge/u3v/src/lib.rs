@@ -6,6 +6,7 @@ extern crate alloc;
 extern crate std;
 
 mod bytes;
+pub mod descriptors;
 pub mod emulator;
 mod error;
 pub mod gencp;
@@ -16,5 +17,10 @@ pub mod stream;
 pub mod transfer;
 pub mod transport;
 pub mod usb;
+pub mod usbip;
+#[cfg(feature = "std")]
+pub mod usbip_client;
+#[cfg(feature = "std")]
+pub mod usbip_server;
 
 pub use error::Error;

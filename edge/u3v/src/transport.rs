@@ -5,8 +5,8 @@
 //! transfers stay queued so the device never waits for the host. Buffers are owned by the caller and
 //! handed back on completion, so a stream runs on a fixed pool without allocating per frame.
 //!
-//! Backends: the in-process [`EmulatedDevice`](crate::emulator::EmulatedDevice) here; rusb and a USB/IP
-//! client are to follow (issue 4).
+//! Backends: the in-process [`EmulatedDevice`](crate::emulator::EmulatedDevice) and the USB/IP client
+//! [`UsbipTransport`](crate::usbip_client::UsbipTransport) here; rusb is to follow (issue 4).
 
 use alloc::vec;
 use alloc::vec::Vec;
@@ -43,6 +43,9 @@ pub enum TransportError {
     /// the device is disconnected
     #[error("the device is disconnected; re-enumerate and reopen it by serial number")]
     Disconnected,
+    /// {endpoint:?}: the transfer failed with another USB status (a negative Linux errno)
+    #[error("{endpoint:?}: the transfer failed with status {status}")]
+    Failed { endpoint: Endpoint, status: i32 },
     /// {endpoint:?}: nothing is queued to complete
     #[error("{endpoint:?}: no transfer is queued, so none can complete")]
     NothingQueued { endpoint: Endpoint },
