@@ -1,5 +1,7 @@
 #![doc = include_str!("../README.md")]
 
+pub mod checkerboard;
+pub mod correction_fit;
 pub mod data;
 pub mod mosaic;
 pub mod mosaic_io;

@@ -16,7 +16,7 @@ struct Cli {
 enum Cmd {
     /// Render N frame pairs of a scene with ground truth.
     Render {
-        /// Built-in scene (colorchecker, tissue) or a scene TOML file.
+        /// Built-in scene (colorchecker, tissue, checkerboard) or a scene TOML file.
         #[arg(long)]
         scene: String,
         #[arg(long, default_value_t = 2)]

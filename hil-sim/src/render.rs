@@ -134,6 +134,8 @@ pub struct SceneModel {
     spectra: Vec<Spectrum>,
     vessels: Vec<Vessel>,
     mottle: Vec<[f64; 4]>,
+    /// Checkerboard scenes: the board, its pixel footprint and its first poses.
+    board: Option<crate::checkerboard::Prepared>,
 }
 
 impl SceneModel {
@@ -208,12 +210,14 @@ impl SceneModel {
                     .collect();
                 (s, vessels, mottle)
             }
+            SceneKind::Checkerboard => (crate::checkerboard::spectra(data)?, vec![], vec![]),
         };
         Ok(SceneModel {
             scene: scene.clone(),
             spectra,
             vessels,
             mottle,
+            board: (scene.kind == SceneKind::Checkerboard).then(|| crate::checkerboard::Prepared::new(scene)),
         })
     }
 
@@ -221,7 +225,15 @@ impl SceneModel {
         &self.spectra
     }
 
+    /// The board of a checkerboard scene.
+    pub fn board(&self) -> Option<&crate::checkerboard::Prepared> {
+        self.board.as_ref()
+    }
+
     fn board_pose(&self, frame: u64) -> (Vector3<f64>, Matrix3<f64>) {
+        if let Some(b) = &self.board {
+            return b.pose(&self.scene, frame);
+        }
         let s = &self.scene;
         let k = frame as f64;
         let m = &s.motion.translate_mm_per_frame;
@@ -249,7 +261,7 @@ impl SceneModel {
     /// Intersects a ray (rig frame, unit direction) with the surface at `frame`.
     pub fn intersect(&self, o: Vector3<f64>, d: Vector3<f64>, frame: u64) -> Option<Hit> {
         match self.scene.kind {
-            SceneKind::Colorchecker => {
+            SceneKind::Colorchecker | SceneKind::Checkerboard => {
                 let (c, r) = self.board_pose(frame);
                 let n = r * Vector3::z();
                 let denom = n.dot(&d);
@@ -326,6 +338,10 @@ impl SceneModel {
                     idx: [idx, 0, 0, 0],
                     w: [1.0, 0.0, 0.0, 0.0],
                 }
+            }
+            SceneKind::Checkerboard => {
+                let b = self.board.as_ref().expect("checkerboard scenes have a board");
+                crate::checkerboard::material(&b.spec, uv, b.footprint_m)
             }
             SceneKind::Tissue => {
                 let (u, v) = (uv[0], uv[1]);

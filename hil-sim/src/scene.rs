@@ -11,6 +11,9 @@ pub enum SceneKind {
     Colorchecker,
     /// A smooth tissue-like height field with a physical reflectance model.
     Tissue,
+    /// A planar checkerboard in a different pose every frame (calibration sets; geometry
+    /// and pose ranges in the scene's `[board]` table, see `crate::checkerboard`).
+    Checkerboard,
 }
 
 /// Motion between consecutive frames.
@@ -57,6 +60,9 @@ pub struct Scene {
     pub white_level: f64,
     pub motion: Motion,
     pub noise: Noise,
+    /// Board geometry and pose ranges of `kind = "checkerboard"` (default when absent).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub board: Option<crate::checkerboard::BoardSpec>,
 }
 
 impl Scene {
@@ -83,6 +89,7 @@ impl Scene {
                     rotate_deg_per_frame: 0.15,
                 },
                 noise,
+                board: None,
             }),
             "tissue" => Some(Scene {
                 name: name.into(),
@@ -97,13 +104,32 @@ impl Scene {
                     translate_mm_per_frame: [0.08, -0.04, 0.2],
                     rotate_deg_per_frame: 0.02,
                 },
+                noise: noise.clone(),
+                board: None,
+            }),
+            "checkerboard" => Some(Scene {
+                name: name.into(),
+                kind: SceneKind::Checkerboard,
+                seed: 3,
+                distance_m: 0.30,
+                tilt_x_deg: 0.0,
+                tilt_y_deg: 0.0,
+                illuminant_kelvin: 3000.0,
+                // Boards at 25 cm facing the light are up to ~1.5x brighter than the white
+                // reference at 30 cm: keep them below saturation.
+                white_level: 0.5,
+                motion: Motion {
+                    translate_mm_per_frame: [0.0; 3],
+                    rotate_deg_per_frame: 0.0,
+                },
                 noise,
+                board: Some(crate::checkerboard::BoardSpec::default()),
             }),
             _ => None,
         }
     }
 
-    pub const BUILTIN: [&'static str; 2] = ["colorchecker", "tissue"];
+    pub const BUILTIN: [&'static str; 3] = ["colorchecker", "tissue", "checkerboard"];
 
     /// A built-in name, or a path to a TOML scene file.
     pub fn resolve(name_or_file: &str) -> Result<Scene> {
@@ -148,6 +174,9 @@ impl Scene {
         if self.noise.reference_frames == 0 {
             bail!("noise.reference_frames must be at least 1");
         }
+        if let Some(b) = &self.board {
+            b.validate()?;
+        }
         Ok(())
     }
 }
@@ -175,6 +204,6 @@ mod tests {
         assert!(Scene::resolve("nope")
             .unwrap_err()
             .to_string()
-            .contains("colorchecker, tissue"));
+            .contains("colorchecker, tissue, checkerboard"));
     }
 }

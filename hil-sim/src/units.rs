@@ -6,7 +6,8 @@
 //!   with a 675-975 nm band-pass (logistic edges, 3 nm, 95 % peak), on a 2048x1088 sensor
 //!   whose mosaic area is 2045x1085 at offset (0, 3). Each band's listed peak is the
 //!   maximum of its effective response (filter times band-pass) and its FWHM the width
-//!   of that peak at half maximum.
+//!   of that peak at half maximum. Its `hsi_reflectance` correction matrix is fitted by
+//!   least squares ([`crate::correction_fit`]); it does not change the raw frames.
 
 use std::path::Path;
 
@@ -128,6 +129,9 @@ pub fn nir_unit(data: &Path) -> Result<SensorCalibration> {
         }],
         correction_matrices: vec![],
     };
+    let m = crate::correction_fit::reflectance_matrix(&cal, data).context("fitting the NIR correction matrix")?;
+    let mut cal = cal;
+    cal.correction_matrices.push(m);
     cal.validate().context("built NIR unit")?;
     Ok(cal)
 }

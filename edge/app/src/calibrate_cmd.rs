@@ -38,6 +38,9 @@ pub struct CalibrateArgs {
     /// Do not estimate tangential distortion (p1, p2), as the paper does.
     #[arg(long)]
     no_tangential: bool,
+    /// Do not estimate k3 (k3 = 0): for narrow fields (long lenses), where r^6 is not observable.
+    #[arg(long)]
+    no_k3: bool,
     /// Calibration id written into the TOML.
     #[arg(long, default_value = "checkerboard")]
     id: String,
@@ -133,6 +136,111 @@ pub fn read_grey(path: &Path) -> Result<Plane> {
     }
 }
 
+/// One camera's detections and image size.
+type Side<'a> = (&'a [Option<Corners>], (usize, usize));
+/// A detected corner, its residual (detected - projected) and its view.
+type Residual = (nalgebra::Vector2<f64>, nalgebra::Vector2<f64>, usize);
+
+/// `report.json` -> `report_residuals.png` beside it.
+fn residuals_png_path(report: &Path) -> PathBuf {
+    let stem = report
+        .file_stem()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    report.with_file_name(format!("{stem}_residuals.png"))
+}
+
+/// Draws both cameras' single-camera residuals side by side (each panel the sensor at
+/// 1/2 scale, or smaller for large sensors): per detected corner a dot, and the residual
+/// (detected - projected) as a line scaled so the largest is 30 panel pixels; one colour
+/// per view. Returns the scale.
+fn write_residuals_png(path: &Path, board: &Board, s: &stereo::StereoCalibration, sides: [Side<'_>; 2]) -> Result<f64> {
+    let obj = board.points();
+    // Residuals per side: (detected, residual, view).
+    let mut res: Vec<Vec<Residual>> = Vec::new();
+    for ((views, _), m) in sides.iter().zip([&s.left, &s.right]) {
+        let mut r = Vec::new();
+        for (j, (det, v)) in views.iter().flatten().zip(&m.views).enumerate() {
+            for (p, d) in obj.iter().zip(det) {
+                if let Some(q) = m.camera.project(v.pose.apply(p)) {
+                    r.push((*d, d - q, j));
+                }
+            }
+        }
+        res.push(r);
+    }
+    let max_res = res.iter().flatten().map(|r| r.1.norm()).fold(1e-6, f64::max);
+    let down = sides
+        .iter()
+        .map(|(_, (w, h))| (*w.max(h) as f64 / 1024.0).max(2.0))
+        .fold(1.0, f64::max);
+    let panel = |(w, h): (usize, usize)| ((w as f64 / down).ceil() as usize, (h as f64 / down).ceil() as usize);
+    let (p0, p1) = (panel(sides[0].1), panel(sides[1].1));
+    let (w, h) = (p0.0 + 8 + p1.0, p0.1.max(p1.1));
+    let mut img = vec![255u8; w * h * 3];
+    // Panel pixels per pixel of residual.
+    let scale = 30.0 / max_res;
+    let put = |img: &mut Vec<u8>, x: i64, y: i64, c: [u8; 3], x0: usize, pw: usize| {
+        if x >= 0 && (x as usize) < pw && y >= 0 && (y as usize) < h {
+            let i = (y as usize * w + x0 + x as usize) * 3;
+            img[i..i + 3].copy_from_slice(&c);
+        }
+    };
+    for y in 0..h {
+        for x in p0.0..p0.0 + 8 {
+            let i = (y * w + x) * 3;
+            img[i..i + 3].copy_from_slice(&[128, 128, 128]);
+        }
+    }
+    for (r, (x0, pw)) in res.iter().zip([(0, p0.0), (p0.0 + 8, p1.0)]) {
+        for (d, e, j) in r {
+            let hue = (*j as f64 * 0.618_034).fract() * 6.0;
+            let c = {
+                let f = (hue.fract() * 200.0) as u8;
+                match hue as usize {
+                    0 => [200, f, 0],
+                    1 => [200 - f, 200, 0],
+                    2 => [0, 200, f],
+                    3 => [0, 200 - f, 200],
+                    4 => [f, 0, 200],
+                    _ => [200, 0, 200 - f],
+                }
+            };
+            let (px, py) = (d.x / down, d.y / down);
+            for dy in -1..=1 {
+                for dx in -1..=1 {
+                    put(
+                        &mut img,
+                        px.round() as i64 + dx,
+                        py.round() as i64 + dy,
+                        [0, 0, 0],
+                        x0,
+                        pw,
+                    );
+                }
+            }
+            let steps = (e.norm() * scale * 2.0).ceil().max(1.0) as usize;
+            for t in 0..=steps {
+                let f = t as f64 / steps as f64 * scale;
+                put(
+                    &mut img,
+                    (px + e.x * f).round() as i64,
+                    (py + e.y * f).round() as i64,
+                    c,
+                    x0,
+                    pw,
+                );
+            }
+        }
+    }
+    let file = std::fs::File::create(path).with_context(|| format!("writing {}", path.display()))?;
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), w as u32, h as u32);
+    enc.set_color(png::ColorType::Rgb);
+    enc.set_depth(png::BitDepth::Eight);
+    enc.write_header()?.write_image_data(&img)?;
+    Ok(scale)
+}
+
 fn parse_board(s: &str, square_mm: f64) -> Result<Board> {
     let (a, b) = s
         .split_once(['x', 'X'])
@@ -196,6 +304,7 @@ pub fn run(a: &CalibrateArgs) -> Result<()> {
             fix_principal_point: a.fix_principal_point,
             fix_aspect: a.fix_aspect.then_some(1.0),
             tangential: !a.no_tangential,
+            k3: !a.no_k3,
             ..MonoOptions::default()
         },
         ..StereoOptions::default()
@@ -257,6 +366,12 @@ pub fn run(a: &CalibrateArgs) -> Result<()> {
     if let Some(r) = &a.report {
         std::fs::write(r, serde_json::to_string_pretty(&report)?)
             .with_context(|| format!("writing {}", r.display()))?;
+        let png = residuals_png_path(r);
+        let scale = write_residuals_png(&png, &board, &s, [(&lv, ls), (&rv, rs)])?;
+        println!(
+            "residuals: {} (detected corners at 1/2 scale or less, residual vectors x{scale:.0})",
+            png.display()
+        );
     }
     for (side, c, m) in [
         ("left (VIS)", &s.rig.vis, &s.left),

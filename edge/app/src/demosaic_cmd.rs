@@ -50,8 +50,12 @@ pub fn demosaic_file(
     out: &Path,
     dark: Option<&Path>,
     white: Option<&Path>,
+    correct: Option<&str>,
 ) -> Result<()> {
     let cal = read_sensor(sensor)?;
+    let correction = correct
+        .map(|m| crate::correction_cmd::correction_of(&cal, sensor, m))
+        .transpose()?;
     let raw = read_active(input, &cal)?;
     let (w, h) = (raw.width, raw.height);
     let n = w * h;
@@ -90,22 +94,30 @@ pub fn demosaic_file(
     let t = Instant::now();
     Demosaicer::default().run(method, &src, w, h, cal.pattern_width, cal.pattern_height, &mut cube);
     let ms = t.elapsed().as_secs_f64() * 1e3;
-    write_sorted_cube(
-        out,
-        &cal,
-        w,
-        h,
-        &cube.data,
-        format!(
-            "specfuse-edge demosaic {method} of {} ({unit}: {radiometry}), sensor {}",
-            input.display(),
-            cal.sensor_id
-        ),
-    )?;
+    let description = format!(
+        "specfuse-edge demosaic {method} of {} ({unit}: {radiometry}), sensor {}",
+        input.display(),
+        cal.sensor_id
+    );
+    let bands = match (&correction, correct) {
+        (Some(c), Some(name)) => {
+            let d = format!("{description}, corrected by {name} to its virtual bands");
+            crate::correction_cmd::write_corrected(out, c, w, h, &cube.data, d)?;
+            c.len()
+        }
+        _ => {
+            write_sorted_cube(out, &cal, w, h, &cube.data, description)?;
+            cal.pattern_len()
+        }
+    };
     println!(
-        "specfuse-edge: {} ({w}x{h}x{}, {method}, {ms:.0} ms, {unit})",
+        "specfuse-edge: {} ({w}x{h}x{bands}, {method}, {ms:.0} ms, {unit}{})",
         out.display(),
-        cal.pattern_len()
+        if correction.is_some() {
+            ", spectrally corrected"
+        } else {
+            ""
+        }
     );
     Ok(())
 }
@@ -229,6 +241,25 @@ pub enum EvalCmd {
         #[arg(long)]
         allow_partial_coverage: bool,
     },
+    /// Mosaic a cube, demosaic, and score the bands with and without the unit's
+    /// correction matrix against the cube smoothed by each band's Gaussian.
+    Correction {
+        /// ENVI float32 cube with `wavelength` (nm) covering the sensor's responses.
+        #[arg(long)]
+        cube: std::path::PathBuf,
+        /// XIMEA sensor calibration file with a correction matrix.
+        #[arg(long)]
+        sensor: std::path::PathBuf,
+        /// The matrix's name.
+        #[arg(long, default_value = "hsi_reflectance")]
+        matrix: String,
+        /// Comma-separated demosaicing methods (default: bilinear,ppid).
+        #[arg(long, default_value = "bilinear,ppid")]
+        methods: String,
+        /// Accept a cube that does not cover the responses (spectrum held at its ends).
+        #[arg(long)]
+        allow_partial_coverage: bool,
+    },
 }
 
 impl EvalCmd {
@@ -243,6 +274,19 @@ impl EvalCmd {
                 &cube,
                 &sensor,
                 &parse_methods(methods.as_deref())?,
+                allow_partial_coverage,
+            ),
+            EvalCmd::Correction {
+                cube,
+                sensor,
+                matrix,
+                methods,
+                allow_partial_coverage,
+            } => crate::correction_cmd::eval_correction(
+                &cube,
+                &sensor,
+                &matrix,
+                &parse_methods(Some(&methods))?,
                 allow_partial_coverage,
             ),
         }

@@ -1,6 +1,7 @@
 //! `specfuse-edge`: the edge process.
 
 mod calibrate_cmd;
+mod correction_cmd;
 mod demosaic_cmd;
 mod live;
 mod par;
@@ -89,8 +90,12 @@ enum Cmd {
         /// White reference (PGM).
         #[arg(long)]
         white: Option<PathBuf>,
+        /// Apply the unit's correction matrix (e.g. hsi_reflectance); the cube's bands
+        /// are then the matrix's virtual bands.
+        #[arg(long, num_args = 0..=1, default_missing_value = "hsi_reflectance")]
+        correct: Option<String>,
     },
-    /// Evaluation protocols (`eval demosaic`).
+    /// Evaluation protocols (`eval demosaic`, `eval correction`).
     Eval {
         #[command(subcommand)]
         what: demosaic_cmd::EvalCmd,
@@ -131,7 +136,16 @@ fn main() -> Result<()> {
             out,
             dark,
             white,
-        } => demosaic_cmd::demosaic_file(&sensor, method, &input, &out, dark.as_deref(), white.as_deref()),
+            correct,
+        } => demosaic_cmd::demosaic_file(
+            &sensor,
+            method,
+            &input,
+            &out,
+            dark.as_deref(),
+            white.as_deref(),
+            correct.as_deref(),
+        ),
         Cmd::Eval { what } => what.run(),
     }
 }
@@ -215,10 +229,17 @@ fn process(input: &std::path::Path, out: &std::path::Path, calibration: Option<&
     }
     let calib_id = run.rig.id.clone();
     let (vis, nir) = (run.vis.clone(), run.nir.clone());
+    let ref_meta = run.meta.clone();
+    let mut warned = std::collections::HashSet::new();
     let mut pipeline = Pipeline::new(run.vis, run.nir, run.rig, run.refs, PipelineConfig::default())
         .with_context(|| format!("setting up the pipeline for {}", input.display()))?
         .with_join(par::threads);
     for (k, dir) in frames {
+        for w in recording::stale_warnings(&ref_meta, &dir)? {
+            if warned.insert(w.clone()) {
+                eprintln!("specfuse-edge: warning: frame {k:06}: {w}");
+            }
+        }
         let vis_raw = recording::read_raw(&dir.join("vis_raw.pgm"), &vis)?;
         let nir_raw = recording::read_raw(&dir.join("nir_raw.pgm"), &nir)?;
         let frame = pipeline

@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use specfuse_core::calib::RigCalibration;
 use specfuse_core::pipeline::{FusedFrame, References};
+use specfuse_core::reference::{sidecar_path, stale_warning, FrameMeta, StaleTolerance};
 use specfuse_core::sensor::SensorCalibration;
 use specfuse_proto::files::{read_pgm, write_envi, write_pfm, write_pgm8, EnviHeader};
 
@@ -15,6 +16,53 @@ pub struct RunFiles {
     pub nir: SensorCalibration,
     pub rig: RigCalibration,
     pub refs: References,
+    /// The references' metadata sidecars (`vis_dark.toml`, ...), where present.
+    pub meta: RefMeta,
+}
+
+/// Metadata of the four references (`specfuse_core::reference`); None: no sidecar.
+#[derive(Clone, Debug, Default)]
+pub struct RefMeta {
+    pub vis_dark: Option<FrameMeta>,
+    pub vis_white: Option<FrameMeta>,
+    pub nir_dark: Option<FrameMeta>,
+    pub nir_white: Option<FrameMeta>,
+}
+
+/// Reads `image`'s sidecar (`X.toml` beside `X.pgm`); Ok(None) if there is none.
+pub fn read_sidecar(image: &Path) -> Result<Option<FrameMeta>> {
+    let path = sidecar_path(image);
+    if !path.exists() {
+        return Ok(None);
+    }
+    let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
+    Ok(Some(
+        FrameMeta::from_toml(&text).with_context(|| path.display().to_string())?,
+    ))
+}
+
+/// Stale-reference warnings for the frame in `frame_dir` (its `vis_raw.toml`,
+/// `nir_raw.toml` against the references' sidecars); none where either side has no sidecar.
+pub fn stale_warnings(meta: &RefMeta, frame_dir: &Path) -> Result<Vec<String>> {
+    let tol = StaleTolerance::default();
+    let mut out = Vec::new();
+    for (cam, refs) in [
+        ("vis", [("dark", &meta.vis_dark), ("white", &meta.vis_white)]),
+        ("nir", [("dark", &meta.nir_dark), ("white", &meta.nir_white)]),
+    ] {
+        let Some(frame) = read_sidecar(&frame_dir.join(format!("{cam}_raw.pgm")))? else {
+            continue;
+        };
+        for (what, r) in refs {
+            if let Some(w) = r
+                .as_ref()
+                .and_then(|r| stale_warning(&format!("{cam} {what}"), &frame, r, &tol))
+            {
+                out.push(w);
+            }
+        }
+    }
+    Ok(out)
 }
 
 pub fn read_sensor(path: &Path) -> Result<SensorCalibration> {
@@ -83,7 +131,19 @@ impl RunFiles {
             nir_dark: read_raw(&dir.join("nir_dark.pgm"), &nir)?,
             nir_white: read_raw(&dir.join("nir_white.pgm"), &nir)?,
         };
-        Ok(RunFiles { vis, nir, rig, refs })
+        let meta = RefMeta {
+            vis_dark: read_sidecar(&dir.join("vis_dark.pgm"))?,
+            vis_white: read_sidecar(&dir.join("vis_white.pgm"))?,
+            nir_dark: read_sidecar(&dir.join("nir_dark.pgm"))?,
+            nir_white: read_sidecar(&dir.join("nir_white.pgm"))?,
+        };
+        Ok(RunFiles {
+            vis,
+            nir,
+            rig,
+            refs,
+            meta,
+        })
     }
 }
 

@@ -2,6 +2,7 @@
 
 pub mod calib;
 pub mod calibrate;
+pub mod correction;
 pub mod demosaic;
 pub mod disparity;
 pub mod image;
@@ -9,4 +10,5 @@ pub mod metrics;
 pub mod pipeline;
 pub mod radiometry;
 pub mod rectify;
+pub mod reference;
 pub mod sensor;
