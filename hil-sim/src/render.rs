@@ -654,6 +654,9 @@ impl Simulator {
             vis_white: vis_white.data,
             nir_dark: nir_dark.data,
             nir_white: nir_white.data,
+            // Frames and references share one exposure in the simulator.
+            vis_white_exposure_us: None,
+            nir_white_exposure_us: None,
         }
     }
 

@@ -242,8 +242,9 @@ fn process(input: &std::path::Path, out: &std::path::Path, calibration: Option<&
         }
         let vis_raw = recording::read_raw(&dir.join("vis_raw.pgm"), &vis)?;
         let nir_raw = recording::read_raw(&dir.join("nir_raw.pgm"), &nir)?;
+        let exposure = recording::frame_exposure(&dir)?;
         let frame = pipeline
-            .process(&vis_raw, &nir_raw)
+            .process_exposed(&vis_raw, &nir_raw, exposure)
             .with_context(|| format!("processing {}", dir.display()))?;
         let desc =
             format!("specfuse fused cube, frame {k}, calibration {calib_id}, reflectance on the NIR sensor grid");

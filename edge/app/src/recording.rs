@@ -41,6 +41,14 @@ pub fn read_sidecar(image: &Path) -> Result<Option<FrameMeta>> {
     ))
 }
 
+/// Exposures of the frame in `frame_dir` from its sidecars (`vis_raw.toml`, `nir_raw.toml`).
+pub fn frame_exposure(frame_dir: &Path) -> Result<specfuse_core::pipeline::FrameExposure> {
+    Ok(specfuse_core::pipeline::FrameExposure {
+        vis_us: read_sidecar(&frame_dir.join("vis_raw.pgm"))?.map(|m| m.exposure_us),
+        nir_us: read_sidecar(&frame_dir.join("nir_raw.pgm"))?.map(|m| m.exposure_us),
+    })
+}
+
 /// Stale-reference warnings for the frame in `frame_dir` (its `vis_raw.toml`,
 /// `nir_raw.toml` against the references' sidecars); none where either side has no sidecar.
 pub fn stale_warnings(meta: &RefMeta, frame_dir: &Path) -> Result<Vec<String>> {
@@ -125,17 +133,19 @@ impl RunFiles {
         let vis = read_sensor(&dir.join("vis_sensor.xml"))?;
         let nir = read_sensor(&dir.join("nir_sensor.xml"))?;
         let rig = read_calibration(&dir.join("calibration.toml"))?;
-        let refs = References {
-            vis_dark: read_raw(&dir.join("vis_dark.pgm"), &vis)?,
-            vis_white: read_raw(&dir.join("vis_white.pgm"), &vis)?,
-            nir_dark: read_raw(&dir.join("nir_dark.pgm"), &nir)?,
-            nir_white: read_raw(&dir.join("nir_white.pgm"), &nir)?,
-        };
         let meta = RefMeta {
             vis_dark: read_sidecar(&dir.join("vis_dark.pgm"))?,
             vis_white: read_sidecar(&dir.join("vis_white.pgm"))?,
             nir_dark: read_sidecar(&dir.join("nir_dark.pgm"))?,
             nir_white: read_sidecar(&dir.join("nir_white.pgm"))?,
+        };
+        let refs = References {
+            vis_dark: read_raw(&dir.join("vis_dark.pgm"), &vis)?,
+            vis_white: read_raw(&dir.join("vis_white.pgm"), &vis)?,
+            nir_dark: read_raw(&dir.join("nir_dark.pgm"), &nir)?,
+            nir_white: read_raw(&dir.join("nir_white.pgm"), &nir)?,
+            vis_white_exposure_us: meta.vis_white.as_ref().map(|m| m.exposure_us),
+            nir_white_exposure_us: meta.nir_white.as_ref().map(|m| m.exposure_us),
         };
         Ok(RunFiles {
             vis,

@@ -12,7 +12,6 @@ use std::time::Instant;
 use crate::calib::RigCalibration;
 use crate::disparity::{disparity_coarse_to_fine, DisparityField, DisparityParams};
 use crate::image::{Cube, Plane};
-use crate::radiometry::reflectance_from_raw;
 use crate::rectify::{remap_bilinear, Rectification};
 use crate::sensor::SensorCalibration;
 
@@ -71,13 +70,24 @@ pub fn fused_bands(vis: &SensorCalibration, nir: &SensorCalibration) -> Vec<Fuse
     out
 }
 
-/// Dark and white reference frames of both cameras (active-area size, raw DN).
+/// Dark and white reference frames of both cameras (active-area size, raw DN), with the
+/// white references' exposure times where known (frames of another exposure are then
+/// scaled, see [`crate::reference::reflectance_scaled`]).
 #[derive(Clone, Debug)]
 pub struct References {
     pub vis_dark: Vec<u16>,
     pub vis_white: Vec<u16>,
     pub nir_dark: Vec<u16>,
     pub nir_white: Vec<u16>,
+    pub vis_white_exposure_us: Option<f64>,
+    pub nir_white_exposure_us: Option<f64>,
+}
+
+/// Exposure times of one frame pair, microseconds; `None`: the white reference's.
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct FrameExposure {
+    pub vis_us: Option<f64>,
+    pub nir_us: Option<f64>,
 }
 
 /// Pipeline settings.
@@ -163,8 +173,12 @@ pub fn sequential_join(a: &mut (dyn FnMut() + Send), b: &mut (dyn FnMut() + Send
 /// Per-camera state: sensor, references, buffers and the rectification table.
 struct View {
     sensor: SensorCalibration,
-    dark: Vec<u16>,
+    dark: crate::reference::DarkModel,
     white: Vec<u16>,
+    /// Exposure of the white reference, if known.
+    white_exposure_us: Option<f64>,
+    /// Radiometric flags of the last frame (`crate::reference` bits).
+    flags: Vec<u8>,
     refl: Vec<f32>,
     cube: Cube,
     grey: Plane,
@@ -185,15 +199,18 @@ impl View {
         remap: Vec<[f32; 2]>,
         rect_size: (usize, usize),
         method: crate::demosaic::DemosaicMethod,
+        white_exposure_us: Option<f64>,
     ) -> Self {
         let (w, h) = (sensor.filter_area.width, sensor.filter_area.height);
         View {
+            dark: crate::reference::DarkModel::from_one(&dark),
+            white_exposure_us,
+            flags: vec![0; w * h],
             refl: vec![0.0; w * h],
             cube: Cube::new(w, h, sensor.pattern_len()),
             grey: Plane::new(w, h),
             rect: Plane::new(rect_size.0, rect_size.1),
             sensor,
-            dark,
             white,
             remap,
             timings: StageTimings::default(),
@@ -202,13 +219,29 @@ impl View {
         }
     }
 
-    /// Reflectance, demosaicing, grey image and its rectification for one raw frame.
-    fn prepare(&mut self, raw: &[u16]) {
+    /// Reflectance (exposure-scaled; saturated, underflowing or unreferenced pixels
+    /// flagged and NaN), demosaicing, grey image and its rectification for one raw frame.
+    fn prepare(&mut self, raw: &[u16], exposure_us: Option<f64>) {
         let (w, h) = (self.sensor.filter_area.width, self.sensor.filter_area.height);
         let mut timings = StageTimings::default();
         let mut t = Instant::now();
         let saturation = ((1u32 << self.sensor.bit_depth) - 1) as u16;
-        reflectance_from_raw(raw, &self.dark, &self.white, saturation, &mut self.refl);
+        // Scale only when both exposures are known; otherwise the frame is taken to be at
+        // the reference's exposure (a stale-reference check warns where metadata differ).
+        let (t_us, t_white_us) = match (exposure_us, self.white_exposure_us) {
+            (Some(t), Some(tw)) => (t, tw),
+            _ => (1.0, 1.0),
+        };
+        crate::reference::reflectance_scaled(
+            raw,
+            t_us,
+            &self.dark,
+            &self.white,
+            t_white_us,
+            saturation,
+            &mut self.refl,
+            &mut self.flags,
+        );
         timings.lap("reflectance", &mut t);
         let (pw, ph) = (self.sensor.pattern_width, self.sensor.pattern_height);
         self.demosaicer
@@ -331,10 +364,12 @@ impl Pipeline {
             vis_white,
             nir_dark,
             nir_white,
+            vis_white_exposure_us,
+            nir_white_exposure_us,
         } = refs;
         Ok(Pipeline {
-            vis: View::new(vis, vis_dark, vis_white, vis_remap, rect_size, config.demosaic),
-            nir: View::new(nir, nir_dark, nir_white, nir_remap, rect_size, config.demosaic),
+            vis: View::new(vis, vis_dark, vis_white, vis_remap, rect_size, config.demosaic, vis_white_exposure_us),
+            nir: View::new(nir, nir_dark, nir_white, nir_remap, rect_size, config.demosaic, nir_white_exposure_us),
             rig,
             rect,
             config,
@@ -368,8 +403,24 @@ impl Pipeline {
         (self.nir.sensor.filter_area.width, self.nir.sensor.filter_area.height)
     }
 
-    /// Processes one synchronised frame pair (raw active-area images, DN).
+    /// Processes one synchronised frame pair (raw active-area images, DN) taken at the
+    /// white references' exposure.
     pub fn process(&mut self, vis_raw: &[u16], nir_raw: &[u16]) -> Result<FusedFrame, PipelineError> {
+        self.process_exposed(vis_raw, nir_raw, FrameExposure::default())
+    }
+
+    /// Processes one frame pair taken at the given exposures.
+    pub fn process_exposed(
+        &mut self,
+        vis_raw: &[u16],
+        nir_raw: &[u16],
+        exposure: FrameExposure,
+    ) -> Result<FusedFrame, PipelineError> {
+        for (name, t) in [("vis", exposure.vis_us), ("nir", exposure.nir_us)] {
+            if t.is_some_and(|t| !(t > 0.0 && t.is_finite())) {
+                return Err(PipelineError::Config(format!("{name} exposure {t:?} us must be positive")));
+            }
+        }
         let (vw, vh) = (self.vis.sensor.filter_area.width, self.vis.sensor.filter_area.height);
         let (nw, nh) = (self.nir.sensor.filter_area.width, self.nir.sensor.filter_area.height);
         if vis_raw.len() != vw * vh || nir_raw.len() != nw * nh {
@@ -384,7 +435,10 @@ impl Pipeline {
         let t0 = Instant::now();
         {
             let (vis, nir) = (&mut self.vis, &mut self.nir);
-            (self.join)(&mut || vis.prepare(vis_raw), &mut || nir.prepare(nir_raw));
+            (self.join)(
+                &mut || vis.prepare(vis_raw, exposure.vis_us),
+                &mut || nir.prepare(nir_raw, exposure.nir_us),
+            );
         }
         // The two views run side by side: report the slower view's time per stage.
         let mut timings = StageTimings::default();
