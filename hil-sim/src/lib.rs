@@ -10,5 +10,6 @@ pub mod refcube;
 pub mod render;
 pub mod rng;
 pub mod scene;
+pub mod serve;
 pub mod spectra;
 pub mod units;

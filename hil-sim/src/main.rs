@@ -49,6 +49,24 @@ enum Cmd {
         #[arg(long)]
         allow_partial_coverage: bool,
     },
+    /// Serve both emulated cameras (VIS, NIR) as USB3 Vision devices over USB/IP (see `hil_sim::serve`).
+    Serve {
+        /// Address to listen on (port 0 picks a free port; the address is printed).
+        #[arg(long, default_value = "127.0.0.1:3240")]
+        listen: String,
+        /// Built-in scene (colorchecker, tissue, checkerboard) or a scene TOML file.
+        #[arg(long)]
+        scene: String,
+        /// Override the scene's seed.
+        #[arg(long)]
+        seed: Option<u64>,
+        /// Blocks per acquisition before the cameras stop by themselves (default: until AcquisitionStop).
+        #[arg(long)]
+        frames_per_acquisition: Option<u64>,
+        /// Reference data folder (default: shared/data beside the repository).
+        #[arg(long)]
+        data: Option<PathBuf>,
+    },
     /// Write a dense reference cube of a scene (400-1000 nm) as the NIR camera sees it.
     Cube {
         /// Built-in scene (colorchecker, tissue) or a scene TOML file.
@@ -102,6 +120,22 @@ fn main() -> Result<()> {
                 t.elapsed().as_secs_f64()
             );
             Ok(())
+        }
+        Cmd::Serve {
+            listen,
+            scene,
+            seed,
+            frames_per_acquisition,
+            data,
+        } => {
+            let data = data::locate(data.as_deref())?;
+            let mut scene = Scene::resolve(&scene)?;
+            if let Some(s) = seed {
+                scene.seed = s;
+            }
+            let sim = Simulator::new(&scene, &data)?;
+            let opts = hil_sim::serve::ServeOptions { frames_per_acquisition };
+            hil_sim::serve::serve_forever(sim, &listen, &opts)
         }
         Cmd::Mosaic {
             cube,

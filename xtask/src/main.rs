@@ -5,7 +5,8 @@
 //! - `demo`: the main job on simulated cameras: edge and host as processes on loopback,
 //!   scored against the simulator's ground truth; prints where the results are.
 //! - `ci`: what `.ci/run` runs: format, lints, build, all tests, independent checks.
-//! - `bench`: per-stage milliseconds and frames/s at full sensor size (release build).
+//! - `bench`: per-stage milliseconds and frames/s at full sensor size (release build), then
+//!   the criterion demosaicing benchmark (`edge/core/benches/demosaic.rs`).
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -226,7 +227,13 @@ fn bench() -> Result<()> {
     run(c, "cargo build --release -p specfuse-edge")?;
     let mut c = Command::new(bin("specfuse-edge", true));
     c.args(["bench", "--frames", "3"]);
-    run(c, "specfuse-edge bench")
+    run(c, "specfuse-edge bench")?;
+    // Demosaicing kernels alone (criterion): samples/s per method, 1 and 2 threads, next
+    // to the streaming-copy bound of the same bytes (README.md, Demosaicing).
+    let mut c = cargo();
+    c.args(["bench", "-p", "specfuse-core", "--bench", "demosaic", "--"]);
+    c.args(["--warm-up-time", "1", "--measurement-time", "3"]);
+    run(c, "cargo bench -p specfuse-core --bench demosaic")
 }
 
 fn main() -> Result<()> {

@@ -14,6 +14,7 @@ macro_rules! say {
         let _ = writeln!(std::io::stdout().lock(), $($arg)*);
     }};
 }
+mod acquire_cmd;
 mod recording;
 
 use std::path::PathBuf;
@@ -61,6 +62,13 @@ enum Cmd {
         #[arg(long)]
         data: Option<PathBuf>,
     },
+    /// USB3 Vision cameras (`cameras list --source usbip://HOST:PORT`).
+    Cameras {
+        #[command(subcommand)]
+        what: acquire_cmd::CamerasCmd,
+    },
+    /// Acquire N frame pairs from the cameras into `frame_NNNNNN/{vis,nir}_raw.pgm` and `stats.json`.
+    Acquire(acquire_cmd::AcquireArgs),
     /// Stereo calibration of the rig from checkerboard image pairs (writes calibration TOML and a JSON report).
     Calibrate(calibrate_cmd::CalibrateArgs),
     /// Per-stage timings at full sensor size on simulated frames (a table on stdout).
@@ -129,6 +137,8 @@ fn main() -> Result<()> {
         }
         Cmd::Bench { frames, data } => bench(frames, data.as_deref()),
         Cmd::Calibrate(a) => calibrate_cmd::run(&a),
+        Cmd::Cameras { what } => what.run(),
+        Cmd::Acquire(a) => a.run(),
         Cmd::Demosaic {
             sensor,
             method,

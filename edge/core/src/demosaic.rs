@@ -4,7 +4,10 @@
 //! Every method writes a BSQ [`Cube`] with one band per pattern position (pattern order)
 //! into a caller-allocated destination. The kernels are f32, allocate nothing per row
 //! and run row-major inner loops over contiguous slices (so the compiler vectorises
-//! them); they use no threads (callers split work across frames or cameras).
+//! them); they use no threads. Callers split one demosaic across threads by rows:
+//! [`split_rows`] cuts the destination into disjoint [`CubeRows`] pieces and
+//! [`Demosaicer::run_rows`] fills one (one `Demosaicer` per thread), bit-identical to the
+//! whole call; [`Demosaicer::run_joined`] does this through a [`crate::pipeline::Join`].
 //! [`Demosaicer`] keeps the scratch planes between calls; [`demosaic`] is the one-shot
 //! form.
 //!
@@ -25,6 +28,8 @@
 //! a dynamically loaded library), which this pure crate must not hold. It comes in its own
 //! issue as a method of the edge application that wraps this enum; until then
 //! `"cnn".parse::<DemosaicMethod>()` fails with [`MethodError::Unavailable`].
+
+use std::ops::Range;
 
 use crate::image::Cube;
 
@@ -177,34 +182,39 @@ fn check(src: &[f32], width: usize, height: usize, pattern_w: usize, pattern_h: 
 }
 
 /// Bilinear interpolation of the samples of one band (rows `row + n i`, columns given by
-/// `tx`) of `src` into `out`, plus `add` where given.
+/// `tx`) of `src` into rows `rows` of the output (`out`: `rows.len()` rows), plus `add`
+/// (the same rows of a plane) where given. `src` holds image rows `src_y0..`; only the
+/// band's sample rows that `rows` reads are touched, so the rows of one image can be
+/// computed in pieces with the same result.
 fn interp_band(
     src: &[f32],
+    src_y0: usize,
     width: usize,
     row: usize,
     pattern_h: usize,
     tx: &[(u32, u32, f32)],
     ty: &[(usize, usize, f32)],
+    rows: Range<usize>,
     add: Option<&[f32]>,
     hbuf: &mut Vec<f32>,
     out: &mut [f32],
 ) {
-    let height = ty.len();
-    let rows = (height - row).div_ceil(pattern_h);
-    hbuf.resize(rows * width, 0.0);
+    // ty is monotonic: the first and last sample-row ordinals this range reads.
+    let (i_lo, i_hi) = (ty[rows.start].0, ty[rows.end - 1].1);
+    hbuf.resize((i_hi - i_lo + 1) * width, 0.0);
     // Horizontal pass on the band's own sample rows only.
-    for (i, o) in hbuf.chunks_exact_mut(width).enumerate() {
-        let s = &src[(row + pattern_h * i) * width..][..width];
+    for (k, o) in hbuf.chunks_exact_mut(width).enumerate() {
+        let s = &src[(row + pattern_h * (i_lo + k) - src_y0) * width..][..width];
         for (o, &(x0, x1, wx)) in o.iter_mut().zip(tx) {
             let (a, b) = (s[x0 as usize], s[x1 as usize]);
             *o = a + (b - a) * wx;
         }
     }
     // Vertical pass: contiguous rows.
-    for (y, o) in out.chunks_exact_mut(width).enumerate() {
-        let (i0, i1, wy) = ty[y];
-        let a = &hbuf[i0 * width..][..width];
-        let b = &hbuf[i1 * width..][..width];
+    for (k, o) in out.chunks_exact_mut(width).enumerate() {
+        let (i0, i1, wy) = ty[rows.start + k];
+        let a = &hbuf[(i0 - i_lo) * width..][..width];
+        let b = &hbuf[(i1 - i_lo) * width..][..width];
         match add {
             None => {
                 for ((o, &a), &b) in o.iter_mut().zip(a).zip(b) {
@@ -212,7 +222,7 @@ fn interp_band(
                 }
             }
             Some(p) => {
-                let p = &p[y * width..][..width];
+                let p = &p[k * width..][..width];
                 for (((o, &a), &b), &p) in o.iter_mut().zip(a).zip(b).zip(p) {
                     *o = a + (b - a) * wy + p;
                 }
@@ -221,8 +231,9 @@ fn interp_band(
     }
 }
 
-/// Normalised-convolution form of [`interp_band`]: samples that are not finite carry no
-/// weight; where no finite sample is in reach the output is NaN.
+/// Normalised-convolution form of [`interp_band`] (on the whole mosaic `src`, into rows
+/// `rows`): samples that are not finite carry no weight; where no finite sample is in
+/// reach the output is NaN.
 fn interp_band_nc(
     src: &[f32],
     width: usize,
@@ -230,20 +241,21 @@ fn interp_band_nc(
     pattern_h: usize,
     tx: &[(u32, u32, f32)],
     ty: &[(usize, usize, f32)],
+    rows: Range<usize>,
     h_num: &mut Vec<f32>,
     h_den: &mut Vec<f32>,
     out: &mut [f32],
 ) {
-    let height = ty.len();
-    let rows = (height - row).div_ceil(pattern_h);
-    h_num.resize(rows * width, 0.0);
-    h_den.resize(rows * width, 0.0);
-    for (i, (n, d)) in h_num
+    let (i_lo, i_hi) = (ty[rows.start].0, ty[rows.end - 1].1);
+    let n = (i_hi - i_lo + 1) * width;
+    h_num.resize(n, 0.0);
+    h_den.resize(n, 0.0);
+    for (k, (n, d)) in h_num
         .chunks_exact_mut(width)
         .zip(h_den.chunks_exact_mut(width))
         .enumerate()
     {
-        let s = &src[(row + pattern_h * i) * width..][..width];
+        let s = &src[(row + pattern_h * (i_lo + k)) * width..][..width];
         for ((n, d), &(x0, x1, wx)) in n.iter_mut().zip(d.iter_mut()).zip(tx) {
             let (a, b) = (s[x0 as usize], s[x1 as usize]);
             let (wa, va) = if a.is_finite() { (1.0 - wx, a) } else { (0.0, 0.0) };
@@ -252,8 +264,9 @@ fn interp_band_nc(
             *d = wa + wb;
         }
     }
-    for (y, o) in out.chunks_exact_mut(width).enumerate() {
-        let (i0, i1, wy) = ty[y];
+    for (k, o) in out.chunks_exact_mut(width).enumerate() {
+        let (i0, i1, wy) = ty[rows.start + k];
+        let (i0, i1) = (i0 - i_lo, i1 - i_lo);
         let (n0, n1) = (&h_num[i0 * width..][..width], &h_num[i1 * width..][..width]);
         let (d0, d1) = (&h_den[i0 * width..][..width], &h_den[i1 * width..][..width]);
         let (w0, w1) = (1.0 - wy, wy);
@@ -279,11 +292,27 @@ fn ppi_kernel(p: usize) -> Vec<f32> {
 }
 
 /// Separable normalised convolution with odd-length kernels `kx`, `ky` (zero outside the
-/// image, renormalised by the in-bounds weight), `tmp` a scratch plane.
-fn conv_sep(src: &[f32], width: usize, height: usize, kx: &[f32], ky: &[f32], tmp: &mut Vec<f32>, dst: &mut [f32]) {
+/// image, renormalised by the in-bounds weight) of the whole image `src`, rows `rows`
+/// into `dst` (`rows.len()` rows); `tmp` a scratch plane (the horizontal pass of the rows
+/// in reach). Each output row depends only on its own index, so pieces agree exactly
+/// with the whole.
+fn conv_sep(
+    src: &[f32],
+    width: usize,
+    height: usize,
+    kx: &[f32],
+    ky: &[f32],
+    rows: Range<usize>,
+    tmp: &mut Vec<f32>,
+    dst: &mut [f32],
+) {
     let (rx, ry) = (kx.len() / 2, ky.len() / 2);
-    tmp.resize(width * height, 0.0);
-    for (s, o) in src.chunks_exact(width).zip(tmp.chunks_exact_mut(width)) {
+    let (t0, t1) = (rows.start.saturating_sub(ry), (rows.end + ry).min(height));
+    tmp.resize((t1 - t0) * width, 0.0);
+    for (s, o) in src[t0 * width..t1 * width]
+        .chunks_exact(width)
+        .zip(tmp.chunks_exact_mut(width))
+    {
         if width > 2 * rx {
             let n = width - 2 * rx;
             let inner = &mut o[rx..rx + n];
@@ -306,7 +335,7 @@ fn conv_sep(src: &[f32], width: usize, height: usize, kx: &[f32], ky: &[f32], tm
             o[x] = acc / wsum;
         }
     }
-    for (y, o) in dst.chunks_exact_mut(width).enumerate() {
+    for (y, o) in rows.zip(dst.chunks_exact_mut(width)) {
         o.fill(0.0);
         let mut wsum = 0.0;
         for (t, &k) in ky.iter().enumerate() {
@@ -315,7 +344,7 @@ fn conv_sep(src: &[f32], width: usize, height: usize, kx: &[f32], ky: &[f32], tm
                 continue;
             }
             wsum += k;
-            for (o, &v) in o.iter_mut().zip(&tmp[yy as usize * width..][..width]) {
+            for (o, &v) in o.iter_mut().zip(&tmp[(yy as usize - t0) * width..][..width]) {
                 *o += k * v;
             }
         }
@@ -355,10 +384,12 @@ const DIRECTIONS: [(isize, isize); 8] = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0
 /// reference of the row kernel):
 /// `PPI(p) = raw(p) + sum_q g_q (M(q) - raw(q)) / sum_q g_q` over the 8 same-band
 /// neighbours `q = p + (i n, j m)`, `g_q = 1 / (1 + sum_t w_t |raw(p + t) - raw(p + t + (i n, j m))|)`.
-/// Terms that reach outside the image are left out; with none left, `M(p)`.
+/// Terms that reach outside the image are left out; with none left, `M(p)`. `mbar`
+/// holds M from image row `m_y0` on (rows `y - n ..= y + n` are read).
 fn refine_pixel(
     src: &[f32],
     mbar: &[f32],
+    m_y0: usize,
     width: usize,
     height: usize,
     pattern_w: usize,
@@ -371,6 +402,7 @@ fn refine_pixel(
         (yy >= 0 && xx >= 0 && (yy as usize) < height && (xx as usize) < width)
             .then(|| yy as usize * width + xx as usize)
     };
+    let moff = m_y0 * width;
     let (xi, yi) = (x as isize, y as isize);
     let (mut num, mut den) = (0.0f32, 0.0f32);
     'dir: for (d, &(i, j)) in DIRECTIONS.iter().enumerate() {
@@ -384,25 +416,29 @@ fn refine_pixel(
             g += w * (src[a] - src[b]).abs();
         }
         let gamma = 1.0 / g;
-        num += gamma * (mbar[q] - src[q]);
+        num += gamma * (mbar[q - moff] - src[q]);
         den += gamma;
     }
     let p = y * width + x;
     if den > 0.0 {
         src[p] + num / den
     } else {
-        mbar[p]
+        mbar[p - moff]
     }
 }
 
-/// Edge-sensitive PPI of the whole image into `dst` (`mbar` the averaged PPI).
+/// Edge-sensitive PPI of rows `rows` of the image into `dst` (`rows.len()` rows; `mbar`
+/// the averaged PPI from image row `m_y0` on, covering `rows` widened by `n` each side
+/// within the image). Row-local: pieces agree exactly with the whole.
 fn refine_ppi(
     src: &[f32],
     mbar: &[f32],
+    m_y0: usize,
     width: usize,
     height: usize,
     pattern_w: usize,
     pattern_h: usize,
+    rows: Range<usize>,
     row_num: &mut Vec<f32>,
     row_den: &mut Vec<f32>,
     dst: &mut [f32],
@@ -412,17 +448,19 @@ fn refine_ppi(
     let interior = width > 2 * mx && height > 2 * my;
     let (x_lo, x_hi) = if interior { (mx, width - mx) } else { (0, 0) };
     let len = x_hi - x_lo;
+    let moff = m_y0 * width;
     row_num.resize(2 * len, 0.0);
     row_den.resize(len, 0.0);
-    for y in 0..height {
+    let pixel = |x: usize, y: usize| refine_pixel(src, mbar, m_y0, width, height, pattern_w, pattern_h, &taps, x, y);
+    for (y, o_row) in rows.zip(dst.chunks_exact_mut(width)) {
         if !interior || y < my || y >= height - my {
-            for x in 0..width {
-                dst[y * width + x] = refine_pixel(src, mbar, width, height, pattern_w, pattern_h, &taps, x, y);
+            for (x, o) in o_row.iter_mut().enumerate() {
+                *o = pixel(x, y);
             }
             continue;
         }
         for x in (0..x_lo).chain(x_hi..width) {
-            dst[y * width + x] = refine_pixel(src, mbar, width, height, pattern_w, pattern_h, &taps, x, y);
+            o_row[x] = pixel(x, y);
         }
         let (num, g) = row_num.split_at_mut(len);
         let den = &mut row_den[..];
@@ -439,7 +477,7 @@ fn refine_ppi(
                     *g += w * (a - b).abs();
                 }
             }
-            let mq = &mbar[start(dy, dx)..][..len];
+            let mq = &mbar[start(dy, dx) - moff..][..len];
             let rq = &src[start(dy, dx)..][..len];
             for ((((n, dn), &g), &m), &r) in num.iter_mut().zip(den.iter_mut()).zip(g.iter()).zip(mq).zip(rq) {
                 let gamma = 1.0 / g;
@@ -448,10 +486,104 @@ fn refine_ppi(
             }
         }
         let s = &src[y * width + x_lo..][..len];
-        let o = &mut dst[y * width + x_lo..][..len];
+        let o = &mut o_row[x_lo..][..len];
         for (((o, &s), &n), &d) in o.iter_mut().zip(s).zip(num.iter()).zip(den.iter()) {
             *o = s + n / d;
         }
+    }
+}
+
+/// Rows `rows` of every band of a BSQ [`Cube`], borrowed mutably: `bands[b]` holds band
+/// b's rows `rows` (`rows.len() * width` samples). The pieces [`split_rows`] cuts from one
+/// cube are disjoint, so threads can fill them side by side with
+/// [`Demosaicer::run_rows`].
+#[derive(Debug)]
+pub struct CubeRows<'a> {
+    /// Width of the cube.
+    pub width: usize,
+    /// Height of the whole cube (not of this piece).
+    pub height: usize,
+    /// The image rows this piece holds.
+    pub rows: Range<usize>,
+    /// One slice per band, in band order.
+    pub bands: Vec<&'a mut [f32]>,
+}
+
+/// Cuts `cube` into row pieces at the row indices `cuts` (increasing, each within
+/// `0..=height`): `cuts.len() + 1` pieces, `[0, cuts[0])`, `[cuts[0], cuts[1])`, ...
+pub fn split_rows_at<'a>(cube: &'a mut Cube, cuts: &[usize]) -> Vec<CubeRows<'a>> {
+    let (w, h) = (cube.width, cube.height);
+    let mut bounds = Vec::with_capacity(cuts.len() + 2);
+    bounds.push(0);
+    bounds.extend_from_slice(cuts);
+    bounds.push(h);
+    assert!(
+        bounds.windows(2).all(|p| p[0] <= p[1]),
+        "row cuts {cuts:?} not increasing within 0..={h}"
+    );
+    let mut pieces: Vec<CubeRows<'a>> = bounds
+        .windows(2)
+        .map(|p| CubeRows {
+            width: w,
+            height: h,
+            rows: p[0]..p[1],
+            bands: Vec::with_capacity(cube.bands),
+        })
+        .collect();
+    if w * h == 0 {
+        return pieces;
+    }
+    for mut band in cube.data.chunks_exact_mut(w * h) {
+        for piece in pieces.iter_mut() {
+            let (head, tail) = std::mem::take(&mut band).split_at_mut(piece.rows.len() * w);
+            piece.bands.push(head);
+            band = tail;
+        }
+    }
+    pieces
+}
+
+/// Cuts `cube` into `parts` row pieces of (nearly) equal height.
+pub fn split_rows(cube: &mut Cube, parts: usize) -> Vec<CubeRows<'_>> {
+    let (h, parts) = (cube.height, parts.max(1));
+    let cuts: Vec<usize> = (1..parts).map(|k| k * h / parts).collect();
+    split_rows_at(cube, &cuts)
+}
+
+fn check_rows(src: &[f32], width: usize, height: usize, pattern_w: usize, pattern_h: usize, dst: &CubeRows<'_>) {
+    assert!(pattern_w >= 1 && pattern_h >= 1, "empty mosaic pattern");
+    assert!(
+        width >= pattern_w && height >= pattern_h,
+        "image {width}x{height} smaller than its {pattern_w}x{pattern_h} pattern"
+    );
+    assert_eq!(src.len(), width * height, "mosaic size");
+    assert!(
+        dst.width == width && dst.height == height && dst.bands.len() == pattern_w * pattern_h,
+        "destination rows of a {}x{}x{} cube for a {width}x{height} {pattern_w}x{pattern_h} mosaic",
+        dst.width,
+        dst.height,
+        dst.bands.len()
+    );
+    assert!(
+        dst.rows.start <= dst.rows.end && dst.rows.end <= height,
+        "rows {:?}",
+        dst.rows
+    );
+    let n = dst.rows.len() * width;
+    assert!(dst.bands.iter().all(|b| b.len() == n), "band slices of {n} samples");
+}
+
+/// The whole cube as one row piece.
+fn whole(dst: &mut Cube) -> CubeRows<'_> {
+    split_rows_at(dst, &[]).pop().expect("one piece")
+}
+
+impl DemosaicMethod {
+    /// Whether [`Demosaicer::run_rows`] computes row pieces of this method (bit-identical
+    /// to the whole-image call). `ppi-ratio`'s box filters run as running sums down whole
+    /// columns, so it only runs on the whole image (rows `0..height`).
+    pub fn splits_rows(self) -> bool {
+        !matches!(self, DemosaicMethod::PpiRatio)
     }
 }
 
@@ -468,10 +600,132 @@ impl Demosaicer {
         dst: &mut Cube,
     ) {
         match method {
-            DemosaicMethod::Bilinear => self.bilinear(src, width, height, pattern_w, pattern_h, dst),
-            DemosaicMethod::Wb => self.wb(src, width, height, pattern_w, pattern_h, dst),
-            DemosaicMethod::Ppid => self.ppid(src, width, height, pattern_w, pattern_h, true, dst),
             DemosaicMethod::PpiRatio => self.ppi_ratio(src, width, height, pattern_w, pattern_h, dst),
+            _ => {
+                check(src, width, height, pattern_w, pattern_h, dst);
+                self.run_rows(method, src, width, height, pattern_w, pattern_h, &mut whole(dst));
+            }
+        }
+    }
+
+    /// Demosaics rows `dst.rows` of the whole mosaic `src` into the row piece `dst` (from
+    /// [`split_rows`]): exactly the values [`Demosaicer::run`] gives those rows, whatever the
+    /// cut. Each piece reads the mosaic rows in its reach (for `ppid` the PPI's halo,
+    /// `2 n + n/2` rows each side, is recomputed per piece). Give each thread its own
+    /// `Demosaicer`. Panics for methods that do not split ([`DemosaicMethod::splits_rows`])
+    /// unless `dst` is the whole image.
+    pub fn run_rows(
+        &mut self,
+        method: DemosaicMethod,
+        src: &[f32],
+        width: usize,
+        height: usize,
+        pattern_w: usize,
+        pattern_h: usize,
+        dst: &mut CubeRows<'_>,
+    ) {
+        check_rows(src, width, height, pattern_w, pattern_h, dst);
+        if dst.rows.is_empty() {
+            return;
+        }
+        let t = Tables::new(width, height, pattern_w, pattern_h);
+        match method {
+            DemosaicMethod::Bilinear => self.bilinear_rows(src, width, pattern_w, pattern_h, &t, dst),
+            DemosaicMethod::Wb => {
+                // The same decision for every piece: the whole mosaic's (a non-vectorising
+                // early exit would save little; this folds at memory speed).
+                if src.iter().fold(true, |ok, v| ok & v.is_finite()) {
+                    // No sample is missing: the normalised convolution's denominator is 1
+                    // everywhere and WB is the bilinear kernel (same values up to rounding).
+                    return self.bilinear_rows(src, width, pattern_w, pattern_h, &t, dst);
+                }
+                for row in 0..pattern_h {
+                    for col in 0..pattern_w {
+                        interp_band_nc(
+                            src,
+                            width,
+                            row,
+                            pattern_h,
+                            &t.tx[col],
+                            &t.ty[row],
+                            dst.rows.clone(),
+                            &mut self.h_num,
+                            &mut self.h_den,
+                            dst.bands[row * pattern_w + col],
+                        );
+                    }
+                }
+            }
+            DemosaicMethod::Ppid => self.ppid_rows(src, width, height, pattern_w, pattern_h, true, &t, dst),
+            DemosaicMethod::PpiRatio => {
+                assert!(
+                    dst.rows == (0..height),
+                    "ppi-ratio does not split into row pieces (rows {:?} of {height})",
+                    dst.rows
+                );
+                let mut cube = Cube::new(width, height, pattern_w * pattern_h);
+                self.ppi_ratio(src, width, height, pattern_w, pattern_h, &mut cube);
+                for (o, b) in dst.bands.iter_mut().zip(cube.data.chunks_exact(width * height)) {
+                    o.copy_from_slice(b);
+                }
+            }
+        }
+    }
+
+    /// [`Demosaicer::run`] on two threads through `join` (e.g. the edge's
+    /// `par::threads`; [`crate::pipeline`]'s `Join`): the top half of the rows here, the
+    /// bottom half with `second`'s scratch. Bit-identical to `run`. Methods that do not
+    /// split run whole on this thread.
+    pub fn run_joined(
+        &mut self,
+        second: &mut Demosaicer,
+        join: crate::pipeline::Join,
+        method: DemosaicMethod,
+        src: &[f32],
+        width: usize,
+        height: usize,
+        pattern_w: usize,
+        pattern_h: usize,
+        dst: &mut Cube,
+    ) {
+        if !method.splits_rows() {
+            return self.run(method, src, width, height, pattern_w, pattern_h, dst);
+        }
+        check(src, width, height, pattern_w, pattern_h, dst);
+        let mut pieces = split_rows(dst, 2);
+        let (top, bottom) = pieces.split_at_mut(1);
+        let (top, bottom) = (&mut top[0], &mut bottom[0]);
+        join(
+            &mut || self.run_rows(method, src, width, height, pattern_w, pattern_h, top),
+            &mut || second.run_rows(method, src, width, height, pattern_w, pattern_h, bottom),
+        );
+    }
+
+    fn bilinear_rows(
+        &mut self,
+        src: &[f32],
+        width: usize,
+        pattern_w: usize,
+        pattern_h: usize,
+        t: &Tables,
+        dst: &mut CubeRows<'_>,
+    ) {
+        for row in 0..pattern_h {
+            for col in 0..pattern_w {
+                interp_band(
+                    src,
+                    0,
+                    width,
+                    row,
+                    pattern_h,
+                    &t.tx[col],
+                    &t.ty[row],
+                    dst.rows.clone(),
+                    None,
+                    &mut self.h_num,
+                    dst.bands[row * pattern_w + col],
+                );
+            }
         }
     }
 
@@ -485,51 +739,12 @@ impl Demosaicer {
         pattern_h: usize,
         dst: &mut Cube,
     ) {
-        check(src, width, height, pattern_w, pattern_h, dst);
-        let t = Tables::new(width, height, pattern_w, pattern_h);
-        for row in 0..pattern_h {
-            for col in 0..pattern_w {
-                let out = dst.band_mut(row * pattern_w + col);
-                interp_band(
-                    src,
-                    width,
-                    row,
-                    pattern_h,
-                    &t.tx[col],
-                    &t.ty[row],
-                    None,
-                    &mut self.h_num,
-                    out,
-                );
-            }
-        }
+        self.run(DemosaicMethod::Bilinear, src, width, height, pattern_w, pattern_h, dst);
     }
 
     /// Weighted bilinear (normalised convolution, missing samples left out).
     pub fn wb(&mut self, src: &[f32], width: usize, height: usize, pattern_w: usize, pattern_h: usize, dst: &mut Cube) {
-        check(src, width, height, pattern_w, pattern_h, dst);
-        if src.iter().all(|v| v.is_finite()) {
-            // No sample is missing: the normalised convolution's denominator is 1
-            // everywhere and WB is the bilinear kernel (same values up to rounding).
-            return self.bilinear(src, width, height, pattern_w, pattern_h, dst);
-        }
-        let t = Tables::new(width, height, pattern_w, pattern_h);
-        for row in 0..pattern_h {
-            for col in 0..pattern_w {
-                let out = dst.band_mut(row * pattern_w + col);
-                interp_band_nc(
-                    src,
-                    width,
-                    row,
-                    pattern_h,
-                    &t.tx[col],
-                    &t.ty[row],
-                    &mut self.h_num,
-                    &mut self.h_den,
-                    out,
-                );
-            }
-        }
+        self.run(DemosaicMethod::Wb, src, width, height, pattern_w, pattern_h, dst);
     }
 
     /// The pseudo-panchromatic image of a mosaic into `ppi` (`width * height`): the mosaic
@@ -548,21 +763,41 @@ impl Demosaicer {
     ) {
         assert_eq!(src.len(), width * height);
         assert_eq!(ppi.len(), width * height);
+        self.ppi_rows(src, width, height, pattern_w, pattern_h, refine, 0..height, ppi);
+    }
+
+    /// Rows `rows` of [`Demosaicer::ppi`] into `ppi` (`rows.len()` rows).
+    fn ppi_rows(
+        &mut self,
+        src: &[f32],
+        width: usize,
+        height: usize,
+        pattern_w: usize,
+        pattern_h: usize,
+        refine: bool,
+        rows: Range<usize>,
+        ppi: &mut [f32],
+    ) {
         let (kx, ky) = (ppi_kernel(pattern_w), ppi_kernel(pattern_h));
         if !refine {
-            conv_sep(src, width, height, &kx, &ky, &mut self.plane_c, ppi);
+            conv_sep(src, width, height, &kx, &ky, rows, &mut self.plane_c, ppi);
             return;
         }
+        // The refinement reads M one pattern period above and below.
+        let m_rows = rows.start.saturating_sub(pattern_h)..(rows.end + pattern_h).min(height);
         let mut mbar = std::mem::take(&mut self.plane_b);
-        mbar.resize(width * height, 0.0);
-        conv_sep(src, width, height, &kx, &ky, &mut self.plane_c, &mut mbar);
+        mbar.resize(m_rows.len() * width, 0.0);
+        let m_y0 = m_rows.start;
+        conv_sep(src, width, height, &kx, &ky, m_rows, &mut self.plane_c, &mut mbar);
         refine_ppi(
             src,
             &mbar,
+            m_y0,
             width,
             height,
             pattern_w,
             pattern_h,
+            rows,
             &mut self.h_num,
             &mut self.h_den,
             ppi,
@@ -583,29 +818,58 @@ impl Demosaicer {
         dst: &mut Cube,
     ) {
         check(src, width, height, pattern_w, pattern_h, dst);
-        let n = width * height;
+        let t = Tables::new(width, height, pattern_w, pattern_h);
+        self.ppid_rows(src, width, height, pattern_w, pattern_h, refine, &t, &mut whole(dst));
+    }
+
+    fn ppid_rows(
+        &mut self,
+        src: &[f32],
+        width: usize,
+        height: usize,
+        pattern_w: usize,
+        pattern_h: usize,
+        refine: bool,
+        t: &Tables,
+        dst: &mut CubeRows<'_>,
+    ) {
+        let rows = dst.rows.clone();
+        // The PPI (and difference) rows the interpolation of `rows` reads: every band's
+        // sample rows bracketing them (they include `rows`).
+        let d0 = (0..pattern_h)
+            .map(|r| r + pattern_h * t.ty[r][rows.start].0)
+            .min()
+            .unwrap();
+        let d1 = 1
+            + (0..pattern_h)
+                .map(|r| r + pattern_h * t.ty[r][rows.end - 1].1)
+                .max()
+                .unwrap();
+        let (d0, d1) = (d0.min(rows.start), d1.max(rows.end));
+        let n = (d1 - d0) * width;
         let mut ppi = std::mem::take(&mut self.plane_a);
         ppi.resize(n, 0.0);
-        self.ppi(src, width, height, pattern_w, pattern_h, refine, &mut ppi);
+        self.ppi_rows(src, width, height, pattern_w, pattern_h, refine, d0..d1, &mut ppi);
         let mut diff = std::mem::take(&mut self.plane_b);
         diff.resize(n, 0.0);
-        for ((d, &s), &p) in diff.iter_mut().zip(src).zip(&ppi) {
+        for ((d, &s), &p) in diff.iter_mut().zip(&src[d0 * width..d1 * width]).zip(&ppi) {
             *d = s - p;
         }
-        let t = Tables::new(width, height, pattern_w, pattern_h);
+        let add = &ppi[(rows.start - d0) * width..(rows.end - d0) * width];
         for row in 0..pattern_h {
             for col in 0..pattern_w {
-                let out = dst.band_mut(row * pattern_w + col);
                 interp_band(
                     &diff,
+                    d0,
                     width,
                     row,
                     pattern_h,
                     &t.tx[col],
                     &t.ty[row],
-                    Some(&ppi),
+                    rows.clone(),
+                    Some(add),
                     &mut self.h_num,
-                    out,
+                    dst.bands[row * pattern_w + col],
                 );
             }
         }
@@ -992,7 +1256,7 @@ mod tests {
             let taps: Vec<_> = DIRECTIONS.iter().map(|&(i, j)| edge_taps(i, j)).collect();
             for y in 0..h {
                 for x in 0..w {
-                    let r = refine_pixel(&src, &mbar, w, h, pw, ph, &taps, x, y);
+                    let r = refine_pixel(&src, &mbar, 0, w, h, pw, ph, &taps, x, y);
                     assert!((ppi[y * w + x] - r).abs() < 1e-5, "{pw}x{ph} ({x},{y})");
                 }
             }
@@ -1080,6 +1344,111 @@ mod tests {
                 assert!((a as f64 - b).abs() < 1e-5, "({w}x{h}, {rx}, {ry}) at {i}: {a} vs {b}");
             }
         }
+    }
+
+    fn bits(v: &[f32]) -> Vec<u32> {
+        v.iter().map(|v| v.to_bits()).collect()
+    }
+
+    #[test]
+    fn row_pieces_are_bit_identical_to_the_whole_call() {
+        let mut whole_d = Demosaicer::default();
+        let mut piece_d = Demosaicer::default();
+        for &(pw, ph, w, h) in SHAPES.iter().chain(&[(4, 4, 70, 61), (5, 5, 67, 58)]) {
+            let clean = noise(w, h);
+            let mut holes = clean.clone();
+            for i in (3..w * h).step_by(11) {
+                holes[i] = f32::NAN;
+            }
+            let mid = h / 2;
+            let all: Vec<usize> = (1..h).collect();
+            let mut near_borders: Vec<usize> = [ph, ph + 1, mid, h - ph].into_iter().filter(|&c| c < h).collect();
+            near_borders.sort();
+            let cut_sets: [&[usize]; 5] = [&[mid], &[1], &[h - 1], &near_borders, &all];
+            for (m, src) in [
+                (DemosaicMethod::Bilinear, &clean),
+                (DemosaicMethod::Wb, &clean),
+                (DemosaicMethod::Wb, &holes),
+                (DemosaicMethod::Ppid, &clean),
+                (DemosaicMethod::Ppid, &holes),
+            ] {
+                assert!(m.splits_rows());
+                let mut want = Cube::new(w, h, pw * ph);
+                whole_d.run(m, src, w, h, pw, ph, &mut want);
+                for cuts in cut_sets {
+                    let mut got = Cube::new(w, h, pw * ph);
+                    got.data.fill(-1.0);
+                    // Pieces in reverse order: no piece may rely on another's output.
+                    for mut piece in split_rows_at(&mut got, cuts).into_iter().rev() {
+                        piece_d.run_rows(m, src, w, h, pw, ph, &mut piece);
+                    }
+                    assert!(
+                        bits(&got.data) == bits(&want.data),
+                        "{m} {pw}x{ph} {w}x{h} cuts {cuts:?}"
+                    );
+                }
+                let mut got = Cube::new(w, h, pw * ph);
+                let reversed: crate::pipeline::Join = |a, b| {
+                    b();
+                    a();
+                };
+                let mut second = Demosaicer::default();
+                piece_d.run_joined(&mut second, reversed, m, src, w, h, pw, ph, &mut got);
+                assert!(bits(&got.data) == bits(&want.data), "{m} {pw}x{ph} joined");
+            }
+        }
+        // ppi-ratio runs whole through either entry point.
+        let (w, h) = (41, 27);
+        let src = noise(w, h);
+        let mut want = Cube::new(w, h, 25);
+        whole_d.run(DemosaicMethod::PpiRatio, &src, w, h, 5, 5, &mut want);
+        let mut got = Cube::new(w, h, 25);
+        let seq: crate::pipeline::Join = crate::pipeline::sequential_join;
+        piece_d.run_joined(
+            &mut Demosaicer::default(),
+            seq,
+            DemosaicMethod::PpiRatio,
+            &src,
+            w,
+            h,
+            5,
+            5,
+            &mut got,
+        );
+        assert_eq!(bits(&got.data), bits(&want.data));
+        got.data.fill(0.0);
+        piece_d.run_rows(
+            DemosaicMethod::PpiRatio,
+            &src,
+            w,
+            h,
+            5,
+            5,
+            &mut split_rows(&mut got, 1).remove(0),
+        );
+        assert_eq!(bits(&got.data), bits(&want.data));
+    }
+
+    #[test]
+    fn split_rows_cuts_every_band_at_the_same_rows() {
+        let mut c = Cube::new(3, 5, 2);
+        for (i, v) in c.data.iter_mut().enumerate() {
+            *v = i as f32;
+        }
+        let pieces = split_rows(&mut c, 2);
+        assert_eq!(
+            pieces.iter().map(|p| p.rows.clone()).collect::<Vec<_>>(),
+            vec![0..2, 2..5]
+        );
+        assert_eq!(
+            pieces[1].bands[1],
+            &[21.0, 22.0, 23.0, 24.0, 25.0, 26.0, 27.0, 28.0, 29.0][..]
+        );
+        assert_eq!(pieces[0].bands[0], &[0.0, 1.0, 2.0, 3.0, 4.0, 5.0][..]);
+        assert!(split_rows_at(&mut c, &[0, 0, 5])
+            .iter()
+            .map(|p| p.rows.len())
+            .eq([0, 0, 5, 0]));
     }
 
     #[test]

@@ -368,8 +368,24 @@ impl Pipeline {
             nir_white_exposure_us,
         } = refs;
         Ok(Pipeline {
-            vis: View::new(vis, vis_dark, vis_white, vis_remap, rect_size, config.demosaic, vis_white_exposure_us),
-            nir: View::new(nir, nir_dark, nir_white, nir_remap, rect_size, config.demosaic, nir_white_exposure_us),
+            vis: View::new(
+                vis,
+                vis_dark,
+                vis_white,
+                vis_remap,
+                rect_size,
+                config.demosaic,
+                vis_white_exposure_us,
+            ),
+            nir: View::new(
+                nir,
+                nir_dark,
+                nir_white,
+                nir_remap,
+                rect_size,
+                config.demosaic,
+                nir_white_exposure_us,
+            ),
             rig,
             rect,
             config,
@@ -418,7 +434,9 @@ impl Pipeline {
     ) -> Result<FusedFrame, PipelineError> {
         for (name, t) in [("vis", exposure.vis_us), ("nir", exposure.nir_us)] {
             if t.is_some_and(|t| !(t > 0.0 && t.is_finite())) {
-                return Err(PipelineError::Config(format!("{name} exposure {t:?} us must be positive")));
+                return Err(PipelineError::Config(format!(
+                    "{name} exposure {t:?} us must be positive"
+                )));
             }
         }
         let (vw, vh) = (self.vis.sensor.filter_area.width, self.vis.sensor.filter_area.height);
@@ -435,10 +453,9 @@ impl Pipeline {
         let t0 = Instant::now();
         {
             let (vis, nir) = (&mut self.vis, &mut self.nir);
-            (self.join)(
-                &mut || vis.prepare(vis_raw, exposure.vis_us),
-                &mut || nir.prepare(nir_raw, exposure.nir_us),
-            );
+            (self.join)(&mut || vis.prepare(vis_raw, exposure.vis_us), &mut || {
+                nir.prepare(nir_raw, exposure.nir_us)
+            });
         }
         // The two views run side by side: report the slower view's time per stage.
         let mut timings = StageTimings::default();

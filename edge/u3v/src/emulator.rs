@@ -280,6 +280,16 @@ impl EmulatedDevice {
         self.device_transfers.push_back(bytes);
     }
 
+    /// Stream transfers the device has queued and the host has not read yet (for a bounded producer).
+    pub fn stream_transfers_pending(&self) -> usize {
+        self.device_transfers.len()
+    }
+
+    /// Drops every stream transfer the device has queued (acquisition stop, stream disable).
+    pub fn clear_stream_transfers(&mut self) {
+        self.device_transfers.clear();
+    }
+
     fn respond(&mut self, cmd: &CommandPacket<'_>) -> AckPacket<'static> {
         let status_ack = |status: Status, ack| AckPacket {
             status,

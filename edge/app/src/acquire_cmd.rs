@@ -1,0 +1,938 @@
+//! `specfuse-edge cameras list` and `specfuse-edge acquire`: USB3 Vision acquisition from the two
+//! cameras through the `specfuse_u3v` transport seam.
+//!
+//! Sources: `usbip://HOST:PORT` (a USB/IP server such as `hil-sim serve`). The rusb backend for
+//! cameras on this machine's USB bus is not built yet.
+//!
+//! Per camera: import the device, read the ABRM identity and the SBRM limits through
+//! [`ControlClient`], fetch the GenICam XML from the manifest and look the SFNC features up by name
+//! (`Width`, `Height`, `PixelFormat`, `PayloadSize`, `AcquisitionStart`, `AcquisitionStop`), set the
+//! pixel format, size the payload transfers ([`StreamTransfers::compute`]) into the SIRM, enable the
+//! stream and start the acquisition. A thread per camera keeps `queue` bulk transfers in flight on a
+//! fixed pool of buffers, assembles leader / payload / trailer into frames ([`Assembler`]) and sends
+//! finished frames to the writer without ever blocking (a full channel drops the frame, counted).
+//! The writer pairs VIS and NIR by block id (block `k + 1` is frame `k`) and writes
+//! `OUT/frame_NNNNNN/{vis,nir}_raw.pgm` (16-bit, maxval 1023) and `OUT/stats.json`.
+//!
+//! Run files (sensor XMLs, calibration, references): `--run-files DIR` copies them from a
+//! `hil-sim render --frames 0` output (or any recording folder) into OUT, so OUT reads like a
+//! `hil-sim render` folder for `specfuse-edge process`.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use anyhow::{bail, Context, Result};
+use crossbeam_channel::{bounded, Receiver, Sender, TrySendError};
+use serde::Serialize;
+use specfuse_u3v::manifest::{self, FileType};
+use specfuse_u3v::pfnc::{self, PixelFormat};
+use specfuse_u3v::registers::{abrm, decode_string, sbrm, sirm, Register};
+use specfuse_u3v::stream::{self, Leader, Trailer, TransferKind};
+use specfuse_u3v::transfer::{alignment_from_si_info, StreamTransfers};
+use specfuse_u3v::transport::{Completion, ControlClient, Endpoint, Transport, TransportError};
+use specfuse_u3v::usbip_client::{list_devices, u3v_devices, UsbipTransport};
+
+/// Where the cameras are.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Source {
+    /// A USB/IP server, `HOST:PORT`.
+    Usbip(String),
+}
+
+impl Source {
+    pub fn parse(s: &str) -> Result<Self> {
+        if let Some(a) = s.strip_prefix("usbip://") {
+            if a.is_empty() {
+                bail!("--source {s:?}: usbip:// needs HOST:PORT");
+            }
+            return Ok(Self::Usbip(a.trim_end_matches('/').to_string()));
+        }
+        bail!(
+            "--source {s:?}: only usbip://HOST:PORT is supported in this build. Cameras on this machine's USB bus \
+             need the rusb backend, which is not built yet (it would open them through `rusb::Context::new()` and \
+             libusb's asynchronous bulk transfers; note this machine has no /dev/bus/usb). Serve emulated cameras \
+             with `hil-sim serve --listen 127.0.0.1:3240 --scene tissue` and use --source usbip://127.0.0.1:3240."
+        )
+    }
+}
+
+/// Which camera of the rig.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub enum Role {
+    Vis,
+    Nir,
+}
+
+/// What the ABRM says about a camera.
+#[derive(Debug, Clone, Serialize)]
+pub struct Identity {
+    pub busid: String,
+    pub vendor: String,
+    pub model: String,
+    pub serial: String,
+    pub user_defined_name: String,
+}
+
+impl Identity {
+    /// VIS or NIR, from the model name, else the serial number, else the user-defined name.
+    pub fn role(&self) -> Option<Role> {
+        for s in [&self.model, &self.serial, &self.user_defined_name] {
+            let u = s.to_ascii_uppercase();
+            match (u.contains("VIS"), u.contains("NIR")) {
+                (true, false) => return Some(Role::Vis),
+                (false, true) => return Some(Role::Nir),
+                _ => {}
+            }
+        }
+        None
+    }
+}
+
+/// Feature addresses from the device's GenICam XML (IntReg / StringReg / Enumeration / Command).
+#[derive(Debug, Clone, Default)]
+pub struct Features {
+    regs: BTreeMap<String, (u64, usize)>,
+    enums: BTreeMap<String, BTreeMap<String, u64>>,
+    commands: BTreeMap<String, u64>,
+}
+
+fn parse_int(s: &str) -> Option<u64> {
+    let s = s.trim();
+    match s.strip_prefix("0x").or_else(|| s.strip_prefix("0X")) {
+        Some(h) => u64::from_str_radix(h, 16).ok(),
+        None => s.parse().ok(),
+    }
+}
+
+impl Features {
+    /// Reads the nodes the edge drives; `pValue` is followed one level (a feature pointing at a register).
+    pub fn parse(xml: &str) -> Result<Self> {
+        let doc = roxmltree::Document::parse(xml).context("parsing the GenICam XML")?;
+        let child = |n: roxmltree::Node, name: &str| {
+            n.children()
+                .find(|c| c.tag_name().name() == name)
+                .and_then(|c| c.text())
+                .map(str::to_string)
+        };
+        let mut f = Self::default();
+        let mut pvalues = BTreeMap::new();
+        for n in doc.descendants().filter(|n| n.is_element()) {
+            let Some(name) = n.attribute("Name") else { continue };
+            match n.tag_name().name() {
+                "IntReg" | "StringReg" | "MaskedIntReg" => {
+                    if let (Some(a), Some(l)) = (
+                        child(n, "Address").and_then(|s| parse_int(&s)),
+                        child(n, "Length").and_then(|s| parse_int(&s)),
+                    ) {
+                        f.regs.insert(name.into(), (a, l as usize));
+                    }
+                }
+                "Enumeration" => {
+                    let entries = n
+                        .children()
+                        .filter(|c| c.tag_name().name() == "EnumEntry")
+                        .filter_map(|c| Some((c.attribute("Name")?.to_string(), parse_int(&child(c, "Value")?)?)))
+                        .collect();
+                    f.enums.insert(name.into(), entries);
+                    if let Some(p) = child(n, "pValue") {
+                        pvalues.insert(name.to_string(), p);
+                    }
+                }
+                "Command" => {
+                    f.commands.insert(
+                        name.into(),
+                        child(n, "CommandValue").and_then(|s| parse_int(&s)).unwrap_or(1),
+                    );
+                    if let Some(p) = child(n, "pValue") {
+                        pvalues.insert(name.to_string(), p);
+                    }
+                }
+                _ => {}
+            }
+        }
+        for (name, p) in pvalues {
+            if let Some(&r) = f.regs.get(&p) {
+                f.regs.entry(name).or_insert(r);
+            }
+        }
+        Ok(f)
+    }
+
+    pub fn register(&self, name: &str) -> Result<(u64, usize)> {
+        self.regs
+            .get(name)
+            .copied()
+            .with_context(|| format!("the device's GenICam XML has no register for feature {name}"))
+    }
+}
+
+/// Stream counters of one camera (public API; written to stats.json).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct StreamCounters {
+    /// Blocks assembled complete (leader, full payload, trailer with status SUCCESS).
+    pub completed: u64,
+    /// Blocks begun but not delivered (short payload, bad trailer, missing trailer, overflow).
+    pub incomplete: u64,
+    /// Block ids never seen (gaps in the leaders' block ids).
+    pub dropped: u64,
+    /// Complete frames dropped because the writer was behind (acquisition never waits).
+    pub dropped_by_consumer: u64,
+    /// A leader with the block id of the previous one.
+    pub duplicate_leaders: u64,
+    /// Payload or trailer transfers with no leader before them.
+    pub missing_leaders: u64,
+    /// Blocks whose payload was shorter than the image (or the trailer's valid size).
+    pub short_payloads: u64,
+    /// Blocks ended by a trailer with a non-success status (DATA_DISCARDED, DATA_OVERRUN).
+    pub trailer_errors: u64,
+    /// Times the assembler threw away partial state to wait for the next leader.
+    pub resyncs: u64,
+    /// Reaps that timed out.
+    pub timeouts: u64,
+    /// Stream endpoint stalls (cleared with CLEAR_FEATURE(ENDPOINT_HALT)).
+    pub stalls: u64,
+    /// Transfers larger than their buffer.
+    pub overflows: u64,
+    /// Reconnects after an unplug (not implemented yet: always 0).
+    pub reconnects: u64,
+}
+
+/// A finished frame.
+#[derive(Debug)]
+pub struct Frame {
+    pub block_id: u64,
+    pub timestamp: u64,
+    pub width: u32,
+    pub height: u32,
+    pub pixels: Vec<u16>,
+}
+
+enum State {
+    Idle,
+    InBlock { leader: Leader, got: usize, broken: bool },
+}
+
+/// Leader / payload / trailer assembly for one stream, into one reusable payload buffer.
+pub struct Assembler {
+    state: State,
+    payload: Vec<u8>,
+    last_block_id: Option<u64>,
+    transfer_size: usize,
+    stray: bool,
+    pub counters: StreamCounters,
+}
+
+/// What one transfer finished.
+pub enum Assembled<'a> {
+    Nothing,
+    /// A complete block: its leader and payload bytes.
+    Block {
+        leader: Leader,
+        payload: &'a [u8],
+    },
+    /// A block that ended incomplete (counted).
+    Incomplete {
+        block_id: u64,
+    },
+}
+
+impl Assembler {
+    pub fn new(payload_capacity: usize, transfer_size: usize) -> Self {
+        Self {
+            state: State::Idle,
+            payload: vec![0u8; payload_capacity],
+            last_block_id: None,
+            transfer_size,
+            stray: false,
+            counters: StreamCounters::default(),
+        }
+    }
+
+    fn begin(&mut self, leader: Leader) {
+        if let Some(last) = self.last_block_id {
+            if leader.block_id == last {
+                self.counters.duplicate_leaders += 1;
+            } else if leader.block_id > last + 1 {
+                self.counters.dropped += leader.block_id - last - 1;
+            }
+        }
+        self.last_block_id = Some(leader.block_id);
+        self.stray = false;
+        self.state = State::InBlock {
+            leader,
+            got: 0,
+            broken: false,
+        };
+    }
+
+    fn is_small(&self, len: usize) -> bool {
+        len < stream::IMAGE_LEADER_LEN.max(stream::IMAGE_EXTENDED_CHUNK_TRAILER_LEN) + 1 && len != self.transfer_size
+    }
+
+    /// Feeds one completed transfer `data` (its result already checked).
+    pub fn push(&mut self, data: &[u8]) -> Assembled<'_> {
+        let kind = if self.is_small(data.len()) {
+            stream::classify(data)
+        } else {
+            TransferKind::Payload
+        };
+        if kind == TransferKind::Leader {
+            if let Ok(leader) = Leader::decode(data) {
+                let out = match std::mem::replace(&mut self.state, State::Idle) {
+                    State::InBlock { leader: old, .. } => {
+                        // The previous block never got its trailer.
+                        self.counters.incomplete += 1;
+                        self.counters.resyncs += 1;
+                        Some(old.block_id)
+                    }
+                    State::Idle => None,
+                };
+                self.begin(leader);
+                return match out {
+                    Some(block_id) => Assembled::Incomplete { block_id },
+                    None => Assembled::Nothing,
+                };
+            }
+        }
+        match &mut self.state {
+            State::Idle => {
+                if !self.stray {
+                    self.counters.missing_leaders += 1;
+                    self.counters.resyncs += 1;
+                    self.stray = true;
+                }
+                Assembled::Nothing
+            }
+            State::InBlock { leader, got, broken } => {
+                if kind == TransferKind::Trailer {
+                    let leader = *leader;
+                    let (got, broken) = (*got, *broken);
+                    self.state = State::Idle;
+                    let fail = |s: &mut Self| {
+                        s.counters.incomplete += 1;
+                        Assembled::Incomplete {
+                            block_id: leader.block_id,
+                        }
+                    };
+                    let Ok(t) = Trailer::decode(data, leader.payload.payload_type()) else {
+                        self.counters.resyncs += 1;
+                        return fail(self);
+                    };
+                    if broken || t.block_id != leader.block_id {
+                        self.counters.resyncs += 1;
+                        return fail(self);
+                    }
+                    if !t.status.is_success() {
+                        self.counters.trailer_errors += 1;
+                        return fail(self);
+                    }
+                    let need = leader
+                        .payload
+                        .image()
+                        .and_then(|i| pfnc::image_size_bytes(i.pixel_format, i.size_x, i.size_y, i.padding_x).ok());
+                    let Some(need) = need else {
+                        return fail(self);
+                    };
+                    if got < need || (got as u64) < t.valid_payload_size {
+                        self.counters.short_payloads += 1;
+                        return fail(self);
+                    }
+                    self.counters.completed += 1;
+                    return Assembled::Block {
+                        leader,
+                        payload: &self.payload[..got],
+                    };
+                }
+                if *got + data.len() > self.payload.len() {
+                    if !*broken {
+                        self.counters.overflows += 1;
+                    }
+                    *broken = true;
+                } else {
+                    self.payload[*got..*got + data.len()].copy_from_slice(data);
+                    *got += data.len();
+                }
+                Assembled::Nothing
+            }
+        }
+    }
+
+    /// A failed transfer inside a block breaks the block.
+    pub fn fail_current(&mut self) {
+        if let State::InBlock { broken, .. } = &mut self.state {
+            *broken = true;
+        }
+    }
+}
+
+/// An opened camera.
+pub struct CameraHandle {
+    pub identity: Identity,
+    pub features: Features,
+    ctl: ControlClient<UsbipTransport>,
+    sirm_address: u64,
+}
+
+const CONTROL_TIMEOUT: Duration = Duration::from_secs(2);
+
+fn read_string(ctl: &mut ControlClient<UsbipTransport>, r: Register) -> Result<String> {
+    let mut b = vec![0u8; r.len as usize];
+    ctl.read_mem(r.offset, &mut b)
+        .with_context(|| format!("reading {}", r.name))?;
+    Ok(decode_string(&b, r.name)?.to_string())
+}
+
+impl CameraHandle {
+    /// Imports `busid` from `addr`, reads identity, limits and the GenICam XML.
+    pub fn open(addr: &str, busid: &str) -> Result<Self> {
+        let t = UsbipTransport::import(addr, busid).with_context(|| format!("importing {busid} from {addr}"))?;
+        let mut ctl = ControlClient::new(t, CONTROL_TIMEOUT);
+        let sbrm_address = ctl
+            .read_u64(abrm::SBRM_ADDRESS.offset)
+            .context("reading SBRM_Address")?;
+        let max_cmd = ctl.read_u32(sbrm_address + sbrm::MAXIMUM_COMMAND_TRANSFER_LENGTH.offset)?;
+        let max_ack = ctl.read_u32(sbrm_address + sbrm::MAXIMUM_ACKNOWLEDGE_TRANSFER_LENGTH.offset)?;
+        ctl.set_limits(max_cmd, max_ack);
+        let sirm_address = ctl.read_u64(sbrm_address + sbrm::SIRM_ADDRESS.offset)?;
+        let identity = Identity {
+            busid: busid.to_string(),
+            vendor: read_string(&mut ctl, abrm::MANUFACTURER_NAME)?,
+            model: read_string(&mut ctl, abrm::MODEL_NAME)?,
+            serial: read_string(&mut ctl, abrm::SERIAL_NUMBER)?,
+            user_defined_name: read_string(&mut ctl, abrm::USER_DEFINED_NAME)?,
+        };
+        let table = ctl.read_u64(abrm::MANIFEST_TABLE_ADDRESS.offset)?;
+        let count = ctl.read_u64(table)?;
+        let mut tb = vec![0u8; manifest::table_len(count.min(16))?];
+        ctl.read_mem(table, &mut tb).context("reading the manifest")?;
+        let entries = manifest::decode_table(&tb)?;
+        let entry = entries
+            .iter()
+            .find(|e| e.file_type() == Ok(FileType::UncompressedXml))
+            .with_context(|| {
+                format!("{busid}: the manifest has no uncompressed GenICam XML (ZIP is not supported yet)")
+            })?;
+        let mut xml = vec![0u8; usize::try_from(entry.size).context("GenICam file size")?.min(16 << 20)];
+        ctl.read_mem(entry.address, &mut xml)
+            .context("reading the GenICam XML")?;
+        let features = Features::parse(&String::from_utf8_lossy(&xml))?;
+        Ok(Self {
+            identity,
+            features,
+            ctl,
+            sirm_address,
+        })
+    }
+
+    fn write_feature(&mut self, name: &str, v: u64) -> Result<()> {
+        let (a, len) = self.features.register(name)?;
+        let b = v.to_le_bytes();
+        self.ctl
+            .write_mem(a, &b[..len.min(8)])
+            .with_context(|| format!("writing {name}"))
+    }
+
+    fn read_feature(&mut self, name: &str) -> Result<u64> {
+        let (a, len) = self.features.register(name)?;
+        let mut b = [0u8; 8];
+        self.ctl
+            .read_mem(a, &mut b[..len.min(8)])
+            .with_context(|| format!("reading {name}"))?;
+        Ok(u64::from_le_bytes(b))
+    }
+
+    fn command(&mut self, name: &str) -> Result<()> {
+        let v = *self
+            .features
+            .commands
+            .get(name)
+            .with_context(|| format!("the device's GenICam XML has no command {name}"))?;
+        self.write_feature(name, v)
+    }
+
+    /// Sets the pixel format, sizes the transfers, enables the stream and starts the acquisition.
+    pub fn start(&mut self, format: &str, max_transfer: u32) -> Result<(StreamTransfers, u32, u32)> {
+        let value = self
+            .features
+            .enums
+            .get("PixelFormat")
+            .and_then(|e| e.get(format))
+            .copied()
+            .with_context(|| format!("{}: PixelFormat {format} is not offered", self.identity.model))?;
+        self.write_feature("PixelFormat", value)?;
+        let width = self.read_feature("Width")? as u32;
+        let height = self.read_feature("Height")? as u32;
+        let s = self.sirm_address;
+        let info = self.ctl.read_u32(s + sirm::SI_INFO.offset)?;
+        let alignment = alignment_from_si_info(info)?;
+        // The device updates SI_Required_Payload_Size after a PixelFormat change; wait until it agrees.
+        let want = pfnc::image_size_bytes(PixelFormat(value as u32), width, height, 0)? as u64;
+        let t0 = Instant::now();
+        let payload = loop {
+            let p = self.ctl.read_u64(s + sirm::SI_REQUIRED_PAYLOAD_SIZE.offset)?;
+            if p == want || t0.elapsed() > Duration::from_secs(2) {
+                break p;
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        };
+        let leader = self.ctl.read_u32(s + sirm::SI_REQUIRED_LEADER_SIZE.offset)?;
+        let trailer = self.ctl.read_u32(s + sirm::SI_REQUIRED_TRAILER_SIZE.offset)?;
+        let t = StreamTransfers::compute(payload, leader, trailer, max_transfer, alignment)?;
+        for (r, v) in [
+            (sirm::SI_MAXIMUM_LEADER_SIZE, t.leader_size),
+            (sirm::SI_PAYLOAD_TRANSFER_SIZE, t.payload_transfer_size),
+            (sirm::SI_PAYLOAD_TRANSFER_COUNT, t.payload_transfer_count),
+            (sirm::SI_PAYLOAD_FINAL_TRANSFER1_SIZE, t.payload_final_transfer1_size),
+            (sirm::SI_PAYLOAD_FINAL_TRANSFER2_SIZE, t.payload_final_transfer2_size),
+            (sirm::SI_MAXIMUM_TRAILER_SIZE, t.trailer_size),
+        ] {
+            self.ctl
+                .write_u32(s + r.offset, v)
+                .with_context(|| format!("writing {}", r.name))?;
+        }
+        self.ctl
+            .write_u32(s + sirm::SI_CONTROL.offset, sirm::CONTROL_STREAM_ENABLE)?;
+        self.command("AcquisitionStart")?;
+        Ok((t, width, height))
+    }
+
+    /// Stops the acquisition and disables the stream (best effort).
+    pub fn stop(&mut self) {
+        let _ = self.command("AcquisitionStop");
+        let _ = self.ctl.write_u32(self.sirm_address + sirm::SI_CONTROL.offset, 0);
+        let _ = self.ctl.transport_mut().stream_cancel_all();
+    }
+}
+
+/// The U3V devices a source exports, opened for identity.
+pub fn discover(source: &Source) -> Result<Vec<CameraHandle>> {
+    let Source::Usbip(addr) = source;
+    let list = list_devices(addr.as_str()).with_context(|| format!("listing USB/IP devices at {addr}"))?;
+    u3v_devices(&list)
+        .into_iter()
+        .map(|d| CameraHandle::open(addr, &d.device.busid))
+        .collect()
+}
+
+/// `specfuse-edge cameras list`.
+pub fn cameras_list(source: &str) -> Result<()> {
+    let cams = discover(&Source::parse(source)?)?;
+    if cams.is_empty() {
+        say!("no USB3 Vision cameras at {source}");
+    }
+    for c in &cams {
+        let i = &c.identity;
+        say!(
+            "{}\t{:?}\t{}\t{}\tserial {}",
+            i.busid,
+            i.role(),
+            i.vendor,
+            i.model,
+            i.serial
+        );
+    }
+    Ok(())
+}
+
+/// `specfuse-edge cameras ...`.
+#[derive(Debug, clap::Subcommand)]
+pub enum CamerasCmd {
+    /// List the USB3 Vision cameras of a source (bus id, role, vendor, model, serial).
+    List {
+        /// `usbip://HOST:PORT` (e.g. a `hil-sim serve`).
+        #[arg(long)]
+        source: String,
+    },
+}
+
+impl CamerasCmd {
+    pub fn run(&self) -> Result<()> {
+        match self {
+            Self::List { source } => cameras_list(source),
+        }
+    }
+}
+
+/// `specfuse-edge acquire`: N frame pairs from the VIS and NIR cameras to `hil-sim render`'s layout.
+#[derive(Debug, clap::Args)]
+pub struct AcquireArgs {
+    /// `usbip://HOST:PORT` (e.g. a `hil-sim serve`).
+    #[arg(long)]
+    pub source: String,
+    #[arg(long, default_value_t = 2)]
+    pub frames: u64,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Folder whose top-level files (sensor XMLs, calibration.toml, references) are copied into OUT,
+    /// e.g. the output of `hil-sim render --frames 0` with the same scene and seed.
+    #[arg(long)]
+    pub run_files: Option<PathBuf>,
+    /// Mono16 or Mono10p.
+    #[arg(long, default_value = "Mono10p")]
+    pub pixel_format: String,
+    /// Largest bulk transfer, bytes.
+    #[arg(long, default_value_t = 1 << 20)]
+    pub max_transfer: u32,
+    /// Stream transfers kept queued per camera.
+    #[arg(long, default_value_t = 8)]
+    pub queue: usize,
+    /// Seconds without a completed frame before giving up.
+    #[arg(long, default_value_t = 30.0)]
+    pub timeout_s: f64,
+}
+
+impl AcquireArgs {
+    pub fn run(&self) -> Result<()> {
+        let s = acquire(&AcquireOptions {
+            source: self.source.clone(),
+            frames: self.frames,
+            out: self.out.clone(),
+            run_files: self.run_files.clone(),
+            pixel_format: self.pixel_format.clone(),
+            max_transfer: self.max_transfer,
+            queue: self.queue,
+            timeout: Duration::from_secs_f64(self.timeout_s.max(0.1)),
+        })?;
+        say!(
+            "specfuse-edge: {} pair(s) in {} ({:.1} s); VIS completed {} incomplete {} dropped {}; NIR completed {} incomplete {} dropped {}",
+            s.pairs.len(),
+            self.out.display(),
+            s.seconds,
+            s.vis.counters.completed,
+            s.vis.counters.incomplete,
+            s.vis.counters.dropped,
+            s.nir.counters.completed,
+            s.nir.counters.incomplete,
+            s.nir.counters.dropped
+        );
+        Ok(())
+    }
+}
+
+/// Options of `specfuse-edge acquire`.
+#[derive(Debug, Clone)]
+pub struct AcquireOptions {
+    pub source: String,
+    pub frames: u64,
+    pub out: PathBuf,
+    pub run_files: Option<PathBuf>,
+    /// GenICam PixelFormat entry: Mono16 or Mono10p.
+    pub pixel_format: String,
+    /// Largest bulk transfer, bytes.
+    pub max_transfer: u32,
+    /// Transfers kept queued per camera.
+    pub queue: usize,
+    /// Give up when no frame completes for this long.
+    pub timeout: Duration,
+}
+
+/// The result of one camera's stream.
+#[derive(Debug, Clone, Serialize)]
+pub struct CameraStats {
+    pub identity: Identity,
+    pub counters: StreamCounters,
+    pub width: u32,
+    pub height: u32,
+    pub pixel_format: String,
+}
+
+/// One paired frame.
+#[derive(Debug, Clone, Serialize)]
+pub struct Pair {
+    pub frame: u64,
+    pub block_id: u64,
+    pub vis_timestamp: u64,
+    pub nir_timestamp: u64,
+}
+
+/// `stats.json`.
+#[derive(Debug, Clone, Serialize)]
+pub struct AcquireStats {
+    pub source: String,
+    pub frames_requested: u64,
+    pub vis: CameraStats,
+    pub nir: CameraStats,
+    pub pairs: Vec<Pair>,
+    /// Block ids that arrived from only one camera (never merged).
+    pub unpaired_vis: Vec<u64>,
+    pub unpaired_nir: Vec<u64>,
+    pub seconds: f64,
+}
+
+/// Streams one camera until block `last_block` has ended or `timeout` passes without progress.
+fn stream_camera(
+    mut cam: CameraHandle,
+    opts: &AcquireOptions,
+    last_block: u64,
+    tx: Sender<Frame>,
+    recycle: Receiver<Vec<u16>>,
+) -> Result<CameraStats> {
+    let (t, width, height) = cam.start(&opts.pixel_format, opts.max_transfer)?;
+    let format = PixelFormat(cam.read_feature("PixelFormat")? as u32);
+    let buf_len = t.payload_transfer_size.max(t.leader_size).max(t.trailer_size) as usize;
+    let transport = cam.ctl.transport_mut();
+    for _ in 0..opts.queue.max(2) {
+        transport.stream_submit(vec![0u8; buf_len])?;
+    }
+    let mut asm = Assembler::new(t.payload_capacity() as usize, t.payload_transfer_size as usize);
+    let mut last_progress = Instant::now();
+    let n = (width * height) as usize;
+    let result = loop {
+        if last_progress.elapsed() > opts.timeout {
+            break Err(anyhow::anyhow!(
+                "{}: no frame for {:?} (counters {:?})",
+                cam.identity.model,
+                opts.timeout,
+                asm.counters
+            ));
+        }
+        let transport = cam.ctl.transport_mut();
+        let c: Completion = match transport.stream_reap(Duration::from_millis(200)) {
+            Ok(c) => c,
+            Err(TransportError::Timeout { .. }) => {
+                asm.counters.timeouts += 1;
+                continue;
+            }
+            Err(e) => break Err(anyhow::Error::new(e).context(format!("{}: stream", cam.identity.model))),
+        };
+        let mut ended = None;
+        match &c.result {
+            Ok(()) => match asm.push(&c.buffer[..c.len]) {
+                Assembled::Nothing => {}
+                Assembled::Incomplete { block_id } => ended = Some(block_id),
+                Assembled::Block { leader, payload } => {
+                    let mut px = recycle.try_recv().unwrap_or_default();
+                    px.resize(n, 0);
+                    let info = leader.payload.image().copied();
+                    let ok = info.is_some_and(|i| {
+                        i.size_x == width
+                            && i.size_y == height
+                            && pfnc::u16_from_mono(payload, i.pixel_format, width, height, i.padding_x, &mut px).is_ok()
+                    });
+                    if ok {
+                        let f = Frame {
+                            block_id: leader.block_id,
+                            timestamp: info.map_or(0, |i| i.timestamp),
+                            width,
+                            height,
+                            pixels: px,
+                        };
+                        if let Err(TrySendError::Full(_)) = tx.try_send(f) {
+                            asm.counters.dropped_by_consumer += 1;
+                        }
+                    } else {
+                        asm.counters.completed -= 1;
+                        asm.counters.incomplete += 1;
+                    }
+                    last_progress = Instant::now();
+                    ended = Some(leader.block_id);
+                }
+            },
+            Err(TransportError::Stall { .. }) => {
+                asm.counters.stalls += 1;
+                asm.fail_current();
+                transport.clear_halt(Endpoint::StreamIn)?;
+            }
+            Err(TransportError::Overflow { .. }) => {
+                asm.counters.overflows += 1;
+                asm.fail_current();
+            }
+            Err(TransportError::Timeout { .. }) => asm.counters.timeouts += 1,
+            Err(e) => break Err(anyhow::Error::new(e.clone()).context(format!("{}: stream", cam.identity.model))),
+        }
+        let transport = cam.ctl.transport_mut();
+        transport.stream_submit(c.buffer)?;
+        if ended.is_some_and(|b| b >= last_block) {
+            break Ok(());
+        }
+    };
+    cam.stop();
+    result?;
+    Ok(CameraStats {
+        identity: cam.identity.clone(),
+        counters: asm.counters,
+        width,
+        height,
+        pixel_format: format.name().unwrap_or("?").to_string(),
+    })
+}
+
+/// Copies the once-per-run files (no frame folders) from `from` into `out`.
+fn copy_run_files(from: &Path, out: &Path) -> Result<usize> {
+    let mut n = 0;
+    for e in std::fs::read_dir(from).with_context(|| format!("reading {}", from.display()))? {
+        let e = e?;
+        if e.file_type()?.is_file() && e.file_name() != "stats.json" {
+            std::fs::copy(e.path(), out.join(e.file_name()))
+                .with_context(|| format!("copying {}", e.path().display()))?;
+            n += 1;
+        }
+    }
+    Ok(n)
+}
+
+/// `specfuse-edge acquire`.
+pub fn acquire(opts: &AcquireOptions) -> Result<AcquireStats> {
+    let source = Source::parse(&opts.source)?;
+    if opts.frames == 0 {
+        bail!("--frames must be at least 1");
+    }
+    std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
+    if let Some(r) = &opts.run_files {
+        copy_run_files(r, &opts.out)?;
+    }
+    let t0 = Instant::now();
+    let mut vis = None;
+    let mut nir = None;
+    for c in discover(&source)? {
+        match c.identity.role() {
+            Some(Role::Vis) if vis.is_none() => vis = Some(c),
+            Some(Role::Nir) if nir.is_none() => nir = Some(c),
+            _ => eprintln!("specfuse-edge: ignoring camera {:?}", c.identity),
+        }
+    }
+    let (Some(vis), Some(nir)) = (vis, nir) else {
+        bail!(
+            "{}: need one VIS and one NIR camera (by model name or serial)",
+            opts.source
+        );
+    };
+    let (vtx, vrx) = bounded::<Frame>(8);
+    let (ntx, nrx) = bounded::<Frame>(8);
+    let (vrec_tx, vrec_rx) = bounded::<Vec<u16>>(8);
+    let (nrec_tx, nrec_rx) = bounded::<Vec<u16>>(8);
+    let last = opts.frames;
+    let (vis_stats, nir_stats, pairs, unpaired_vis, unpaired_nir) = std::thread::scope(|s| -> Result<_> {
+        let vh = s.spawn(move || stream_camera(vis, opts, last, vtx, vrec_rx));
+        let nh = s.spawn(move || stream_camera(nir, opts, last, ntx, nrec_rx));
+        let mut pending: [BTreeMap<u64, Frame>; 2] = [BTreeMap::new(), BTreeMap::new()];
+        let mut pairs = Vec::new();
+        let (mut vopen, mut nopen) = (true, true);
+        let mut write_err = None;
+        while vopen || nopen {
+            crossbeam_channel::select! {
+                recv(vrx) -> m => match m { Ok(f) => { pending[0].insert(f.block_id, f); } Err(_) => vopen = false },
+                recv(nrx) -> m => match m { Ok(f) => { pending[1].insert(f.block_id, f); } Err(_) => nopen = false },
+            }
+            let common: Vec<u64> = pending[0]
+                .keys()
+                .filter(|k| pending[1].contains_key(k))
+                .copied()
+                .collect();
+            for id in common {
+                let v = pending[0].remove(&id).expect("key listed");
+                let n = pending[1].remove(&id).expect("key listed");
+                if (1..=last).contains(&id) && write_err.is_none() {
+                    let frame = id - 1;
+                    let dir = hil_sim::output::frame_dir(&opts.out, frame);
+                    let r = std::fs::create_dir_all(&dir)
+                        .map_err(anyhow::Error::from)
+                        .and_then(|()| write_raw(&dir.join("vis_raw.pgm"), &v))
+                        .and_then(|()| write_raw(&dir.join("nir_raw.pgm"), &n));
+                    match r {
+                        Ok(()) => pairs.push(Pair {
+                            frame,
+                            block_id: id,
+                            vis_timestamp: v.timestamp,
+                            nir_timestamp: n.timestamp,
+                        }),
+                        Err(e) => write_err = Some(e),
+                    }
+                }
+                let _ = vrec_tx.try_send(v.pixels);
+                let _ = nrec_tx.try_send(n.pixels);
+            }
+        }
+        let vs = vh
+            .join()
+            .map_err(|_| anyhow::anyhow!("VIS acquisition thread panicked"))??;
+        let ns = nh
+            .join()
+            .map_err(|_| anyhow::anyhow!("NIR acquisition thread panicked"))??;
+        if let Some(e) = write_err {
+            return Err(e);
+        }
+        Ok((
+            vs,
+            ns,
+            pairs,
+            pending[0].keys().copied().collect(),
+            pending[1].keys().copied().collect(),
+        ))
+    })?;
+    let stats = AcquireStats {
+        source: opts.source.clone(),
+        frames_requested: opts.frames,
+        vis: vis_stats,
+        nir: nir_stats,
+        pairs,
+        unpaired_vis,
+        unpaired_nir,
+        seconds: t0.elapsed().as_secs_f64(),
+    };
+    let json = serde_json::to_string_pretty(&stats)?;
+    specfuse_proto::files::write_atomic(&opts.out.join("stats.json"), json.as_bytes())?;
+    Ok(stats)
+}
+
+fn write_raw(path: &Path, f: &Frame) -> Result<()> {
+    specfuse_proto::files::write_pgm(path, f.width as usize, f.height as usize, 1023, &f.pixels)
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn non_usbip_source_is_a_clear_error() {
+        let e = Source::parse("usb").unwrap_err().to_string();
+        assert!(e.contains("rusb::Context::new()") && e.contains("/dev/bus/usb"), "{e}");
+        assert_eq!(
+            Source::parse("usbip://127.0.0.1:1").unwrap(),
+            Source::Usbip("127.0.0.1:1".into())
+        );
+    }
+
+    #[test]
+    fn genicam_features_follow_pvalue() {
+        let f = Features::parse(&hil_sim::serve::genicam_xml(specfuse_core::pipeline::Camera::Nir)).unwrap();
+        assert_eq!(f.register("Width").unwrap(), (hil_sim::serve::features::WIDTH, 4));
+        assert_eq!(
+            f.register("AcquisitionStart").unwrap().0,
+            hil_sim::serve::features::ACQUISITION_START
+        );
+        assert_eq!(f.enums["PixelFormat"]["Mono10p"], u64::from(PixelFormat::MONO10P.0));
+        assert_eq!(f.register("DeviceSerialNumber").unwrap(), (0x144, 64));
+    }
+
+    #[test]
+    fn assembler_counts_missing_duplicate_and_short() {
+        let px: Vec<u16> = (0..64).collect();
+        let blk = |id| hil_sim::serve::block_transfers(id, 0, PixelFormat::MONO16, 8, 8, &px, 64).unwrap();
+        let mut a = Assembler::new(128, 64);
+        let mut completed = 0;
+        let feed = |a: &mut Assembler, ts: &[Vec<u8>], completed: &mut i32| {
+            for t in ts {
+                if let Assembled::Block { payload, .. } = a.push(t) {
+                    assert_eq!(payload.len(), 128);
+                    *completed += 1;
+                }
+            }
+        };
+        feed(&mut a, &blk(1), &mut completed);
+        // Block 2 lost entirely, block 3 loses a payload piece (short), block 3 again (duplicate leader).
+        let mut b3 = blk(3);
+        b3.remove(1);
+        feed(&mut a, &b3, &mut completed);
+        feed(&mut a, &blk(3), &mut completed);
+        // Block 4 without its leader.
+        feed(&mut a, &blk(4)[1..], &mut completed);
+        feed(&mut a, &blk(5), &mut completed);
+        let c = a.counters;
+        assert_eq!(completed, 3);
+        assert_eq!((c.completed, c.incomplete, c.dropped), (3, 1, 2), "{c:?}");
+        assert_eq!((c.short_payloads, c.duplicate_leaders, c.missing_leaders), (1, 1, 1));
+    }
+}
