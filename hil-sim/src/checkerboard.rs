@@ -51,6 +51,45 @@ pub struct BoardSpec {
     /// Every inner corner stays at least this far (pixels) plus half a square inside
     /// both images.
     pub border_margin_px: f64,
+    /// Longitudinal chromatic aberration of both lenses as seen in the image: each band's
+    /// focal length is `f * (1 + chromatic_focal_per_nm * (centre_nm - 550))` (its nominal
+    /// centre wavelength; `f` of `calibration.toml`). 0 (the default): no aberration.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub chromatic_focal_per_nm: f64,
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
+}
+
+/// Reference wavelength of [`BoardSpec::chromatic_focal_per_nm`], nm.
+pub const CHROMATIC_REFERENCE_NM: f64 = 550.0;
+
+/// Per band of `sensor` the focal-length scale of the scene's lens (all 1 without
+/// chromatic aberration, or for scenes other than the checkerboard).
+pub fn focal_scales(scene: &Scene, sensor: &SensorCalibration) -> Vec<f64> {
+    let k = scene.board.as_ref().map_or(0.0, |b| b.chromatic_focal_per_nm);
+    sensor
+        .band_centres()
+        .iter()
+        .map(|&(nm, _)| {
+            if k == 0.0 || !nm.is_finite() {
+                1.0
+            } else {
+                1.0 + k * (nm - CHROMATIC_REFERENCE_NM)
+            }
+        })
+        .collect()
+}
+
+/// The pixel of the unscaled camera `model` whose ray a band with focal scale `s` sees at
+/// `(x, y)`: scaling fx, fy by `s` (principal point and distortion kept) is the same as
+/// looking up the unscaled model at `c + (x - c) / s`.
+pub fn scaled_pixel(model: &specfuse_core::calib::CameraModel, s: f64, x: f64, y: f64) -> (f64, f64) {
+    if s == 1.0 {
+        return (x, y);
+    }
+    (model.cx + (x - model.cx) / s, model.cy + (y - model.cy) / s)
 }
 
 impl Default for BoardSpec {
@@ -64,6 +103,7 @@ impl Default for BoardSpec {
             max_tilt_deg: 35.0,
             max_roll_deg: 12.0,
             border_margin_px: 16.0,
+            chromatic_focal_per_nm: 0.0,
         }
     }
 }
@@ -79,6 +119,9 @@ impl BoardSpec {
         }
         if !(0.15 <= d0 && d0 <= d1 && d1 <= 0.6) {
             anyhow::bail!("board: distance_range_m must be increasing within 0.15-0.6 m");
+        }
+        if self.chromatic_focal_per_nm.is_nan() || self.chromatic_focal_per_nm.abs() > 1e-3 {
+            anyhow::bail!("board: chromatic_focal_per_nm must be within +-0.001");
         }
         if !(0.0..=60.0).contains(&self.max_tilt_deg) || !(0.0..=45.0).contains(&self.max_roll_deg) {
             anyhow::bail!("board: max_tilt_deg must be within 0-60 and max_roll_deg within 0-45");

@@ -66,6 +66,10 @@ enum Cmd {
         /// Reference data folder (default: shared/data beside the repository).
         #[arg(long)]
         data: Option<PathBuf>,
+        /// Inject a fault, repeatable: e.g. drop-payload:p=0.05, trailer-status:discarded:p=0.02,
+        /// stall:at=block5, disconnect:at=block8, pending-ack:p=0.1, busy:p=0.05 (seeded by --seed).
+        #[arg(long = "fault", value_parser = parse_fault_arg)]
+        faults: Vec<hil_sim::serve::FaultSpec>,
     },
     /// Write a dense reference cube of a scene (400-1000 nm) as the NIR camera sees it.
     Cube {
@@ -127,6 +131,7 @@ fn main() -> Result<()> {
             seed,
             frames_per_acquisition,
             data,
+            faults,
         } => {
             let data = data::locate(data.as_deref())?;
             let mut scene = Scene::resolve(&scene)?;
@@ -134,7 +139,11 @@ fn main() -> Result<()> {
                 scene.seed = s;
             }
             let sim = Simulator::new(&scene, &data)?;
-            let opts = hil_sim::serve::ServeOptions { frames_per_acquisition };
+            let opts = hil_sim::serve::ServeOptions {
+                frames_per_acquisition,
+                faults,
+                seed: scene.seed,
+            };
             hil_sim::serve::serve_forever(sim, &listen, &opts)
         }
         Cmd::Mosaic {
@@ -187,4 +196,8 @@ fn main() -> Result<()> {
             Ok(())
         }
     }
+}
+
+fn parse_fault_arg(s: &str) -> Result<hil_sim::serve::FaultSpec, String> {
+    hil_sim::serve::parse_fault(s).map_err(|e| format!("{e:#}"))
 }

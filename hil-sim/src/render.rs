@@ -564,6 +564,7 @@ impl Simulator {
             Camera::Nir => self.nir_gain_e,
         };
         let mut out = vec![0f32; w * h];
+        let scale = crate::checkerboard::focal_scales(&self.model.scene, &unit.cal);
         par_rows(&mut out, w, |y, row| {
             for (x, o) in row.iter_mut().enumerate() {
                 let band = unit.cal.band_at(x, y);
@@ -572,7 +573,8 @@ impl Simulator {
                     Exposure::Dark => 0.0,
                     Exposure::White => (self.white_irradiance(cam, x as f64, y as f64) * wi) as f32,
                     Exposure::Scene(frame) => {
-                        let (o, d) = cam.ray(x as f64, y as f64);
+                        let (u, v) = crate::checkerboard::scaled_pixel(&cam.model, scale[band], x as f64, y as f64);
+                        let (o, d) = cam.ray(u, v);
                         match self.model.intersect(o, d, frame) {
                             Some(hit) => {
                                 let mix = self.model.material(hit.uv);

@@ -17,7 +17,19 @@
 //! - With `frames_per_acquisition` set, the acquisition ends by itself after that many blocks.
 //!
 //! Virtual clock: block `k` has timestamp `offset + k * 33_333_333` ns (30 frames/s); VIS offset 0, NIR
-//! offset 250 µs (a fixed per-device offset; drift, trigger latency and faults are not modelled yet).
+//! offset 250 µs (a fixed per-device offset; drift and trigger latency are not modelled yet).
+//!
+//! Faults ([`FaultSpec`], `--fault SPEC`, repeatable; [`parse_fault`] documents the syntax) apply to both
+//! cameras, each with its own random stream seeded by `ServeOptions::seed` and the camera. Stream faults
+//! are decided per block, at most one per block (an `at=blockN` spec first, else the first random spec
+//! that fires, in command-line order); `at=blockN` fires once per serve, on the first acquisition that
+//! reaches block N, on both cameras. Stall and disconnect
+//! wait until the host has read everything queued, so they fall between blocks; both discard block N
+//! (a stall halts the endpoint until CLEAR_FEATURE(ENDPOINT_HALT); a disconnect drops the link, and
+//! 0.5 s later the camera re-enumerates with the same serial, acquisition stopped and stream disabled).
+//! Control faults (pending-ack, busy) are drawn per GenCP command by the emulator
+//! ([`specfuse_u3v::emulator::RandomControlFaults`]). Every injection is recorded ([`Injection`],
+//! [`Served::injections`]; control ones in the device's `EmulatorCounters`).
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -26,7 +38,7 @@ use std::time::Duration;
 
 use anyhow::{Context, Result};
 use specfuse_core::pipeline::Camera;
-use specfuse_u3v::emulator::{layout, DeviceIdentity, EmulatedDevice};
+use specfuse_u3v::emulator::{layout, DeviceIdentity, EmulatedDevice, RandomControlFaults};
 use specfuse_u3v::gencp::Status;
 use specfuse_u3v::manifest::FileType;
 use specfuse_u3v::pfnc::{self, PixelFormat};
@@ -35,6 +47,7 @@ use specfuse_u3v::stream::{ImageInfo, Leader, LeaderPayload, Trailer, IMAGE_LEAD
 use specfuse_u3v::usbip_server::{ServedDevice, ServerHandle, UsbipServer};
 
 use crate::render::Simulator;
+use crate::rng::Rng;
 
 /// The SFNC feature registers of an emulated camera (device addresses, u32 little endian each).
 pub mod features {
@@ -62,10 +75,149 @@ pub mod features {
 pub const FRAME_PERIOD_NS: u64 = 33_333_333;
 
 /// `hil-sim serve` options.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, Default)]
 pub struct ServeOptions {
     /// Blocks per acquisition before the device stops by itself (None: until AcquisitionStop).
     pub frames_per_acquisition: Option<u64>,
+    /// Injected faults (none: a fault-free device).
+    pub faults: Vec<FaultSpec>,
+    /// Seed of the fault streams.
+    pub seed: u64,
+}
+
+/// What a fault does.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FaultKind {
+    /// One payload transfer of the block is not sent.
+    DropPayload,
+    /// One payload transfer is sent with only its first half.
+    TruncatePayload,
+    /// The block's leader is not sent.
+    LoseLeader,
+    /// The block's leader is sent twice.
+    DupLeader,
+    /// The trailer carries this status (DATA_DISCARDED or DATA_OVERRUN) instead of SUCCESS.
+    TrailerStatus(Status),
+    /// The stream endpoint halts before the block (the block is discarded).
+    Stall,
+    /// A PENDING_ACK before a command's acknowledge.
+    PendingAck,
+    /// A command answered BUSY, not executed.
+    Busy,
+    /// The device unplugs before the block and re-enumerates 0.5 s later.
+    Disconnect,
+}
+
+/// When a fault fires.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Trigger {
+    /// With this probability per block (stream faults) or per command (control faults).
+    Chance(f64),
+    /// Once, at this block id.
+    AtBlock(u64),
+}
+
+/// One `--fault` spec.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FaultSpec {
+    pub kind: FaultKind,
+    pub trigger: Trigger,
+}
+
+/// Parses a `--fault` spec: `KIND[:ARG]:TRIGGER` with TRIGGER `p=F` (0 <= F <= 1) or `at=blockN` (N >= 1).
+/// Kinds: `drop-payload`, `truncate-payload`, `lose-leader`, `dup-leader`, `trailer-status:discarded`,
+/// `trailer-status:overrun`, `stall`, `disconnect` (block faults: `p=` or `at=`); `pending-ack`, `busy`
+/// (per command: `p=` only).
+pub fn parse_fault(spec: &str) -> Result<FaultSpec> {
+    const KINDS: &str = "drop-payload, truncate-payload, lose-leader, dup-leader, trailer-status:discarded|overrun, \
+                         stall, disconnect (p=F or at=blockN), pending-ack, busy (p=F)";
+    let bad = |why: String| anyhow::anyhow!("--fault {spec:?}: {why} (kinds: {KINDS}; e.g. drop-payload:p=0.05)");
+    let parts: Vec<&str> = spec.trim().split(':').collect();
+    let (name, arg, trig) = match parts.as_slice() {
+        [n, t] => (*n, None, *t),
+        [n, a, t] => (*n, Some(*a), *t),
+        _ => return Err(bad("expected KIND[:ARG]:p=F or KIND:at=blockN".into())),
+    };
+    let kind = match (name, arg) {
+        ("drop-payload", None) => FaultKind::DropPayload,
+        ("truncate-payload", None) => FaultKind::TruncatePayload,
+        ("lose-leader", None) => FaultKind::LoseLeader,
+        ("dup-leader", None) => FaultKind::DupLeader,
+        ("trailer-status", Some("discarded")) => FaultKind::TrailerStatus(Status::DATA_DISCARDED),
+        ("trailer-status", Some("overrun")) => FaultKind::TrailerStatus(Status::DATA_OVERRUN),
+        ("trailer-status", a) => return Err(bad(format!("trailer-status needs discarded or overrun, got {a:?}"))),
+        ("stall", None) => FaultKind::Stall,
+        ("disconnect", None) => FaultKind::Disconnect,
+        ("pending-ack", None) => FaultKind::PendingAck,
+        ("busy", None) => FaultKind::Busy,
+        (n, Some(a)) if !n.is_empty() => return Err(bad(format!("{n} takes no argument, got {a:?}"))),
+        (n, _) => return Err(bad(format!("unknown fault kind {n:?}"))),
+    };
+    let trigger = if let Some(p) = trig.strip_prefix("p=") {
+        let p: f64 = p.parse().map_err(|_| bad(format!("{p:?} is not a probability")))?;
+        if !(0.0..=1.0).contains(&p) {
+            return Err(bad(format!("probability {p} outside 0..=1")));
+        }
+        Trigger::Chance(p)
+    } else if let Some(n) = trig.strip_prefix("at=block") {
+        let n: u64 = n.parse().map_err(|_| bad(format!("{n:?} is not a block number")))?;
+        if n == 0 {
+            return Err(bad("block ids start at 1".into()));
+        }
+        if matches!(kind, FaultKind::PendingAck | FaultKind::Busy) {
+            return Err(bad("pending-ack and busy are drawn per command: use p=F".into()));
+        }
+        Trigger::AtBlock(n)
+    } else {
+        return Err(bad(format!("trigger {trig:?} is neither p=F nor at=blockN")));
+    };
+    Ok(FaultSpec { kind, trigger })
+}
+
+/// One injected stream fault: the acquisition (`generation`, counted from 1 per camera), block and kind.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Injection {
+    pub generation: u64,
+    pub block_id: u64,
+    pub kind: FaultKind,
+}
+
+/// Per-camera fault state of the producer.
+struct FaultPlan {
+    specs: Vec<FaultSpec>,
+    fired: Vec<bool>,
+    rng: Rng,
+    log: Arc<Mutex<Vec<Injection>>>,
+}
+
+impl FaultPlan {
+    /// The stream fault of block `block_id` (draws once per block spec, so the stream is reproducible).
+    /// An `at=blockN` spec wins over the random ones, so both cameras see it at the same block.
+    fn decide(&mut self, block_id: u64) -> Option<FaultKind> {
+        let mut at = None;
+        let mut chance = None;
+        for (i, f) in self.specs.iter().enumerate() {
+            match f.trigger {
+                _ if matches!(f.kind, FaultKind::PendingAck | FaultKind::Busy) => {}
+                Trigger::Chance(p) => {
+                    if self.rng.uniform() < p && chance.is_none() {
+                        chance = Some(f.kind);
+                    }
+                }
+                Trigger::AtBlock(n) => {
+                    if n == block_id && !self.fired[i] && at.is_none() {
+                        self.fired[i] = true;
+                        at = Some(f.kind);
+                    }
+                }
+            }
+        }
+        at.or(chance)
+    }
+}
+
+fn ppm(p: f64) -> u32 {
+    (p * 1e6).round().clamp(0.0, 1e6) as u32
 }
 
 /// Bus ids of the two cameras on the server.
@@ -235,17 +387,66 @@ pub fn block_transfers(
     } else {
         out.extend(payload.chunks(transfer_size).map(<[u8]>::to_vec));
     }
+    out.push(trailer_bytes(block_id, Status::SUCCESS, n as u64, height)?);
+    Ok(out)
+}
+
+/// An image trailer.
+pub fn trailer_bytes(block_id: u64, status: Status, valid_payload_size: u64, height: u32) -> Result<Vec<u8>> {
     let trailer = Trailer {
         block_id,
-        status: Status::SUCCESS,
-        valid_payload_size: n as u64,
+        status,
+        valid_payload_size,
         size_y: Some(height),
         chunk_layout_id: None,
     };
     let mut t = vec![0u8; IMAGE_TRAILER_LEN];
     trailer.encode_into(&mut t)?;
-    out.push(t);
-    Ok(out)
+    Ok(t)
+}
+
+/// Applies a block fault to the block's transfers (leader first, trailer last).
+fn apply_block_fault(kind: FaultKind, t: &mut Vec<Vec<u8>>, block_id: u64, height: u32, rng: &mut Rng) -> Result<()> {
+    let pieces = t.len() - 2;
+    let pick = 1 + (rng.next_u64() % pieces.max(1) as u64) as usize;
+    match kind {
+        FaultKind::DropPayload => {
+            t.remove(pick);
+        }
+        FaultKind::TruncatePayload => {
+            let n = t[pick].len();
+            t[pick].truncate(n / 2);
+        }
+        FaultKind::LoseLeader => {
+            t.remove(0);
+        }
+        FaultKind::DupLeader => {
+            let l = t[0].clone();
+            t.insert(1, l);
+        }
+        FaultKind::TrailerStatus(status) => {
+            let valid: usize = t[1..t.len() - 1].iter().map(Vec::len).sum();
+            let last = t.len() - 1;
+            t[last] = trailer_bytes(block_id, status, valid as u64, height)?;
+        }
+        FaultKind::Stall | FaultKind::Disconnect | FaultKind::PendingAck | FaultKind::Busy => {}
+    }
+    Ok(())
+}
+
+/// The device comes back after an unplug: same identity, acquisition stopped, stream disabled.
+fn reenumerate(d: &mut EmulatedDevice) {
+    d.faults.disconnected = false;
+    d.faults.stream_stalled = false;
+    d.clear_stream_transfers();
+    for a in [
+        features::ACQUISITION_START,
+        features::ACQUISITION_STOP,
+        features::ACQUISITION_ACTIVE,
+    ] {
+        poke_u32(d, a, 0);
+    }
+    poke_u32(d, layout::SIRM_ADDRESS + sirm::SI_CONTROL.offset, 0);
 }
 
 /// Watches one camera's registers and feeds its stream endpoint until `stop`.
@@ -254,6 +455,7 @@ fn producer(
     c: Camera,
     dev: Arc<Mutex<EmulatedDevice>>,
     opts: ServeOptions,
+    mut plan: FaultPlan,
     stop: Arc<AtomicBool>,
 ) {
     let (w, h) = size_of(&sim, c);
@@ -265,22 +467,25 @@ fn producer(
     let mut generation = 0u64;
     let mut k = 0u64;
     let mut per_block = 3usize;
+    // The fault decided for (generation, block id): drawn once, kept while the producer waits.
+    let mut decided: Option<(u64, u64, Option<FaultKind>)> = None;
     while !stop.load(Ordering::Relaxed) {
         let (format, transfer_size, want) = {
             let mut d = dev.lock().unwrap_or_else(|e| e.into_inner());
             let enabled =
                 read_u32(&d, layout::SIRM_ADDRESS + sirm::SI_CONTROL.offset) & sirm::CONTROL_STREAM_ENABLE != 0;
+            // A Stop then a Start written since the last turn: the acquisition restarts.
+            if read_u32(&d, features::ACQUISITION_STOP) != 0 {
+                poke_u32(&mut d, features::ACQUISITION_STOP, 0);
+                d.clear_stream_transfers();
+                active = false;
+            }
             if read_u32(&d, features::ACQUISITION_START) != 0 {
                 poke_u32(&mut d, features::ACQUISITION_START, 0);
                 d.clear_stream_transfers();
                 active = true;
                 generation += 1;
                 k = 0;
-            }
-            if read_u32(&d, features::ACQUISITION_STOP) != 0 {
-                poke_u32(&mut d, features::ACQUISITION_STOP, 0);
-                d.clear_stream_transfers();
-                active = false;
             }
             if !enabled && d.stream_transfers_pending() > 0 {
                 d.clear_stream_transfers();
@@ -304,10 +509,45 @@ fn producer(
             thread::sleep(Duration::from_millis(1));
             continue;
         }
+        let block_id = k + 1;
+        if decided.is_none_or(|(g, b, _)| g != generation || b != block_id) {
+            decided = Some((generation, block_id, plan.decide(block_id)));
+        }
+        let fault = decided.and_then(|d| d.2);
+        if let Some(kind @ (FaultKind::Stall | FaultKind::Disconnect)) = fault {
+            let mut d = dev.lock().unwrap_or_else(|e| e.into_inner());
+            if d.stream_transfers_pending() > 0 {
+                drop(d);
+                thread::sleep(Duration::from_millis(1));
+                continue;
+            }
+            plan.log.lock().unwrap_or_else(|e| e.into_inner()).push(Injection {
+                generation,
+                block_id,
+                kind,
+            });
+            if kind == FaultKind::Stall {
+                d.faults.stream_stalled = true;
+                k += 1;
+                continue;
+            }
+            d.faults.disconnected = true;
+            d.clear_stream_transfers();
+            drop(d);
+            thread::sleep(Duration::from_millis(500));
+            reenumerate(&mut dev.lock().unwrap_or_else(|e| e.into_inner()));
+            active = false;
+            continue;
+        }
         let gen = generation;
         let frame = sim.raw_frame(c, k);
         let ts = offset_ns + k * FRAME_PERIOD_NS;
-        let transfers = match block_transfers(k + 1, ts, format, w, h, &frame.data, transfer_size) {
+        let transfers = match block_transfers(k + 1, ts, format, w, h, &frame.data, transfer_size).and_then(|mut t| {
+            if let Some(kind) = fault {
+                apply_block_fault(kind, &mut t, block_id, h, &mut plan.rng)?;
+            }
+            Ok(t)
+        }) {
             Ok(t) => t,
             Err(e) => {
                 eprintln!("hil-sim serve: {c:?} block {}: {e:#}", k + 1);
@@ -323,6 +563,13 @@ fn producer(
             for t in transfers {
                 d.push_stream_transfer(t);
             }
+            if let Some(kind) = fault {
+                plan.log.lock().unwrap_or_else(|e| e.into_inner()).push(Injection {
+                    generation,
+                    block_id,
+                    kind,
+                });
+            }
             k += 1;
         }
     }
@@ -332,6 +579,7 @@ fn producer(
 pub struct Served {
     pub server: ServerHandle,
     pub devices: Vec<(Camera, Arc<Mutex<EmulatedDevice>>)>,
+    injections: Vec<(Camera, Arc<Mutex<Vec<Injection>>>)>,
     stop: Arc<AtomicBool>,
     producers: Vec<JoinHandle<()>>,
 }
@@ -339,6 +587,38 @@ pub struct Served {
 impl Served {
     pub fn addr(&self) -> std::net::SocketAddr {
         self.server.addr
+    }
+
+    /// The stream faults injected so far into camera `c`'s blocks, in order.
+    pub fn injections(&self, c: Camera) -> Vec<Injection> {
+        self.injections
+            .iter()
+            .filter(|(cam, _)| *cam == c)
+            .flat_map(|(_, l)| l.lock().unwrap_or_else(|e| e.into_inner()).clone())
+            .collect()
+    }
+
+    /// Camera `c`'s emulator counters (commands, injected BUSY and PENDING_ACKs).
+    pub fn emulator_counters(&self, c: Camera) -> specfuse_u3v::emulator::EmulatorCounters {
+        self.devices
+            .iter()
+            .find(|(cam, _)| *cam == c)
+            .map(|(_, d)| d.lock().unwrap_or_else(|e| e.into_inner()).counters)
+            .unwrap_or_default()
+    }
+
+    /// Unplugs camera `c` now and re-enumerates it (same serial) after `gone` (blocks meanwhile).
+    pub fn unplug(&self, c: Camera, gone: Duration) {
+        let Some((_, dev)) = self.devices.iter().find(|(cam, _)| *cam == c) else {
+            return;
+        };
+        {
+            let mut d = dev.lock().unwrap_or_else(|e| e.into_inner());
+            d.faults.disconnected = true;
+            d.clear_stream_transfers();
+        }
+        thread::sleep(gone);
+        reenumerate(&mut dev.lock().unwrap_or_else(|e| e.into_inner()));
     }
 
     /// Stops the producers, then the server (its handle stops it when dropped).
@@ -365,7 +645,27 @@ pub fn start(sim: Simulator, listen: &str, opts: &ServeOptions) -> Result<Served
         .into_iter()
         .enumerate()
     {
-        let d = Arc::new(Mutex::new(emulated_camera(&sim, c)?));
+        let mut dev = emulated_camera(&sim, c)?;
+        let chance = |k: FaultKind| {
+            opts.faults
+                .iter()
+                .filter(|f| f.kind == k)
+                .map(|f| match f.trigger {
+                    Trigger::Chance(p) => p,
+                    Trigger::AtBlock(_) => 0.0,
+                })
+                .fold(0.0, f64::max)
+        };
+        let (busy, pending) = (chance(FaultKind::Busy), chance(FaultKind::PendingAck));
+        if busy > 0.0 || pending > 0.0 {
+            dev.faults.pending_timeout_ms = 200;
+            dev.faults.random = Some(RandomControlFaults {
+                state: Rng::new(&[opts.seed, i as u64, 0xC0_47_20_15]).next_u64(),
+                busy_ppm: ppm(busy),
+                pending_ack_ppm: ppm(pending),
+            });
+        }
+        let d = Arc::new(Mutex::new(dev));
         served.push(ServedDevice::new(busid, 1, 1 + i as u32, Arc::clone(&d)));
         devices.push((c, d));
     }
@@ -374,16 +674,27 @@ pub fn start(sim: Simulator, listen: &str, opts: &ServeOptions) -> Result<Served
         .spawn()
         .context("starting the USB/IP server")?;
     let stop = Arc::new(AtomicBool::new(false));
+    let mut injections = Vec::new();
     let producers = devices
         .iter()
-        .map(|(c, d)| {
+        .enumerate()
+        .map(|(i, (c, d))| {
             let (sim, d, s, o, c) = (Arc::clone(&sim), Arc::clone(d), Arc::clone(&stop), opts.clone(), *c);
-            thread::spawn(move || producer(sim, c, d, o, s))
+            let log = Arc::new(Mutex::new(Vec::new()));
+            injections.push((c, Arc::clone(&log)));
+            let plan = FaultPlan {
+                specs: opts.faults.clone(),
+                fired: vec![false; opts.faults.len()],
+                rng: Rng::new(&[opts.seed, i as u64, 0x5712_EA40]),
+                log,
+            };
+            thread::spawn(move || producer(sim, c, d, o, plan, s))
         })
         .collect();
     Ok(Served {
         server,
         devices,
+        injections,
         stop,
         producers,
     })
@@ -401,5 +712,81 @@ pub fn serve_forever(sim: Simulator, listen: &str, opts: &ServeOptions) -> Resul
     let _ = std::io::stdout().flush();
     loop {
         thread::park();
+    }
+}
+
+#[cfg(test)]
+mod fault_tests {
+    use super::*;
+
+    #[test]
+    fn parses_every_fault_kind() {
+        let f = |s| parse_fault(s).unwrap();
+        assert_eq!(
+            f("drop-payload:p=0.05"),
+            FaultSpec {
+                kind: FaultKind::DropPayload,
+                trigger: Trigger::Chance(0.05)
+            }
+        );
+        assert_eq!(f("truncate-payload:p=0.02").kind, FaultKind::TruncatePayload);
+        assert_eq!(f("lose-leader:p=0.02").kind, FaultKind::LoseLeader);
+        assert_eq!(f("dup-leader:at=block3").trigger, Trigger::AtBlock(3));
+        assert_eq!(
+            f("trailer-status:discarded:p=0.02").kind,
+            FaultKind::TrailerStatus(Status::DATA_DISCARDED)
+        );
+        assert_eq!(
+            f("trailer-status:overrun:p=1").kind,
+            FaultKind::TrailerStatus(Status::DATA_OVERRUN)
+        );
+        assert_eq!(
+            f("stall:at=block5"),
+            FaultSpec {
+                kind: FaultKind::Stall,
+                trigger: Trigger::AtBlock(5)
+            }
+        );
+        assert_eq!(f("pending-ack:p=0.1").kind, FaultKind::PendingAck);
+        assert_eq!(f("busy:p=0.05").kind, FaultKind::Busy);
+        assert_eq!(f("disconnect:at=block8").kind, FaultKind::Disconnect);
+    }
+
+    #[test]
+    fn bad_specs_are_clear_errors() {
+        for (spec, want) in [
+            ("explode:p=0.1", "unknown fault kind"),
+            ("drop-payload:p=1.5", "outside 0..=1"),
+            ("drop-payload:p=x", "not a probability"),
+            ("stall:at=block0", "start at 1"),
+            ("stall:at=5", "neither p=F nor at=blockN"),
+            ("busy:at=block2", "per command"),
+            ("trailer-status:p=0.1", "discarded or overrun"),
+            ("trailer-status:weird:p=0.1", "discarded or overrun"),
+            ("lose-leader:x:p=0.1", "takes no argument"),
+            ("drop-payload", "expected KIND"),
+        ] {
+            let e = format!("{:#}", parse_fault(spec).unwrap_err());
+            assert!(e.contains(want) && e.contains(spec), "{spec}: {e}");
+        }
+    }
+
+    #[test]
+    fn decisions_are_seeded_and_at_fires_once() {
+        let specs = vec![
+            parse_fault("drop-payload:p=0.3").unwrap(),
+            parse_fault("stall:at=block4").unwrap(),
+        ];
+        let plan = |seed| FaultPlan {
+            specs: specs.clone(),
+            fired: vec![false; 2],
+            rng: Rng::new(&[seed, 0, 0x5712_EA40]),
+            log: Arc::default(),
+        };
+        let run = |mut p: FaultPlan| (1..=40).chain(1..=10).map(|b| p.decide(b)).collect::<Vec<_>>();
+        assert_eq!(run(plan(7)), run(plan(7)));
+        let r = run(plan(7));
+        assert_eq!(r.iter().filter(|d| **d == Some(FaultKind::Stall)).count(), 1);
+        assert!(r.iter().filter(|d| **d == Some(FaultKind::DropPayload)).count() > 3);
     }
 }

@@ -11,8 +11,15 @@
 //! stream and start the acquisition. A thread per camera keeps `queue` bulk transfers in flight on a
 //! fixed pool of buffers, assembles leader / payload / trailer into frames ([`Assembler`]) and sends
 //! finished frames to the writer without ever blocking (a full channel drops the frame, counted).
-//! The writer pairs VIS and NIR by block id (block `k + 1` is frame `k`) and writes
+//! The writer pairs VIS and NIR by (epoch, block id) (block `k + 1` is frame `k`) and writes
 //! `OUT/frame_NNNNNN/{vis,nir}_raw.pgm` (16-bit, maxval 1023) and `OUT/stats.json`.
+//!
+//! Recovery, per camera (counters in [`StreamCounters`] and [`ControlStats`]): the assembler resyncs on
+//! missing / duplicate leaders, short payloads and bad trailers; a stall is counted once and cleared
+//! with CLEAR_FEATURE(ENDPOINT_HALT); GenCP BUSY is retried and PENDING_ACKs followed; an unplug
+//! re-opens the same serial and restarts the acquisition in a new epoch ([`Rig`]): frames pair only
+//! within one epoch, and a camera left in an older epoch acquires again in the new one, so pairs are
+//! never merged across a reconnect. Unpaired block ids are listed in stats.json.
 //!
 //! Run files (sensor XMLs, calibration, references): `--run-files DIR` copies them from a
 //! `hil-sim render --frames 0` output (or any recording folder) into OUT, so OUT reads like a
@@ -20,6 +27,7 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicI64, AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
@@ -30,7 +38,9 @@ use specfuse_u3v::pfnc::{self, PixelFormat};
 use specfuse_u3v::registers::{abrm, decode_string, sbrm, sirm, Register};
 use specfuse_u3v::stream::{self, Leader, Trailer, TransferKind};
 use specfuse_u3v::transfer::{alignment_from_si_info, StreamTransfers};
-use specfuse_u3v::transport::{Completion, ControlClient, Endpoint, Transport, TransportError};
+use specfuse_u3v::transport::{
+    Completion, ControlClient, ControlCounters, ControlError, Endpoint, Transport, TransportError,
+};
 use specfuse_u3v::usbip_client::{list_devices, u3v_devices, UsbipTransport};
 
 /// Where the cameras are.
@@ -194,13 +204,77 @@ pub struct StreamCounters {
     pub stalls: u64,
     /// Transfers larger than their buffer.
     pub overflows: u64,
-    /// Reconnects after an unplug (not implemented yet: always 0).
+    /// Reconnects to the same serial after an unplug (each restarts the acquisition at block id 1).
     pub reconnects: u64,
+    /// Stall completions of transfers queued before the clear-halt (part of a counted stall).
+    pub stale_stalls: u64,
+    /// Acquisition restarts to follow the rig into a newer epoch (the other camera reconnected).
+    pub restarts: u64,
+}
+
+/// The connection epochs of the rig's cameras, shared by their acquisition threads. A camera that
+/// reconnects moves the rig to a new epoch; a camera that reaches its last block in an older epoch
+/// restarts its acquisition and acquires again in the rig's epoch, so that the two cameras' block ids
+/// (which restart at 1 on every acquisition) pair again. A camera ends when every camera has finished
+/// in the rig's epoch.
+pub struct Rig {
+    epoch: AtomicU32,
+    finished: Vec<AtomicI64>,
+    busids: Vec<String>,
+}
+
+impl Rig {
+    /// The rig of the cameras at these bus ids.
+    pub fn new(busids: Vec<String>) -> Self {
+        Self {
+            epoch: AtomicU32::new(0),
+            finished: busids.iter().map(|_| AtomicI64::new(-1)).collect(),
+            busids,
+        }
+    }
+}
+
+/// How a stream continues after an unplug or when the rig moved on.
+enum Resume {
+    Restart,
+    Reconnect,
+}
+
+fn is_disconnected(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        matches!(c.downcast_ref::<TransportError>(), Some(TransportError::Disconnected))
+            || matches!(
+                c.downcast_ref::<ControlError>(),
+                Some(ControlError::Transport(TransportError::Disconnected))
+            )
+    })
+}
+
+/// GenCP counters of one camera, summed over its connections (written to stats.json).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+pub struct ControlStats {
+    pub commands: u64,
+    pub pending_acks: u64,
+    pub stale_acks: u64,
+    /// Commands answered BUSY and sent again.
+    pub busy_retries: u64,
+}
+
+impl ControlStats {
+    fn add(&mut self, c: ControlCounters) {
+        self.commands += c.commands;
+        self.pending_acks += c.pending_acks;
+        self.stale_acks += c.stale_acks;
+        self.busy_retries += c.busy_retries;
+    }
 }
 
 /// A finished frame.
 #[derive(Debug)]
 pub struct Frame {
+    /// Connection of the camera the frame came from (0, then +1 per reconnect): frames pair only within
+    /// the same epoch, since every reconnect restarts the acquisition at block id 1.
+    pub epoch: u32,
     pub block_id: u64,
     pub timestamp: u64,
     pub width: u32,
@@ -249,13 +323,28 @@ impl Assembler {
         }
     }
 
+    /// Forgets the stream position (a new acquisition): a block in progress is incomplete.
+    pub fn reset(&mut self) {
+        if let State::InBlock { .. } = std::mem::replace(&mut self.state, State::Idle) {
+            self.counters.incomplete += 1;
+            self.counters.resyncs += 1;
+        }
+        self.last_block_id = None;
+        self.stray = false;
+    }
+
+    /// The block id of the last leader seen.
+    pub fn last_block_id(&self) -> Option<u64> {
+        self.last_block_id
+    }
+
     fn begin(&mut self, leader: Leader) {
-        if let Some(last) = self.last_block_id {
-            if leader.block_id == last {
-                self.counters.duplicate_leaders += 1;
-            } else if leader.block_id > last + 1 {
-                self.counters.dropped += leader.block_id - last - 1;
-            }
+        match self.last_block_id {
+            Some(last) if leader.block_id == last => self.counters.duplicate_leaders += 1,
+            Some(last) if leader.block_id > last + 1 => self.counters.dropped += leader.block_id - last - 1,
+            // An acquisition's block ids start at 0 or 1: a first leader above 1 means earlier blocks were lost.
+            None if leader.block_id > 1 => self.counters.dropped += leader.block_id - 1,
+            _ => {}
         }
         self.last_block_id = Some(leader.block_id);
         self.stray = false;
@@ -279,6 +368,16 @@ impl Assembler {
         };
         if kind == TransferKind::Leader {
             if let Ok(leader) = Leader::decode(data) {
+                // The same leader again before any payload: counted, the block goes on.
+                if let State::InBlock {
+                    leader: cur, got: 0, ..
+                } = &self.state
+                {
+                    if *cur == leader {
+                        self.counters.duplicate_leaders += 1;
+                        return Assembled::Nothing;
+                    }
+                }
                 let out = match std::mem::replace(&mut self.state, State::Idle) {
                     State::InBlock { leader: old, .. } => {
                         // The previous block never got its trailer.
@@ -301,6 +400,10 @@ impl Assembler {
                     self.counters.missing_leaders += 1;
                     self.counters.resyncs += 1;
                     self.stray = true;
+                }
+                // A stray trailer ends the leaderless block: the next stray transfer is another one.
+                if kind == TransferKind::Trailer {
+                    self.stray = false;
                 }
                 Assembled::Nothing
             }
@@ -375,6 +478,8 @@ pub struct CameraHandle {
 }
 
 const CONTROL_TIMEOUT: Duration = Duration::from_secs(2);
+/// A GenCP command answered BUSY is sent again up to this many times.
+const BUSY_RETRIES: u32 = 32;
 
 fn read_string(ctl: &mut ControlClient<UsbipTransport>, r: Register) -> Result<String> {
     let mut b = vec![0u8; r.len as usize];
@@ -388,6 +493,7 @@ impl CameraHandle {
     pub fn open(addr: &str, busid: &str) -> Result<Self> {
         let t = UsbipTransport::import(addr, busid).with_context(|| format!("importing {busid} from {addr}"))?;
         let mut ctl = ControlClient::new(t, CONTROL_TIMEOUT);
+        ctl.set_busy_retries(BUSY_RETRIES);
         let sbrm_address = ctl
             .read_u64(abrm::SBRM_ADDRESS.offset)
             .context("reading SBRM_Address")?;
@@ -632,6 +738,9 @@ pub struct AcquireOptions {
 pub struct CameraStats {
     pub identity: Identity,
     pub counters: StreamCounters,
+    pub control: ControlStats,
+    /// Per connection epoch, the block id of the last leader seen.
+    pub last_block_ids: Vec<Option<u64>>,
     pub width: u32,
     pub height: u32,
     pub pixel_format: String,
@@ -641,6 +750,8 @@ pub struct CameraStats {
 #[derive(Debug, Clone, Serialize)]
 pub struct Pair {
     pub frame: u64,
+    /// Connection epoch of both cameras (0 before any reconnect).
+    pub epoch: u32,
     pub block_id: u64,
     pub vis_timestamp: u64,
     pub nir_timestamp: u64,
@@ -654,31 +765,126 @@ pub struct AcquireStats {
     pub vis: CameraStats,
     pub nir: CameraStats,
     pub pairs: Vec<Pair>,
-    /// Block ids that arrived from only one camera (never merged).
+    /// Block ids that arrived from only one camera, or only in different epochs (never merged).
     pub unpaired_vis: Vec<u64>,
     pub unpaired_nir: Vec<u64>,
     pub seconds: f64,
 }
 
+/// Re-opens the camera with `serial` after an unplug: its old bus id first, then every U3V device of
+/// the source but the rig's other cameras (`skip`, never opened from here), until `deadline`.
+fn reconnect(addr: &str, old: &Identity, skip: &[String], deadline: Instant) -> Result<CameraHandle> {
+    loop {
+        std::thread::sleep(Duration::from_millis(100));
+        if let Ok(c) = CameraHandle::open(addr, &old.busid) {
+            if c.identity.serial == old.serial {
+                return Ok(c);
+            }
+        }
+        if let Ok(list) = list_devices(addr) {
+            for d in u3v_devices(&list) {
+                if d.device.busid == old.busid || skip.contains(&d.device.busid) {
+                    continue;
+                }
+                if let Ok(c) = CameraHandle::open(addr, &d.device.busid) {
+                    if c.identity.serial == old.serial {
+                        return Ok(c);
+                    }
+                }
+            }
+        }
+        if Instant::now() > deadline {
+            bail!("{}: serial {} did not come back at {addr}", old.model, old.serial);
+        }
+    }
+}
+
 /// Streams one camera until block `last_block` has ended or `timeout` passes without progress.
+///
+/// Recovery: a stall is counted once and cleared with CLEAR_FEATURE(ENDPOINT_HALT) (the transfers
+/// queued before the clear complete with stalls too: `stale_stalls`); an unplug (`Disconnected`)
+/// re-opens the same serial ([`reconnect`]), restarts the acquisition and continues with a new epoch;
+/// everything else in the stream is the assembler's resynchronisation.
 fn stream_camera(
     mut cam: CameraHandle,
     opts: &AcquireOptions,
     last_block: u64,
     tx: Sender<Frame>,
     recycle: Receiver<Vec<u16>>,
+    rig: &Rig,
+    me: usize,
 ) -> Result<CameraStats> {
+    let Source::Usbip(addr) = Source::parse(&opts.source)?;
+    let others: Vec<String> = rig
+        .busids
+        .iter()
+        .enumerate()
+        .filter(|&(i, _)| i != me)
+        .map(|(_, b)| b.clone())
+        .collect();
     let (t, width, height) = cam.start(&opts.pixel_format, opts.max_transfer)?;
     let format = PixelFormat(cam.read_feature("PixelFormat")? as u32);
     let buf_len = t.payload_transfer_size.max(t.leader_size).max(t.trailer_size) as usize;
+    let queue = opts.queue.max(2);
     let transport = cam.ctl.transport_mut();
-    for _ in 0..opts.queue.max(2) {
+    for _ in 0..queue {
         transport.stream_submit(vec![0u8; buf_len])?;
     }
+    // Completions come back in submission order: `reaped` is the index of the next one, and stalls of
+    // transfers submitted before `stale_until` belong to a stall already cleared.
+    let (mut submitted, mut reaped, mut stale_until) = (queue as u64, 0u64, 0u64);
     let mut asm = Assembler::new(t.payload_capacity() as usize, t.payload_transfer_size as usize);
+    let mut control = ControlStats::default();
+    let mut epoch = 0u32;
+    let mut last_block_ids = Vec::new();
     let mut last_progress = Instant::now();
     let n = (width * height) as usize;
+    let mut resume: Option<(Resume, Vec<Vec<u8>>)> = None;
     let result = loop {
+        if let Some((mut how, mut pool)) = resume.take() {
+            pool.extend(cam.ctl.transport_mut().stream_cancel_all());
+            let r: Result<()> = loop {
+                match how {
+                    Resume::Reconnect => {
+                        match reconnect(&addr, &cam.identity, &others, Instant::now() + opts.timeout) {
+                            Ok(fresh) => {
+                                control.add(cam.ctl.counters);
+                                cam = fresh;
+                                asm.counters.reconnects += 1;
+                            }
+                            Err(e) => break Err(e),
+                        }
+                    }
+                    Resume::Restart => {
+                        cam.stop();
+                        asm.counters.restarts += 1;
+                    }
+                }
+                match cam.start(&opts.pixel_format, opts.max_transfer) {
+                    Ok((t2, w2, h2)) if t2 == t && (w2, h2) == (width, height) => break Ok(()),
+                    Ok(_) => break Err(anyhow::anyhow!("{}: the stream layout changed", cam.identity.model)),
+                    Err(e) if is_disconnected(&e) => how = Resume::Reconnect,
+                    Err(e) => break Err(e.context("restarting the acquisition")),
+                }
+            };
+            if let Err(e) = r {
+                break Err(e);
+            }
+            let target = (epoch + 1).max(rig.epoch.load(Ordering::SeqCst));
+            rig.epoch.fetch_max(target, Ordering::SeqCst);
+            epoch = target;
+            last_block_ids.push(asm.last_block_id());
+            asm.reset();
+            pool.resize_with(queue, || vec![0u8; buf_len]);
+            pool.truncate(queue);
+            let transport = cam.ctl.transport_mut();
+            for b in pool {
+                transport.stream_submit(b)?;
+            }
+            (submitted, reaped, stale_until) = (queue as u64, 0, 0);
+            last_progress = Instant::now();
+            continue;
+        }
         if last_progress.elapsed() > opts.timeout {
             break Err(anyhow::anyhow!(
                 "{}: no frame for {:?} (counters {:?})",
@@ -688,14 +894,28 @@ fn stream_camera(
             ));
         }
         let transport = cam.ctl.transport_mut();
-        let c: Completion = match transport.stream_reap(Duration::from_millis(200)) {
-            Ok(c) => c,
+        let reap = match transport.stream_reap(Duration::from_millis(200)) {
+            Ok(c) => match c.result {
+                Err(TransportError::Disconnected) => Err(Some(c.buffer)),
+                _ => Ok(c),
+            },
             Err(TransportError::Timeout { .. }) => {
                 asm.counters.timeouts += 1;
                 continue;
             }
+            Err(TransportError::Disconnected) => Err(None),
             Err(e) => break Err(anyhow::Error::new(e).context(format!("{}: stream", cam.identity.model))),
         };
+        let c: Completion = match reap {
+            Ok(c) => c,
+            Err(buffer) => {
+                // Unplugged: keep the pool, find the same serial again, start over (block id 1).
+                resume = Some((Resume::Reconnect, buffer.into_iter().collect()));
+                continue;
+            }
+        };
+        let index = reaped;
+        reaped += 1;
         let mut ended = None;
         match &c.result {
             Ok(()) => match asm.push(&c.buffer[..c.len]) {
@@ -712,6 +932,7 @@ fn stream_camera(
                     });
                     if ok {
                         let f = Frame {
+                            epoch,
                             block_id: leader.block_id,
                             timestamp: info.map_or(0, |i| i.timestamp),
                             width,
@@ -729,10 +950,16 @@ fn stream_camera(
                     ended = Some(leader.block_id);
                 }
             },
+            Err(TransportError::Stall { .. }) if index < stale_until => asm.counters.stale_stalls += 1,
             Err(TransportError::Stall { .. }) => {
                 asm.counters.stalls += 1;
                 asm.fail_current();
-                transport.clear_halt(Endpoint::StreamIn)?;
+                let transport = cam.ctl.transport_mut();
+                match transport.clear_halt(Endpoint::StreamIn) {
+                    Ok(()) => stale_until = submitted,
+                    Err(TransportError::Disconnected) => {}
+                    Err(e) => break Err(anyhow::Error::new(e).context("clearing the stream halt")),
+                }
             }
             Err(TransportError::Overflow { .. }) => {
                 asm.counters.overflows += 1;
@@ -742,16 +969,44 @@ fn stream_camera(
             Err(e) => break Err(anyhow::Error::new(e.clone()).context(format!("{}: stream", cam.identity.model))),
         }
         let transport = cam.ctl.transport_mut();
-        transport.stream_submit(c.buffer)?;
+        match transport.stream_submit(c.buffer) {
+            Ok(()) => submitted += 1,
+            // Seen as a Disconnected completion or reap on the next turn.
+            Err(TransportError::Disconnected) => {}
+            Err(e) => break Err(e.into()),
+        }
         if ended.is_some_and(|b| b >= last_block) {
-            break Ok(());
+            rig.finished[me].store(i64::from(epoch), Ordering::SeqCst);
+            let waited = Instant::now();
+            let behind = loop {
+                let r = rig.epoch.load(Ordering::SeqCst);
+                if r > epoch {
+                    break true;
+                }
+                if rig.finished.iter().all(|f| f.load(Ordering::SeqCst) == i64::from(r))
+                    || waited.elapsed() > opts.timeout
+                {
+                    break false;
+                }
+                std::thread::sleep(Duration::from_millis(5));
+            };
+            if !behind {
+                break Ok(());
+            }
+            resume = Some((Resume::Restart, Vec::new()));
         }
     };
     cam.stop();
+    control.add(cam.ctl.counters);
     result?;
     Ok(CameraStats {
         identity: cam.identity.clone(),
         counters: asm.counters,
+        control,
+        last_block_ids: {
+            last_block_ids.push(asm.last_block_id());
+            last_block_ids
+        },
         width,
         height,
         pixel_format: format.name().unwrap_or("?").to_string(),
@@ -803,26 +1058,32 @@ pub fn acquire(opts: &AcquireOptions) -> Result<AcquireStats> {
     let (vrec_tx, vrec_rx) = bounded::<Vec<u16>>(8);
     let (nrec_tx, nrec_rx) = bounded::<Vec<u16>>(8);
     let last = opts.frames;
+    let rig = Rig::new(vec![vis.identity.busid.clone(), nir.identity.busid.clone()]);
+    let rig = &rig;
     let (vis_stats, nir_stats, pairs, unpaired_vis, unpaired_nir) = std::thread::scope(|s| -> Result<_> {
-        let vh = s.spawn(move || stream_camera(vis, opts, last, vtx, vrec_rx));
-        let nh = s.spawn(move || stream_camera(nir, opts, last, ntx, nrec_rx));
-        let mut pending: [BTreeMap<u64, Frame>; 2] = [BTreeMap::new(), BTreeMap::new()];
-        let mut pairs = Vec::new();
+        let vh = s.spawn(move || stream_camera(vis, opts, last, vtx, vrec_rx, rig, 0));
+        let nh = s.spawn(move || stream_camera(nir, opts, last, ntx, nrec_rx, rig, 1));
+        // Keyed by (epoch, block id): a frame pairs only with the other camera's frame of the same
+        // connection epoch and block id, never across a reconnect.
+        let mut pending: [BTreeMap<(u32, u64), Frame>; 2] = [BTreeMap::new(), BTreeMap::new()];
+        // By frame: a frame acquired again after a reconnect is written again (same bytes), listed once.
+        let mut pairs = BTreeMap::new();
         let (mut vopen, mut nopen) = (true, true);
         let mut write_err = None;
         while vopen || nopen {
             crossbeam_channel::select! {
-                recv(vrx) -> m => match m { Ok(f) => { pending[0].insert(f.block_id, f); } Err(_) => vopen = false },
-                recv(nrx) -> m => match m { Ok(f) => { pending[1].insert(f.block_id, f); } Err(_) => nopen = false },
+                recv(vrx) -> m => match m { Ok(f) => { pending[0].insert((f.epoch, f.block_id), f); } Err(_) => vopen = false },
+                recv(nrx) -> m => match m { Ok(f) => { pending[1].insert((f.epoch, f.block_id), f); } Err(_) => nopen = false },
             }
-            let common: Vec<u64> = pending[0]
+            let common: Vec<(u32, u64)> = pending[0]
                 .keys()
                 .filter(|k| pending[1].contains_key(k))
                 .copied()
                 .collect();
-            for id in common {
-                let v = pending[0].remove(&id).expect("key listed");
-                let n = pending[1].remove(&id).expect("key listed");
+            for key in common {
+                let id = key.1;
+                let v = pending[0].remove(&key).expect("key listed");
+                let n = pending[1].remove(&key).expect("key listed");
                 if (1..=last).contains(&id) && write_err.is_none() {
                     let frame = id - 1;
                     let dir = hil_sim::output::frame_dir(&opts.out, frame);
@@ -831,12 +1092,18 @@ pub fn acquire(opts: &AcquireOptions) -> Result<AcquireStats> {
                         .and_then(|()| write_raw(&dir.join("vis_raw.pgm"), &v))
                         .and_then(|()| write_raw(&dir.join("nir_raw.pgm"), &n));
                     match r {
-                        Ok(()) => pairs.push(Pair {
-                            frame,
-                            block_id: id,
-                            vis_timestamp: v.timestamp,
-                            nir_timestamp: n.timestamp,
-                        }),
+                        Ok(()) => {
+                            pairs.insert(
+                                frame,
+                                Pair {
+                                    frame,
+                                    epoch: key.0,
+                                    block_id: id,
+                                    vis_timestamp: v.timestamp,
+                                    nir_timestamp: n.timestamp,
+                                },
+                            );
+                        }
                         Err(e) => write_err = Some(e),
                     }
                 }
@@ -856,9 +1123,9 @@ pub fn acquire(opts: &AcquireOptions) -> Result<AcquireStats> {
         Ok((
             vs,
             ns,
-            pairs,
-            pending[0].keys().copied().collect(),
-            pending[1].keys().copied().collect(),
+            pairs.into_values().collect(),
+            pending[0].keys().map(|k| k.1).collect(),
+            pending[1].keys().map(|k| k.1).collect(),
         ))
     })?;
     let stats = AcquireStats {

@@ -4,11 +4,19 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use serde_json::json;
+use specfuse_core::calib::CameraModel;
+use specfuse_core::calibrate::band;
 use specfuse_core::calibrate::detect::{detect, DetectOptions};
-use specfuse_core::calibrate::mono::MonoOptions;
+use specfuse_core::calibrate::mono::{MonoOptions, Pose};
 use specfuse_core::calibrate::stereo::{self, CameraViews, StereoOptions};
 use specfuse_core::calibrate::Board;
-use specfuse_core::image::Plane;
+use specfuse_core::demosaic::{demosaic, DemosaicMethod};
+use specfuse_core::image::{Cube, Plane};
+use specfuse_core::pipeline::grey_from_cube;
+use specfuse_core::radiometry::reflectance_from_raw;
+use specfuse_core::sensor::SensorCalibration;
+
+use crate::recording;
 
 /// One view's detected corners.
 type Corners = Vec<nalgebra::Vector2<f64>>;
@@ -17,12 +25,47 @@ type Detected = (Vec<Option<Corners>>, (usize, usize));
 
 #[derive(clap::Args)]
 pub struct CalibrateArgs {
-    /// Left (VIS) images: a glob such as 'calib/left*.png' (JPEG, PNG or PGM), sorted by name.
-    #[arg(long)]
-    left: String,
+    /// Left (VIS) images: a glob such as 'calib/left*.png' (JPEG, PNG or PGM), sorted by name;
+    /// with --left-sensor raw mosaic frames (PGM) instead.
+    #[arg(long, required_unless_present = "run", conflicts_with = "run")]
+    left: Option<String>,
     /// Right (NIR) images, same count and order as --left.
+    #[arg(long, required_unless_present = "run", conflicts_with = "run")]
+    right: Option<String>,
+    /// The left camera's sensor file (XIMEA XML): --left are raw mosaics, white-referenced,
+    /// demosaicked (PPID) and made grey (mean of channel-normalised bands) here.
     #[arg(long)]
-    right: String,
+    left_sensor: Option<PathBuf>,
+    /// The right camera's sensor file (XIMEA XML): --right are raw mosaics.
+    #[arg(long)]
+    right_sensor: Option<PathBuf>,
+    /// Dark and white references (raw PGM) of the left mosaic camera (without them the raw
+    /// values are used as they are).
+    #[arg(long)]
+    left_dark: Option<PathBuf>,
+    #[arg(long)]
+    left_white: Option<PathBuf>,
+    /// Dark and white references (raw PGM) of the right mosaic camera.
+    #[arg(long)]
+    right_dark: Option<PathBuf>,
+    #[arg(long)]
+    right_white: Option<PathBuf>,
+    /// A recording folder (hil-sim render / acquire layout): raw frames
+    /// `frame_*/{vis,nir}_raw.pgm`, sensors `{vis,nir}_sensor.xml`, references
+    /// `{vis,nir}_{dark,white}.pgm`; left is VIS, right NIR.
+    #[arg(long)]
+    run: Option<PathBuf>,
+    /// Per-band calibration of a mosaic camera: `left`, `right`, `both`, `left=SENSOR.xml`,
+    /// `right=SENSOR.xml` or `SENSOR.xml` (the left camera's); repeatable. A sensor given
+    /// here makes that side's frames raw mosaics of it. Each band's own sub-image is
+    /// detected and calibrated with the principal point fixed at the broadband camera's and
+    /// no tangential distortion; results in report.json `per_band`.
+    #[arg(long)]
+    per_band: Vec<String>,
+    /// Per-band: estimate each band's board poses too (the paper's independent per-band
+    /// calibration) instead of holding the broadband camera's poses of the same exposures.
+    #[arg(long)]
+    per_band_free_poses: bool,
     /// Inner corners, COLSxROWS (e.g. 9x6).
     #[arg(long)]
     board: String,
@@ -241,6 +284,336 @@ fn write_residuals_png(path: &Path, board: &Board, s: &stereo::StereoCalibration
     Ok(scale)
 }
 
+/// A raw mosaic camera: its sensor file and (optional) dark and white references.
+struct Mosaic {
+    sensor: SensorCalibration,
+    dark: Option<Vec<u16>>,
+    white: Option<Vec<u16>>,
+}
+
+impl Mosaic {
+    fn new(sensor: &Path, dark: Option<&Path>, white: Option<&Path>) -> Result<Mosaic> {
+        let sensor = recording::read_sensor(sensor)?;
+        let read = |p: Option<&Path>| p.map(|p| recording::read_raw(p, &sensor)).transpose();
+        let (dark, white) = (read(dark)?, read(white)?);
+        Ok(Mosaic { sensor, dark, white })
+    }
+
+    /// Active-area size.
+    fn size(&self) -> (usize, usize) {
+        (self.sensor.filter_area.width, self.sensor.filter_area.height)
+    }
+
+    /// The frame as reflectance (white-referenced; saturated pixels NaN), or as raw values
+    /// over full scale without a white reference (minus the dark one if given).
+    fn reflectance(&self, path: &Path) -> Result<Vec<f32>> {
+        let raw = recording::read_raw(path, &self.sensor)?;
+        let max = (1u32 << self.sensor.bit_depth) - 1;
+        let mut refl = vec![0f32; raw.len()];
+        match (&self.dark, &self.white) {
+            (dark, Some(white)) => {
+                let zeros;
+                let dark = match dark {
+                    Some(d) => d,
+                    None => {
+                        zeros = vec![0u16; raw.len()];
+                        &zeros
+                    }
+                };
+                reflectance_from_raw(&raw, dark, white, max as u16, &mut refl);
+            }
+            (dark, None) => {
+                for (i, (o, &r)) in refl.iter_mut().zip(&raw).enumerate() {
+                    let d = dark.as_ref().map_or(0.0, |d| d[i] as f32);
+                    *o = (r as f32 - d) / max as f32;
+                }
+            }
+        }
+        Ok(refl)
+    }
+
+    /// Grey image as the pipeline makes it: PPID demosaicing, mean of the channel-normalised
+    /// bands ([`grey_from_cube`]); NaN (saturated) as 0.
+    fn grey(&self, path: &Path) -> Result<Plane> {
+        let refl = self.reflectance(path)?;
+        let (w, h) = self.size();
+        let s = &self.sensor;
+        let mut cube = Cube::new(w, h, s.pattern_len());
+        demosaic(
+            DemosaicMethod::Ppid,
+            &refl,
+            w,
+            h,
+            s.pattern_width,
+            s.pattern_height,
+            &mut cube,
+        );
+        let mut grey = Plane::new(w, h);
+        grey_from_cube(&cube, &mut grey);
+        finite_or_zero(&mut grey);
+        Ok(grey)
+    }
+}
+
+fn finite_or_zero(p: &mut Plane) {
+    p.data.iter_mut().filter(|v| !v.is_finite()).for_each(|v| *v = 0.0);
+}
+
+/// One side's frames: image files (grey or colour) or raw mosaics of a sensor.
+struct Input {
+    paths: Vec<PathBuf>,
+    mosaic: Option<Mosaic>,
+    per_band: bool,
+}
+
+impl Input {
+    fn grey(&self, path: &Path) -> Result<Plane> {
+        match &self.mosaic {
+            Some(m) => m.grey(path),
+            None => read_grey(path),
+        }
+    }
+}
+
+/// Both sides' inputs from the arguments (see [`CalibrateArgs`]).
+fn inputs(a: &CalibrateArgs) -> Result<[Input; 2]> {
+    // Per side: per-band requested, sensor given by --per-band.
+    let mut pb: [(bool, Option<PathBuf>); 2] = [(false, None), (false, None)];
+    for v in &a.per_band {
+        let (sides, sensor): (&[usize], Option<&str>) = match v.split_once('=') {
+            Some(("left", p)) => (&[0], Some(p)),
+            Some(("right", p)) => (&[1], Some(p)),
+            _ => match v.as_str() {
+                "left" => (&[0], None),
+                "right" => (&[1], None),
+                "both" => (&[0, 1], None),
+                p => (&[0], Some(p)),
+            },
+        };
+        for &i in sides {
+            pb[i].0 = true;
+            if let Some(p) = sensor {
+                pb[i].1 = Some(PathBuf::from(p));
+            }
+        }
+    }
+    let mut out = Vec::new();
+    for (i, (side, cam)) in [("left", "vis"), ("right", "nir")].into_iter().enumerate() {
+        let (glob, sensor, dark, white) = if i == 0 {
+            (&a.left, &a.left_sensor, &a.left_dark, &a.left_white)
+        } else {
+            (&a.right, &a.right_sensor, &a.right_dark, &a.right_white)
+        };
+        let input = match &a.run {
+            Some(dir) => {
+                let paths: Vec<PathBuf> = recording::frame_dirs(dir)?
+                    .into_iter()
+                    .map(|(_, d)| d.join(format!("{cam}_raw.pgm")))
+                    .collect();
+                if paths.is_empty() {
+                    bail!("{}: no frame_* folders", dir.display());
+                }
+                let f = |n: &str| dir.join(format!("{cam}_{n}"));
+                let sensor = sensor.clone().or(pb[i].1.clone()).unwrap_or(f("sensor.xml"));
+                let dark = dark.clone().unwrap_or(f("dark.pgm"));
+                let white = white.clone().unwrap_or(f("white.pgm"));
+                let opt = |p: PathBuf| p.is_file().then_some(p);
+                let (dark, white) = (opt(dark), opt(white));
+                Input {
+                    paths,
+                    mosaic: Some(Mosaic::new(&sensor, dark.as_deref(), white.as_deref())?),
+                    per_band: pb[i].0,
+                }
+            }
+            None => {
+                let paths = expand(glob.as_deref().context("--left and --right (or --run) are required")?)?;
+                let mosaic = match sensor.clone().or(pb[i].1.clone()) {
+                    Some(s) => Some(Mosaic::new(&s, dark.as_deref(), white.as_deref())?),
+                    None => {
+                        if dark.is_some() || white.is_some() {
+                            bail!("--{side}-dark/--{side}-white need --{side}-sensor (raw mosaic frames)");
+                        }
+                        None
+                    }
+                };
+                if pb[i].0 && mosaic.is_none() {
+                    bail!("--per-band {side} needs the {side} camera's sensor (--{side}-sensor or --per-band {side}=SENSOR.xml)");
+                }
+                Input {
+                    paths,
+                    mosaic,
+                    per_band: pb[i].0,
+                }
+            }
+        };
+        out.push(input);
+    }
+    let right = out.pop().unwrap();
+    let left = out.pop().unwrap();
+    Ok([left, right])
+}
+
+/// One band's calibration (or why it failed).
+struct BandResult {
+    side: &'static str,
+    band: usize,
+    wavelength_nm: f64,
+    fwhm_nm: f64,
+    pixel_pitch_um: f64,
+    broadband_fx: f64,
+    views_detected: usize,
+    frames: usize,
+    fit: std::result::Result<specfuse_core::calibrate::mono::MonoCalibration, String>,
+}
+
+impl BandResult {
+    fn to_json(&self) -> serde_json::Value {
+        let base = json!({
+            "side": self.side, "band": self.band, "wavelength_nm": self.wavelength_nm, "fwhm_nm": self.fwhm_nm,
+            "views_detected": self.views_detected, "frames": self.frames,
+        });
+        let mut v = base.as_object().unwrap().clone();
+        let extra = match &self.fit {
+            Ok(m) => {
+                let c = &m.camera;
+                let mm = self.pixel_pitch_um * 1e-3;
+                json!({
+                    "fx": c.fx, "fy": c.fy, "cx": c.cx, "cy": c.cy,
+                    "f_mm": 0.5 * (c.fx + c.fy) * mm, "fx_mm": c.fx * mm, "fy_mm": c.fy * mm,
+                    "k1": c.dist[0], "k2": c.dist[1], "k3": c.dist[4],
+                    "fx_vs_broadband_percent": (c.fx / self.broadband_fx - 1.0) * 100.0,
+                    "rms_px": m.rms_px, "views_used": m.views.len(),
+                    "std_dev": { "fx": m.std_dev[0], "fy": m.std_dev[1], "k1": m.std_dev[4] },
+                })
+            }
+            Err(e) => json!({ "error": e, "views_used": 0 }),
+        };
+        v.extend(extra.as_object().unwrap().clone());
+        serde_json::Value::Object(v)
+    }
+}
+
+/// What the per-band calibration takes from the broadband one.
+struct BandBase<'a> {
+    /// The broadband single-camera calibration (principal point, start, comparison).
+    camera: &'a CameraModel,
+    /// Per frame the broadband board pose (None: not detected); None: free poses per band.
+    poses: Option<&'a [Option<Pose>]>,
+}
+
+/// Per-band calibration of one mosaic side: every band's sub-image of every frame is
+/// detected; each band is calibrated with the principal point fixed at the broadband
+/// camera's, with the broadband board poses held (or, without them, free).
+fn calibrate_bands(
+    m: &Mosaic,
+    paths: &[PathBuf],
+    side: &'static str,
+    board: &Board,
+    opt: &DetectOptions,
+    base: &BandBase<'_>,
+    mono: &MonoOptions,
+) -> Result<Vec<BandResult>> {
+    let bbc = base.camera;
+    let pp = nalgebra::Vector2::new(bbc.cx, bbc.cy);
+    let broadband_fx = bbc.fx;
+    let obj = board.points();
+    let s = &m.sensor;
+    let (w, h) = m.size();
+    let (pw, ph) = (s.pattern_width, s.pattern_height);
+    let nb = s.pattern_len();
+    // Per band: detected views and the broadband pose of their frame.
+    let mut views: Vec<Vec<Corners>> = vec![Vec::new(); nb];
+    let mut poses: Vec<Vec<Pose>> = vec![Vec::new(); nb];
+    let mut detected = vec![0usize; nb];
+    for (j, p) in paths.iter().enumerate() {
+        let pose = base.poses.map(|ps| ps[j]);
+        if pose == Some(None) {
+            // Held poses: a frame the broadband calibration did not use gives nothing.
+            continue;
+        }
+        let refl = m.reflectance(p)?;
+        for b in 0..nb {
+            let mut sub = band::band_subimage(&refl, w, h, pw, ph, b);
+            finite_or_zero(&mut sub);
+            if let Ok(d) = detect(&sub, board, opt) {
+                detected[b] += 1;
+                let mut c = band::to_sensor(&d.corners, pw, ph, b);
+                if let Some(Some(pose)) = pose {
+                    // The corner order can come out turned by 180 degrees against the
+                    // broadband detection (a symmetric board): match it to the broadband
+                    // projection, and drop a view that matches neither way.
+                    let proj: Vec<_> = obj.iter().filter_map(|x| bbc.project(pose.apply(x))).collect();
+                    let dist = |c: &mut dyn Iterator<Item = &nalgebra::Vector2<f64>>| {
+                        c.zip(&proj).map(|(a, q)| (a - q).norm()).sum::<f64>() / proj.len().max(1) as f64
+                    };
+                    let (fwd, rev) = (dist(&mut c.iter()), dist(&mut c.iter().rev()));
+                    if rev < fwd {
+                        c.reverse();
+                    }
+                    if proj.len() != c.len() || fwd.min(rev) > 0.05 * (w.max(h) as f64) {
+                        continue;
+                    }
+                    poses[b].push(pose);
+                }
+                views[b].push(c);
+            }
+        }
+    }
+    let centres = s.band_centres();
+    Ok(views
+        .iter()
+        .enumerate()
+        .map(|(b, v)| BandResult {
+            side,
+            band: b,
+            wavelength_nm: centres[b].0,
+            fwhm_nm: centres[b].1,
+            pixel_pitch_um: s.pixel_pitch_um,
+            broadband_fx,
+            views_detected: detected[b],
+            frames: paths.len(),
+            fit: match base.poses {
+                Some(_) => band::calibrate_with_poses(board, v, &poses[b], bbc, mono),
+                None => band::calibrate_fixed_pp(board, v, w, h, pp, mono),
+            }
+            .map_err(|e| e.to_string()),
+        })
+        .collect())
+}
+
+fn print_bands(bands: &[BandResult]) {
+    let mut last = "";
+    for b in bands {
+        if b.side != last {
+            last = b.side;
+            println!("per-band ({last}; principal point and tangential terms fixed at the broadband camera's):");
+            println!("  band      nm        fx        fy     f mm   vs bb %       k1   RMS px  views");
+        }
+        match &b.fit {
+            Ok(m) => {
+                let c = &m.camera;
+                println!(
+                    "  {:>4} {:>7.1} {:>9.2} {:>9.2} {:>8.3} {:>+9.3} {:>8.4} {:>8.3} {:>3}/{}",
+                    b.band,
+                    b.wavelength_nm,
+                    c.fx,
+                    c.fy,
+                    0.5 * (c.fx + c.fy) * b.pixel_pitch_um * 1e-3,
+                    (c.fx / b.broadband_fx - 1.0) * 100.0,
+                    c.dist[0],
+                    m.rms_px,
+                    m.views.len(),
+                    b.frames
+                );
+            }
+            Err(e) => println!(
+                "  {:>4} {:>7.1}  failed ({}/{} views detected): {e}",
+                b.band, b.wavelength_nm, b.views_detected, b.frames
+            ),
+        }
+    }
+}
+
 fn parse_board(s: &str, square_mm: f64) -> Result<Board> {
     let (a, b) = s
         .split_once(['x', 'X'])
@@ -254,7 +627,8 @@ fn parse_board(s: &str, square_mm: f64) -> Result<Board> {
 
 pub fn run(a: &CalibrateArgs) -> Result<()> {
     let board = parse_board(&a.board, a.square_mm)?;
-    let (lp, rp) = (expand(&a.left)?, expand(&a.right)?);
+    let [left, right] = inputs(a)?;
+    let (lp, rp) = (&left.paths, &right.paths);
     if lp.len() != rp.len() {
         bail!(
             "--left matches {} images, --right {}; they must pair up",
@@ -263,11 +637,11 @@ pub fn run(a: &CalibrateArgs) -> Result<()> {
         );
     }
     let opt = DetectOptions::default();
-    let det = |paths: &[PathBuf], side: &str| -> Result<Detected> {
+    let det = |input: &Input, side: &str| -> Result<Detected> {
         let mut out = Vec::new();
         let mut size = None;
-        for p in paths {
-            let img = read_grey(p)?;
+        for p in &input.paths {
+            let img = input.grey(p)?;
             match size {
                 None => size = Some((img.width, img.height)),
                 Some(s) if s != (img.width, img.height) => {
@@ -292,8 +666,8 @@ pub fn run(a: &CalibrateArgs) -> Result<()> {
         }
         Ok((out, size.unwrap()))
     };
-    let (lv, ls) = det(&lp, "left")?;
-    let (rv, rs) = det(&rp, "right")?;
+    let (lv, ls) = det(&left, "left")?;
+    let (rv, rs) = det(&right, "right")?;
     let found = |v: &[Option<_>]| v.iter().filter(|x| x.is_some()).count();
     println!(
         "specfuse-edge calibrate: board {}x{} inner corners, {} mm squares; left {}x{}: {}/{} detected, right {}x{}: {}/{} detected",
@@ -345,11 +719,24 @@ pub fn run(a: &CalibrateArgs) -> Result<()> {
             })).collect::<Vec<_>>(),
         })
     };
+    let mut per_band = Vec::new();
+    for (input, side, mono, det) in [(&left, "left", &s.left, &lv), (&right, "right", &s.right, &rv)] {
+        if let Some(m) = input.mosaic.as_ref().filter(|_| input.per_band) {
+            // The broadband camera's board pose of every frame it detected.
+            let mut it = mono.views.iter();
+            let poses: Vec<Option<Pose>> = det.iter().map(|d| d.as_ref().and(it.next()).map(|v| v.pose)).collect();
+            let bb = BandBase {
+                camera: &mono.camera,
+                poses: (!a.per_band_free_poses).then_some(&poses[..]),
+            };
+            per_band.extend(calibrate_bands(m, &input.paths, side, &board, &opt, &bb, &sopt.mono)?);
+        }
+    }
     let v = &s.validation;
     let report = json!({
         "board": { "cols": board.cols, "rows": board.rows, "square_mm": a.square_mm },
-        "left": cam(&s.rig.vis, &s.left, &lp, &lv),
-        "right": cam(&s.rig.nir, &s.right, &rp, &rv),
+        "left": cam(&s.rig.vis, &s.left, lp, &lv),
+        "right": cam(&s.rig.nir, &s.right, rp, &rv),
         "stereo": {
             "rms_px": s.rms_px,
             "baseline_mm": s.baseline_mm(),
@@ -357,11 +744,12 @@ pub fn run(a: &CalibrateArgs) -> Result<()> {
             "convergence_deg": s.convergence_deg(),
             "rotation_right_from_left": s.rig.stereo.rotation_nir_from_vis,
             "translation_right_from_left_mm": s.rig.stereo.translation_nir_from_vis_m.map(|x| x * 1e3),
-            "pairs_used": s.pairs_used.iter().map(|&j| name(&lp, j)).collect::<Vec<_>>(),
-            "pairs_dropped": s.pairs_dropped.iter().map(|&j| name(&lp, j)).collect::<Vec<_>>(),
-            "pairs_flipped": s.pairs_flipped.iter().map(|&j| name(&lp, j)).collect::<Vec<_>>(),
+            "pairs_used": s.pairs_used.iter().map(|&j| name(lp, j)).collect::<Vec<_>>(),
+            "pairs_dropped": s.pairs_dropped.iter().map(|&j| name(lp, j)).collect::<Vec<_>>(),
+            "pairs_flipped": s.pairs_flipped.iter().map(|&j| name(lp, j)).collect::<Vec<_>>(),
         },
         "validation": v,
+        "per_band": per_band.iter().map(|b| b.to_json()).collect::<Vec<_>>(),
     });
     if let Some(r) = &a.report {
         std::fs::write(r, serde_json::to_string_pretty(&report)?)
@@ -409,6 +797,7 @@ pub fn run(a: &CalibrateArgs) -> Result<()> {
         v.planarity_rms_mm,
         v.planarity_max_mm
     );
+    print_bands(&per_band);
     println!(
         "wrote {}{}",
         a.out.display(),

@@ -70,7 +70,7 @@ enum Cmd {
     /// Acquire N frame pairs from the cameras into `frame_NNNNNN/{vis,nir}_raw.pgm` and `stats.json`.
     Acquire(acquire_cmd::AcquireArgs),
     /// Stereo calibration of the rig from checkerboard image pairs (writes calibration TOML and a JSON report).
-    Calibrate(calibrate_cmd::CalibrateArgs),
+    Calibrate(Box<calibrate_cmd::CalibrateArgs>),
     /// Per-stage timings at full sensor size on simulated frames (a table on stdout).
     Bench {
         /// Frame pairs per scene.

@@ -1,6 +1,10 @@
 //! `hil-sim serve` (in-process, USB/IP on 127.0.0.1) read by the `specfuse-edge` binary: `cameras list`
 //! finds both cameras, and `acquire` of N fault-free frames is bit-exact with `hil-sim render`'s N frames
-//! of the same scene and seed (render writes `write_pgm(raw_frame(camera, k))`, maxval 1023).
+//! of the same scene and seed (render writes `write_pgm(raw_frame(camera, k))`, maxval 1023). Under
+//! injected faults (`ServeOptions::faults`, seed overridable with `FAULT_SEED`) the edge's counters
+//! match what the server injected and every frame written is still bit-exact; one camera unplugged
+//! mid-stream makes both re-acquire in a new epoch; and a separate `hil-sim serve` process (the
+//! workspace's `hil-sim` binary, `$SPECFUSE_BIN_DIR` or the test's profile folder) serves 2 frames.
 
 use std::path::Path;
 use std::process::Command;
@@ -31,14 +35,8 @@ fn edge(args: &[&str]) -> String {
 
 fn acquire_matches_render(pixel_format: &str, frames: u64) {
     let seed = 4242;
-    let served = hil_sim::serve::start(
-        simulator(seed),
-        "127.0.0.1:0",
-        &hil_sim::serve::ServeOptions {
-            frames_per_acquisition: None,
-        },
-    )
-    .unwrap();
+    let served =
+        hil_sim::serve::start(simulator(seed), "127.0.0.1:0", &hil_sim::serve::ServeOptions::default()).unwrap();
     let source = format!("usbip://{}", served.addr());
     let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("acquire_{pixel_format}"));
     let _ = std::fs::remove_dir_all(&out);
@@ -101,14 +99,7 @@ fn acquire_mono16_is_bit_exact_with_render() {
 
 #[test]
 fn cameras_list_finds_vis_and_nir() {
-    let served = hil_sim::serve::start(
-        simulator(1),
-        "127.0.0.1:0",
-        &hil_sim::serve::ServeOptions {
-            frames_per_acquisition: None,
-        },
-    )
-    .unwrap();
+    let served = hil_sim::serve::start(simulator(1), "127.0.0.1:0", &hil_sim::serve::ServeOptions::default()).unwrap();
     let out = edge(&["cameras", "list", "--source", &format!("usbip://{}", served.addr())]);
     assert!(out.contains("Some(Vis)") && out.contains("Some(Nir)"), "{out}");
     assert!(out.contains(hil_sim::serve::model_name(Camera::Vis)), "{out}");
@@ -124,4 +115,268 @@ fn non_usbip_source_fails_clearly() {
     assert!(!out.status.success());
     let e = String::from_utf8_lossy(&out.stderr);
     assert!(e.contains("rusb") && e.contains("/dev/bus/usb"), "{e}");
+}
+
+/// What the host must have counted for the faults the server injected into one camera's blocks: a
+/// fault counts where the host read that block (block ids up to the last leader it saw in that
+/// connection epoch; everything before a disconnect was read).
+fn expected_counters(
+    injections: &[hil_sim::serve::Injection],
+    last_block_ids: &[Option<u64>],
+) -> [(&'static str, u64); 9] {
+    use hil_sim::serve::FaultKind as K;
+    let (mut short, mut incomplete, mut trailer, mut dup, mut missing, mut dropped, mut stalls, mut reconnects) =
+        (0, 0, 0, 0, 0, 0, 0, 0);
+    let epochs = last_block_ids.len() as u64;
+    for i in injections {
+        let e = i.generation - 1;
+        let last = last_block_ids.get(e as usize).copied().flatten().unwrap_or(0);
+        let in_range = i.block_id <= last;
+        let read = in_range || e + 1 < epochs;
+        match i.kind {
+            K::DropPayload | K::TruncatePayload if in_range => (short, incomplete) = (short + 1, incomplete + 1),
+            K::TrailerStatus(_) if in_range => (trailer, incomplete) = (trailer + 1, incomplete + 1),
+            K::DupLeader if in_range => dup += 1,
+            K::LoseLeader | K::Stall => {
+                if read {
+                    if i.kind == K::Stall {
+                        stalls += 1;
+                    } else {
+                        missing += 1;
+                    }
+                }
+                if in_range {
+                    dropped += 1;
+                }
+            }
+            K::Disconnect => reconnects += 1,
+            _ => {}
+        }
+    }
+    [
+        ("short_payloads", short),
+        ("incomplete", incomplete),
+        ("trailer_errors", trailer),
+        ("duplicate_leaders", dup),
+        ("missing_leaders", missing),
+        ("resyncs", missing),
+        ("dropped", dropped),
+        ("stalls", stalls),
+        ("reconnects", reconnects),
+    ]
+}
+
+#[test]
+fn acquire_under_faults_counts_them_and_stays_bit_exact() {
+    let seed = std::env::var("FAULT_SEED").map_or(1, |s| s.parse().unwrap());
+    let frames = 10u64;
+    let specs = [
+        "drop-payload:p=0.1",
+        "truncate-payload:p=0.08",
+        "lose-leader:p=0.08",
+        "dup-leader:p=0.08",
+        "trailer-status:discarded:p=0.06",
+        "trailer-status:overrun:p=0.04",
+        "stall:at=block3",
+        "disconnect:at=block6",
+        "pending-ack:p=0.1",
+        "busy:p=0.05",
+    ];
+    let served = hil_sim::serve::start(
+        simulator(seed),
+        "127.0.0.1:0",
+        &hil_sim::serve::ServeOptions {
+            frames_per_acquisition: None,
+            faults: specs.iter().map(|s| hil_sim::serve::parse_fault(s).unwrap()).collect(),
+            seed,
+        },
+    )
+    .unwrap();
+    let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("acquire_faults");
+    let _ = std::fs::remove_dir_all(&out);
+    edge(&[
+        "acquire",
+        "--source",
+        &format!("usbip://{}", served.addr()),
+        "--frames",
+        &frames.to_string(),
+        "--out",
+        out.to_str().unwrap(),
+        "--timeout-s",
+        "30",
+    ]);
+    let stats: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("stats.json")).unwrap()).unwrap();
+    let mut injected_total = 0;
+    for (c, cam) in [(Camera::Vis, "vis"), (Camera::Nir, "nir")] {
+        let inj = served.injections(c);
+        injected_total += inj.len();
+        let last: Vec<Option<u64>> = serde_json::from_value(stats[cam]["last_block_ids"].clone()).unwrap();
+        let got = &stats[cam]["counters"];
+        for (k, want) in expected_counters(&inj, &last) {
+            assert_eq!(got[k].as_u64(), Some(want), "{cam} {k}: injected {inj:?}\n{stats:#}");
+        }
+        let e = served.emulator_counters(c);
+        let ctl = &stats[cam]["control"];
+        assert_eq!(
+            ctl["busy_retries"].as_u64(),
+            Some(e.injected_busy),
+            "{cam}: {e:?} {stats:#}"
+        );
+        assert_eq!(
+            ctl["pending_acks"].as_u64(),
+            Some(e.injected_pending_acks),
+            "{cam}: {e:?} {stats:#}"
+        );
+        assert!(e.injected_busy > 0 && e.injected_pending_acks > 0, "{cam}: {e:?}");
+        eprintln!("{cam}: counters {got} control {ctl} last_block_ids {last:?} injected {inj:?} emulator {e:?}");
+    }
+    served.stop();
+    assert!(injected_total > 6, "the seed should inject several stream faults");
+
+    // Every frame written is bit-exact; the pairs are exactly the frames written.
+    let reference = simulator(seed);
+    let pairs = stats["pairs"].as_array().unwrap();
+    assert!(!pairs.is_empty(), "{stats:#}");
+    let mut written = 0;
+    for k in 0..frames {
+        let dir = hil_sim::output::frame_dir(&out, k);
+        if !dir.exists() {
+            continue;
+        }
+        written += 1;
+        for (c, name) in [(Camera::Vis, "vis"), (Camera::Nir, "nir")] {
+            let f = reference.raw_frame(c, k);
+            let want = specfuse_proto::files::encode_pgm(f.width, f.height, 1023, &f.data);
+            let got = std::fs::read(dir.join(format!("{name}_raw.pgm"))).unwrap();
+            assert!(got == want, "frame {k} {name} differs from render");
+        }
+    }
+    assert_eq!(written, pairs.len(), "{stats:#}");
+}
+
+/// The workspace's binaries: `$SPECFUSE_BIN_DIR`, else the profile folder the tests run from.
+fn bin_dir() -> std::path::PathBuf {
+    if let Some(d) = std::env::var_os("SPECFUSE_BIN_DIR") {
+        return d.into();
+    }
+    let exe = std::env::current_exe().unwrap();
+    exe.parent().and_then(Path::parent).unwrap().to_path_buf()
+}
+
+/// Kills the simulator process however the test ends.
+struct Child(std::process::Child);
+
+impl Drop for Child {
+    fn drop(&mut self) {
+        let _ = self.0.kill();
+        let _ = self.0.wait();
+    }
+}
+
+#[test]
+fn acquire_from_a_separate_hil_sim_process() {
+    use std::io::BufRead as _;
+    let sim = bin_dir().join(format!("hil-sim{}", std::env::consts::EXE_SUFFIX));
+    assert!(
+        sim.exists(),
+        "{} is missing: build it first with `cargo build -p hil-sim --bin hil-sim` (`cargo xtask ci` builds every binary)",
+        sim.display()
+    );
+    let seed = 4242;
+    let mut child = Child(
+        Command::new(&sim)
+            .args(["serve", "--listen", "127.0.0.1:0", "--scene", "colorchecker", "--seed"])
+            .arg(seed.to_string())
+            .args(["--fault", "pending-ack:p=0.2"])
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .unwrap(),
+    );
+    let mut line = String::new();
+    std::io::BufReader::new(child.0.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    let addr = line
+        .strip_prefix("hil-sim serve: listening on ")
+        .and_then(|r| r.split_whitespace().next())
+        .unwrap_or_else(|| panic!("unexpected first line from hil-sim serve: {line:?}"))
+        .to_string();
+    let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("acquire_process");
+    let _ = std::fs::remove_dir_all(&out);
+    edge(&[
+        "acquire",
+        "--source",
+        &format!("usbip://{addr}"),
+        "--frames",
+        "2",
+        "--out",
+        out.to_str().unwrap(),
+        "--timeout-s",
+        "20",
+    ]);
+    drop(child);
+    let reference = simulator(seed);
+    for k in 0..2 {
+        for (c, name) in [(Camera::Vis, "vis"), (Camera::Nir, "nir")] {
+            let f = reference.raw_frame(c, k);
+            let want = specfuse_proto::files::encode_pgm(f.width, f.height, 1023, &f.data);
+            let got = std::fs::read(hil_sim::output::frame_dir(&out, k).join(format!("{name}_raw.pgm"))).unwrap();
+            assert!(got == want, "frame {k} {name} differs from render");
+        }
+    }
+    let stats: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("stats.json")).unwrap()).unwrap();
+    assert_eq!(stats["pairs"].as_array().unwrap().len(), 2, "{stats:#}");
+    assert!(
+        stats["vis"]["control"]["pending_acks"].as_u64().unwrap() > 0,
+        "{stats:#}"
+    );
+}
+
+#[test]
+fn one_camera_unplugged_mid_stream_both_reacquire_and_pair() {
+    let seed = 9;
+    let frames = 4u64;
+    let served =
+        hil_sim::serve::start(simulator(seed), "127.0.0.1:0", &hil_sim::serve::ServeOptions::default()).unwrap();
+    let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("acquire_unplug");
+    let _ = std::fs::remove_dir_all(&out);
+    std::thread::scope(|s| {
+        s.spawn(|| {
+            // Unplug VIS once frame 0 is written.
+            let first = hil_sim::output::frame_dir(&out, 0).join("nir_raw.pgm");
+            let t0 = std::time::Instant::now();
+            while !first.exists() && t0.elapsed() < std::time::Duration::from_secs(30) {
+                std::thread::sleep(std::time::Duration::from_millis(5));
+            }
+            served.unplug(Camera::Vis, std::time::Duration::from_millis(500));
+        });
+        edge(&[
+            "acquire",
+            "--source",
+            &format!("usbip://{}", served.addr()),
+            "--frames",
+            &frames.to_string(),
+            "--out",
+            out.to_str().unwrap(),
+            "--timeout-s",
+            "30",
+        ]);
+    });
+    served.stop();
+    let stats: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("stats.json")).unwrap()).unwrap();
+    assert_eq!(stats["vis"]["counters"]["reconnects"], 1, "{stats:#}");
+    assert_eq!(stats["nir"]["counters"]["reconnects"], 0, "{stats:#}");
+    assert_eq!(stats["nir"]["counters"]["restarts"], 1, "{stats:#}");
+    let pairs = stats["pairs"].as_array().unwrap();
+    assert_eq!(pairs.len() as u64, frames, "{stats:#}");
+    assert!(pairs.iter().all(|p| p["epoch"] == 1), "{stats:#}");
+    let reference = simulator(seed);
+    for k in 0..frames {
+        for (c, name) in [(Camera::Vis, "vis"), (Camera::Nir, "nir")] {
+            let f = reference.raw_frame(c, k);
+            let want = specfuse_proto::files::encode_pgm(f.width, f.height, 1023, &f.data);
+            let got = std::fs::read(hil_sim::output::frame_dir(&out, k).join(format!("{name}_raw.pgm"))).unwrap();
+            assert!(got == want, "frame {k} {name} differs from render");
+        }
+    }
 }

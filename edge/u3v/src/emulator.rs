@@ -131,6 +131,30 @@ pub struct Faults {
     pub stream_stalled: bool,
     /// Every operation fails with `Disconnected`.
     pub disconnected: bool,
+    /// Seeded random control faults, drawn per command (see [`RandomControlFaults`]).
+    pub random: Option<RandomControlFaults>,
+}
+
+/// Per-command random control faults: each command first draws BUSY (answered instead of executed),
+/// else one PENDING_ACK (announcing `Faults::pending_timeout_ms`) before its acknowledge. Probabilities
+/// are in parts per million; the generator is SplitMix64 seeded by `state`, so a run is reproducible.
+/// What was injected is counted in [`EmulatorCounters`].
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RandomControlFaults {
+    pub state: u64,
+    pub busy_ppm: u32,
+    pub pending_ack_ppm: u32,
+}
+
+impl RandomControlFaults {
+    fn draw_ppm(&mut self, ppm: u32) -> bool {
+        self.state = self.state.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.state;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^= z >> 31;
+        ppm > 0 && (z % 1_000_000) < u64::from(ppm)
+    }
 }
 
 /// Counters of the emulated device.
@@ -139,6 +163,10 @@ pub struct EmulatorCounters {
     pub commands: u64,
     /// Command transfers that did not decode; they get no acknowledge (the host times out).
     pub malformed_commands: u64,
+    /// BUSY answers injected by [`Faults::random`].
+    pub injected_busy: u64,
+    /// PENDING_ACKs injected by [`Faults::random`].
+    pub injected_pending_acks: u64,
 }
 
 /// An emulated U3V device.
@@ -339,7 +367,18 @@ impl Transport for EmulatedDevice {
             return Ok(());
         };
         self.counters.commands += 1;
-        for _ in 0..self.faults.pending_acks {
+        let mut extra_pending = 0;
+        if let Some(r) = self.faults.random.as_mut() {
+            let (busy, pending) = (r.busy_ppm, r.pending_ack_ppm);
+            if self.faults.next_status.is_none() && r.draw_ppm(busy) {
+                self.faults.next_status = Some(Status::BUSY);
+                self.counters.injected_busy += 1;
+            } else if r.draw_ppm(pending) {
+                extra_pending = 1;
+                self.counters.injected_pending_acks += 1;
+            }
+        }
+        for _ in 0..self.faults.pending_acks + extra_pending {
             let p = AckPacket {
                 status: Status::SUCCESS,
                 request_id: cmd.request_id,

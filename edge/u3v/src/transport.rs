@@ -113,6 +113,8 @@ pub struct ControlCounters {
     pub pending_acks: u64,
     /// Acknowledges with an old request id, skipped (an answer to an earlier, timed-out command).
     pub stale_acks: u64,
+    /// Commands answered BUSY and sent again (see [`ControlClient::set_busy_retries`]).
+    pub busy_retries: u64,
 }
 
 /// GenCP register access over a [`Transport`]: request ids, PENDING_ACK handling, and splitting long
@@ -124,6 +126,7 @@ pub struct ControlClient<T> {
     max_read: u16,
     max_write: u16,
     ack_buf: Vec<u8>,
+    busy_retries: u32,
     pub counters: ControlCounters,
 }
 
@@ -140,6 +143,7 @@ impl<T: Transport> ControlClient<T> {
             max_read: 0,
             max_write: 0,
             ack_buf: Vec::new(),
+            busy_retries: 0,
             counters: ControlCounters::default(),
         };
         c.set_limits(1024, 1024);
@@ -151,6 +155,12 @@ impl<T: Transport> ControlClient<T> {
         self.max_read = crate::gencp::max_read_count(max_ack_transfer_length).max(1);
         self.max_write = crate::gencp::max_write_len(max_command_transfer_length).max(1);
         self.ack_buf = vec![0u8; crate::gencp::HEADER_LEN + self.max_read.max(4) as usize];
+    }
+
+    /// A command answered BUSY is sent again (new request id, after 1 ms with `std`) up to `n` times; 0 (the
+    /// default) returns the BUSY status to the caller.
+    pub fn set_busy_retries(&mut self, n: u32) {
+        self.busy_retries = n;
     }
 
     pub fn set_response_timeout(&mut self, t: Duration) {
@@ -222,6 +232,28 @@ impl<T: Transport> ControlClient<T> {
         cmd: &CommandPacket<'_>,
         address: u64,
         mut on_ack: impl FnMut(Ack<'_>) -> Result<(), ControlError>,
+    ) -> Result<(), ControlError> {
+        let mut cmd = *cmd;
+        let mut tries = 0u32;
+        loop {
+            match self.transact_once(&cmd, address, &mut on_ack) {
+                Err(ControlError::Status { status, .. }) if status == Status::BUSY && tries < self.busy_retries => {
+                    tries += 1;
+                    self.counters.busy_retries += 1;
+                    #[cfg(feature = "std")]
+                    std::thread::sleep(Duration::from_millis(1));
+                    cmd.request_id = self.ids.next_id();
+                }
+                r => return r,
+            }
+        }
+    }
+
+    fn transact_once(
+        &mut self,
+        cmd: &CommandPacket<'_>,
+        address: u64,
+        on_ack: &mut impl FnMut(Ack<'_>) -> Result<(), ControlError>,
     ) -> Result<(), ControlError> {
         let bytes = cmd.to_vec()?;
         self.counters.commands += 1;

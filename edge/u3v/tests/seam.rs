@@ -196,3 +196,34 @@ fn stream_queue_reuses_buffers_and_reports_overflow_and_stall() {
     );
     assert_eq!(d.stream_cancel_all().len(), 1);
 }
+
+#[test]
+fn random_control_faults_are_counted_and_busy_is_retried() {
+    let mut d = device();
+    d.faults.pending_timeout_ms = 50;
+    d.faults.random = Some(specfuse_u3v::emulator::RandomControlFaults {
+        state: 12345,
+        busy_ppm: 100_000,
+        pending_ack_ppm: 200_000,
+    });
+    let mut c = client(d);
+    // Without retries a BUSY comes back to the caller; with them, every read succeeds.
+    let mut busy_seen = 0;
+    for _ in 0..100 {
+        match c.read_u32(abrm::GENCP_VERSION.offset) {
+            Ok(_) => {}
+            Err(ControlError::Status { status, .. }) if status == Status::BUSY => busy_seen += 1,
+            Err(e) => panic!("{e}"),
+        }
+    }
+    assert!(busy_seen > 0);
+    c.set_busy_retries(16);
+    for _ in 0..300 {
+        c.read_u32(abrm::GENCP_VERSION.offset).unwrap();
+    }
+    let e = c.transport_mut().counters;
+    assert!(e.injected_busy > busy_seen && e.injected_pending_acks > 0, "{e:?}");
+    assert_eq!(c.counters.busy_retries + busy_seen, e.injected_busy);
+    assert_eq!(c.counters.pending_acks, e.injected_pending_acks);
+    assert_eq!(c.counters.commands, e.commands);
+}

@@ -1,5 +1,6 @@
 //! Geometric calibration from checkerboard views (the paper's six steps).
 //!
+//! - [`band`]: per-band sub-images of a mosaic and per-band calibration (fixed principal point).
 //! - [`detect`]: checkerboard corners with sub-pixel refinement and a fixed ordering.
 //! - [`mono`]: single-camera calibration (Zhang initialisation, Levenberg-Marquardt).
 //! - [`stereo`]: stereo extrinsics with joint refinement, output as [`crate::calib::RigCalibration`],
@@ -15,6 +16,7 @@
 //!
 //! Pure: no I/O. Images come in as [`crate::image::Plane`] (any scale; only contrast matters).
 
+pub mod band;
 pub mod detect;
 pub mod lm;
 pub mod mono;
