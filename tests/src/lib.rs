@@ -2,7 +2,9 @@
 //! tests and `cargo xtask bench`. Reads only the files (ENVI, PGM, PFM), like a user's
 //! analysis would.
 
+use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
 
 use specfuse_proto::files::{read_envi, read_pfm, read_pgm, FileError};
 
@@ -175,4 +177,48 @@ pub fn bin_dir() -> PathBuf {
         .and_then(|p| p.parent())
         .map(Path::to_path_buf)
         .expect("target/<profile>")
+}
+
+/// The line `specfuse-edge run` prints once it listens (`edge/app/src/live.rs`).
+pub const LISTENING_PREFIX: &str = "specfuse-edge: listening on ";
+
+/// Starts `specfuse-edge run` on a free loopback port with the in-process simulated
+/// cameras of `scene` for `frames` pairs; returns the process and the address it listens
+/// on. Every stdout line (the address line included) goes to `on_line`, on a thread.
+pub fn spawn_live_edge(
+    edge_bin: &Path,
+    scene: &str,
+    frames: u64,
+    on_line: fn(&str),
+) -> std::io::Result<(Child, String)> {
+    let mut edge = Command::new(edge_bin)
+        .args([
+            "run",
+            "--listen",
+            "127.0.0.1:0",
+            "--source",
+            &format!("sim:{scene}"),
+            "--frames",
+        ])
+        .arg(frames.to_string())
+        .stdout(Stdio::piped())
+        .spawn()?;
+    let mut lines = BufReader::new(edge.stdout.take().expect("piped stdout")).lines();
+    let addr = loop {
+        let Some(line) = lines.next() else {
+            let _ = edge.kill();
+            return Err(std::io::Error::other("specfuse-edge exited before listening"));
+        };
+        let line = line?;
+        on_line(&line);
+        if let Some(a) = line.strip_prefix(LISTENING_PREFIX) {
+            break a.trim().to_string();
+        }
+    };
+    std::thread::spawn(move || {
+        for l in lines.map_while(Result::ok) {
+            on_line(&l);
+        }
+    });
+    Ok((edge, addr))
 }

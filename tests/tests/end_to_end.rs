@@ -2,12 +2,11 @@
 //! (`specfuse-host record`) as real processes on loopback; the host's recording is scored
 //! against `hil-sim render` ground truth of the same scene and seed.
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Command, Stdio};
+use std::process::Command;
 use std::time::{Duration, Instant};
 
-use specfuse_e2e::{bin_dir, score_frame, TOLERANCES};
+use specfuse_e2e::{bin_dir, score_frame, spawn_live_edge, TOLERANCES};
 
 const FRAMES: u64 = 2;
 
@@ -45,27 +44,7 @@ fn wait(child: &mut std::process::Child, what: &str, deadline: Instant) -> std::
 fn run_scene(scene: &str) {
     let work = work_dir(scene);
     let deadline = Instant::now() + Duration::from_secs(600);
-    let mut edge = Command::new(bin("specfuse-edge"))
-        .args([
-            "run",
-            "--listen",
-            "127.0.0.1:0",
-            "--source",
-            &format!("sim:{scene}"),
-            "--frames",
-        ])
-        .arg(FRAMES.to_string())
-        .stdout(Stdio::piped())
-        .spawn()
-        .expect("start specfuse-edge");
-    let mut lines = BufReader::new(edge.stdout.take().unwrap()).lines();
-    let addr = loop {
-        let line = lines.next().expect("edge exited before listening").unwrap();
-        if let Some(a) = line.strip_prefix("specfuse-edge: listening on ") {
-            break a.trim().to_string();
-        }
-    };
-    std::thread::spawn(move || for _ in lines {});
+    let (mut edge, addr) = spawn_live_edge(&bin("specfuse-edge"), scene, FRAMES, |_| {}).expect("start specfuse-edge");
     let host_out = work.join("host");
     let mut host = Command::new(bin("specfuse-host"))
         .args(["record", "--connect", &addr, "--out"])

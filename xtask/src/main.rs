@@ -8,7 +8,6 @@
 //! - `bench`: per-stage milliseconds and frames/s at full sensor size (release build), then
 //!   the criterion demosaicing benchmark (`edge/core/benches/demosaic.rs`).
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 
@@ -84,35 +83,9 @@ fn bin(name: &str, release: bool) -> PathBuf {
 
 /// Edge (live, in-process simulated cameras) and host as processes on loopback.
 fn live(scene: &str, frames: u64, out: &Path) -> Result<()> {
-    let mut edge = Command::new(bin("specfuse-edge", false))
-        .args([
-            "run",
-            "--listen",
-            "127.0.0.1:0",
-            "--source",
-            &format!("sim:{scene}"),
-            "--frames",
-        ])
-        .arg(frames.to_string())
-        .stdout(Stdio::piped())
-        .spawn()
-        .context("starting specfuse-edge")?;
-    let mut lines = BufReader::new(edge.stdout.take().unwrap()).lines();
-    let addr = loop {
-        let Some(line) = lines.next() else {
-            bail!("specfuse-edge exited before listening");
-        };
-        let line = line?;
-        println!("{line}");
-        if let Some(a) = line.strip_prefix("specfuse-edge: listening on ") {
-            break a.trim().to_string();
-        }
-    };
-    let echo = std::thread::spawn(move || {
-        for l in lines.map_while(Result::ok) {
-            println!("{l}");
-        }
-    });
+    let (mut edge, addr) =
+        specfuse_e2e::spawn_live_edge(&bin("specfuse-edge", false), scene, frames, |l| println!("{l}"))
+            .context("starting specfuse-edge run")?;
     let mut host = Command::new(bin("specfuse-host", false));
     host.args(["record", "--connect", &addr, "--out"]).arg(out).args([
         "--frames",
@@ -122,7 +95,6 @@ fn live(scene: &str, frames: u64, out: &Path) -> Result<()> {
     ]);
     run(host, &format!("specfuse-host record --connect {addr}"))?;
     let st = edge.wait()?;
-    let _ = echo.join();
     if !st.success() {
         bail!("specfuse-edge run failed ({st})");
     }

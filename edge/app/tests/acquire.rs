@@ -6,6 +6,9 @@
 //! mid-stream makes both re-acquire in a new epoch; and a separate `hil-sim serve` process (the
 //! workspace's `hil-sim` binary, `$SPECFUSE_BIN_DIR` or the test's profile folder) serves 2 frames.
 
+mod common;
+use common::edge;
+
 use std::path::Path;
 use std::process::Command;
 
@@ -18,19 +21,6 @@ fn simulator(seed: u64) -> Simulator {
     let mut scene = Scene::resolve("colorchecker").unwrap();
     scene.seed = seed;
     Simulator::new(&scene, &data).unwrap()
-}
-
-fn edge(args: &[&str]) -> String {
-    let out = Command::new(env!("CARGO_BIN_EXE_specfuse-edge"))
-        .args(args)
-        .output()
-        .unwrap();
-    let (so, se) = (
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr),
-    );
-    assert!(out.status.success(), "specfuse-edge {args:?} failed:\n{so}\n{se}");
-    so.into_owned()
 }
 
 fn acquire_matches_render(pixel_format: &str, frames: u64) {

@@ -10,8 +10,10 @@
 //! wavelength (`BoardSpec::chromatic_focal_per_nm`, a hook in the renderer) and checks
 //! that per-band calibration measures that change.
 
+mod common;
+use common::edge;
+
 use std::path::{Path, PathBuf};
-use std::process::Command;
 
 use hil_sim::checkerboard::{focal_scales, BoardSpec, CHROMATIC_REFERENCE_NM};
 use hil_sim::render::Simulator;
@@ -35,19 +37,6 @@ fn render(dir: &Path, chromatic: f64) -> Simulator {
         hil_sim::output::write_frame(&sim, dir, k).unwrap();
     }
     sim
-}
-
-fn edge(args: &[&str]) -> String {
-    let out = Command::new(env!("CARGO_BIN_EXE_specfuse-edge"))
-        .args(args)
-        .output()
-        .unwrap();
-    let (so, se) = (
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr),
-    );
-    assert!(out.status.success(), "specfuse-edge {args:?} failed:\n{so}\n{se}");
-    so.into_owned()
 }
 
 fn scratch(name: &str) -> PathBuf {
