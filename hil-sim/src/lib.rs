@@ -3,6 +3,7 @@
 pub mod checkerboard;
 pub mod correction_fit;
 pub mod data;
+pub mod dataset;
 pub mod mosaic;
 pub mod mosaic_io;
 pub mod output;
@@ -12,4 +13,5 @@ pub mod rng;
 pub mod scene;
 pub mod serve;
 pub mod spectra;
+pub mod tone;
 pub mod units;

@@ -92,6 +92,64 @@ enum Cmd {
         #[arg(long)]
         data: Option<PathBuf>,
     },
+    /// Write a training/evaluation dataset for the project's networks as .npy arrays and
+    /// meta.json (see `hil_sim::dataset`).
+    Dataset {
+        /// demosaic (mosaic/cube patches) or stereo (rectified NIR/VIS grey pairs with disparity).
+        #[arg(long, value_enum)]
+        kind: DatasetKind,
+        /// Number of patches (demosaic) or crops (stereo).
+        #[arg(long)]
+        count: usize,
+        /// Demosaic: vis, nir (the simulator's units) or a XIMEA sensor XML file.
+        #[arg(long)]
+        sensor: Option<String>,
+        /// Demosaic: patch side, rounded down to a multiple of the pattern size.
+        #[arg(long)]
+        patch: Option<usize>,
+        /// Demosaic: multiplies the mosaic noise's standard deviation.
+        #[arg(long, default_value_t = 1.0)]
+        noise_scale: f64,
+        /// Stereo: crop size HxW at the output scale, e.g. 256x320.
+        #[arg(long, value_parser = parse_size)]
+        size: Option<(usize, usize)>,
+        /// Stereo: downsampling of the rectified grid (1, 2, 4 or 8).
+        #[arg(long, default_value_t = 1)]
+        scale: usize,
+        /// Stereo: an independent random tone curve on each view of each crop.
+        #[arg(long)]
+        tone_curves: bool,
+        /// Stereo: crops per rendered pair (default: from the crop and grid areas).
+        #[arg(long)]
+        crops_per_render: Option<usize>,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long)]
+        out: PathBuf,
+        /// Reference data folder (default: shared/data beside the repository).
+        #[arg(long)]
+        data: Option<PathBuf>,
+    },
+}
+
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+enum DatasetKind {
+    Demosaic,
+    Stereo,
+}
+
+fn parse_size(s: &str) -> Result<(usize, usize), String> {
+    let (h, w) = s
+        .split_once(['x', 'X'])
+        .ok_or_else(|| format!("size {s:?} is not HxW (e.g. 256x320)"))?;
+    let num = |v: &str| {
+        v.trim()
+            .parse::<usize>()
+            .ok()
+            .filter(|&n| n > 0)
+            .ok_or_else(|| format!("size {s:?}: {v:?} is not a positive integer"))
+    };
+    Ok((num(h)?, num(w)?))
 }
 
 fn main() -> Result<()> {
@@ -192,6 +250,66 @@ fn main() -> Result<()> {
                 c.wavelengths.len(),
                 c.wavelengths[0],
                 c.wavelengths[c.wavelengths.len() - 1]
+            );
+            Ok(())
+        }
+        Cmd::Dataset {
+            kind,
+            count,
+            sensor,
+            patch,
+            noise_scale,
+            size,
+            scale,
+            tone_curves,
+            crops_per_render,
+            seed,
+            out,
+            data,
+        } => {
+            use hil_sim::dataset;
+            let data = data::locate(data.as_deref())?;
+            let t = std::time::Instant::now();
+            let progress = |line: &str| eprintln!("hil-sim dataset: {line}");
+            let lines = match kind {
+                DatasetKind::Demosaic => {
+                    let (Some(sensor), Some(patch)) = (sensor, patch) else {
+                        anyhow::bail!("--kind demosaic needs --sensor (vis, nir or FILE.xml) and --patch");
+                    };
+                    let mut opts = dataset::DemosaicOptions::new(count, patch, seed);
+                    opts.noise_scale = noise_scale;
+                    let set = dataset::demosaic_set(&dataset::SensorChoice::parse(&sensor), &data, &opts, &progress)?;
+                    if set.patch != patch {
+                        eprintln!(
+                            "hil-sim dataset: --patch {patch} rounded down to {} (multiple of the {}x{} pattern)",
+                            set.patch, set.pattern.0, set.pattern.1
+                        );
+                    }
+                    dataset::write_demosaic(&set, &out)?
+                }
+                DatasetKind::Stereo => {
+                    let Some((h, w)) = size else {
+                        anyhow::bail!("--kind stereo needs --size HxW");
+                    };
+                    let mut opts = dataset::StereoOptions::new(count, h, w, scale, seed);
+                    opts.tone_curves = tone_curves;
+                    opts.crops_per_render = crops_per_render;
+                    let set = dataset::stereo_set(&data, &opts, &progress)?;
+                    let (lo, hi, mean) = dataset::disparity_stats(&set.disp);
+                    eprintln!(
+                        "hil-sim dataset: {} renders, disparity {lo:.2}..{hi:.2} (mean {mean:.2}) px at scale {scale}",
+                        set.renders.len()
+                    );
+                    dataset::write_stereo(&set, &out)?
+                }
+            };
+            for l in &lines {
+                println!("hil-sim: wrote {l}");
+            }
+            println!(
+                "hil-sim: dataset in {} ({:.1} s)",
+                out.display(),
+                t.elapsed().as_secs_f64()
             );
             Ok(())
         }

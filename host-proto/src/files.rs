@@ -1,4 +1,5 @@
-//! File formats the project writes and reads: ENVI float32 BSQ cubes, Netpbm PGM, PFM.
+//! File formats the project writes and reads: ENVI float32 BSQ cubes, Netpbm PGM, PFM,
+//! NumPy `.npy` arrays.
 //!
 //! Conventions, fixed here once:
 //! - Images in memory are row-major, top row first, `index = y * width + x`.
@@ -7,6 +8,8 @@
 //!   (little-endian), rows stored bottom to top. In memory channels are interleaved.
 //! - ENVI: `.hdr` text header beside a `.raw` file of little-endian float32 samples in
 //!   band-sequential order (`data[band * lines * samples + y * samples + x]`).
+//! - NPY: NumPy's format version 1.0 (2.0 and 3.0 read too), C order, dtypes `<f4` and
+//!   `|u1`; the header is padded so the data starts at a multiple of 64 bytes.
 
 use std::fmt::Write as _;
 use std::fs;
@@ -467,6 +470,358 @@ pub fn read_envi(hdr: &Path) -> Result<(EnviHeader, Vec<f32>), FileError> {
     Ok((header, data))
 }
 
+// ---------------------------------------------------------------------------------------
+// NPY
+// ---------------------------------------------------------------------------------------
+
+/// The magic string every `.npy` file starts with.
+pub const NPY_MAGIC: &[u8; 6] = b"\x93NUMPY";
+/// Alignment of the data: the preamble (magic, version, length, header) is padded to it.
+const NPY_ALIGN: usize = 64;
+
+/// The samples of an `.npy` array, C order (last axis fastest).
+#[derive(Clone, Debug, PartialEq)]
+pub enum NpyData {
+    /// dtype `<f4` (read also from `>f4`).
+    F32(Vec<f32>),
+    /// dtype `|u1`.
+    U8(Vec<u8>),
+}
+
+impl NpyData {
+    /// Number of samples.
+    pub fn len(&self) -> usize {
+        match self {
+            NpyData::F32(v) => v.len(),
+            NpyData::U8(v) => v.len(),
+        }
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// A NumPy array as read from a `.npy` file.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Npy {
+    /// Shape, outermost axis first (empty for a scalar).
+    pub shape: Vec<usize>,
+    pub data: NpyData,
+}
+
+impl Npy {
+    /// The samples if the dtype is f32.
+    pub fn as_f32(&self) -> Option<&[f32]> {
+        match &self.data {
+            NpyData::F32(v) => Some(v),
+            NpyData::U8(_) => None,
+        }
+    }
+
+    /// The samples if the dtype is u8.
+    pub fn as_u8(&self) -> Option<&[u8]> {
+        match &self.data {
+            NpyData::U8(v) => Some(v),
+            NpyData::F32(_) => None,
+        }
+    }
+}
+
+/// Number of elements of `shape` (1 for a scalar), `None` on overflow.
+fn npy_count(shape: &[usize]) -> Option<usize> {
+    shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d))
+}
+
+/// The version 1.0 preamble (magic, version, header length, padded header dict).
+fn npy_preamble(descr: &str, shape: &[usize]) -> Vec<u8> {
+    let dims = match shape {
+        [] => String::new(),
+        [n] => format!("{n},"),
+        _ => shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", "),
+    };
+    let mut header = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': ({dims}), }}");
+    // magic (6) + version (2) + length (2) + header + '\n' must be a multiple of 64.
+    let unpadded = NPY_MAGIC.len() + 4 + header.len() + 1;
+    header.extend(std::iter::repeat_n(
+        ' ',
+        unpadded.next_multiple_of(NPY_ALIGN) - unpadded,
+    ));
+    header.push('\n');
+    let len = u16::try_from(header.len()).expect("an npy v1.0 header of a shape that fits in memory is short");
+    let mut out = Vec::with_capacity(NPY_MAGIC.len() + 4 + header.len());
+    out.extend_from_slice(NPY_MAGIC);
+    out.extend_from_slice(&[1, 0]);
+    out.extend_from_slice(&len.to_le_bytes());
+    out.extend_from_slice(header.as_bytes());
+    out
+}
+
+fn check_npy_len(shape: &[usize], len: usize) -> Result<(), String> {
+    match npy_count(shape) {
+        Some(n) if n == len => Ok(()),
+        Some(n) => Err(format!("shape {shape:?} has {n} elements, data has {len}")),
+        None => Err(format!("shape {shape:?} overflows")),
+    }
+}
+
+/// Encodes an f32 array (`<f4`, C order). Panics if `data.len()` is not the product of `shape`.
+pub fn encode_npy_f32(shape: &[usize], data: &[f32]) -> Vec<u8> {
+    if let Err(e) = check_npy_len(shape, data.len()) {
+        panic!("encode_npy_f32: {e}");
+    }
+    let mut out = npy_preamble("<f4", shape);
+    out.reserve(4 * data.len());
+    for v in data {
+        out.extend_from_slice(&v.to_le_bytes());
+    }
+    out
+}
+
+/// Encodes a u8 array (`|u1`, C order). Panics if `data.len()` is not the product of `shape`.
+pub fn encode_npy_u8(shape: &[usize], data: &[u8]) -> Vec<u8> {
+    if let Err(e) = check_npy_len(shape, data.len()) {
+        panic!("encode_npy_u8: {e}");
+    }
+    let mut out = npy_preamble("|u1", shape);
+    out.extend_from_slice(data);
+    out
+}
+
+/// Writes an f32 `.npy` file atomically (see [`encode_npy_f32`]).
+pub fn write_npy_f32(path: &Path, shape: &[usize], data: &[f32]) -> Result<(), FileError> {
+    check_npy_len(shape, data.len()).map_err(|w| fmt_err(path, w))?;
+    write_atomic(path, &encode_npy_f32(shape, data))
+}
+
+/// Writes a u8 `.npy` file atomically (see [`encode_npy_u8`]).
+pub fn write_npy_u8(path: &Path, shape: &[usize], data: &[u8]) -> Result<(), FileError> {
+    check_npy_len(shape, data.len()).map_err(|w| fmt_err(path, w))?;
+    write_atomic(path, &encode_npy_u8(shape, data))
+}
+
+/// Reads an `.npy` file (`<f4`, `>f4` or `|u1`, C order; format versions 1.0, 2.0, 3.0).
+pub fn read_npy(path: &Path) -> Result<Npy, FileError> {
+    let bytes = fs::read(path).map_err(io_err(path))?;
+    decode_npy(&bytes).map_err(|what| fmt_err(path, what))
+}
+
+/// A value of the header dict.
+#[derive(Debug, PartialEq)]
+enum PyValue {
+    Str(String),
+    Bool(bool),
+    Tuple(Vec<usize>),
+}
+
+/// Parses the Python dict literal of an `.npy` header (string keys; string, bool and
+/// tuple-of-int values; trailing commas allowed).
+fn parse_npy_dict(text: &str) -> Result<Vec<(String, PyValue)>, String> {
+    let b = text.as_bytes();
+    let mut i = 0;
+    let skip_ws = |i: &mut usize| {
+        while *i < b.len() && b[*i].is_ascii_whitespace() {
+            *i += 1;
+        }
+    };
+    let string = |i: &mut usize| -> Result<String, String> {
+        let q = b[*i];
+        let start = *i + 1;
+        let end = b[start..]
+            .iter()
+            .position(|&c| c == q)
+            .ok_or("unterminated string in header")?;
+        *i = start + end + 1;
+        Ok(text[start..start + end].to_string())
+    };
+    skip_ws(&mut i);
+    if b.get(i) != Some(&b'{') {
+        return Err("header is not a dict (no '{')".into());
+    }
+    i += 1;
+    let mut out = Vec::new();
+    loop {
+        skip_ws(&mut i);
+        match b.get(i) {
+            Some(b'}') => {
+                i += 1;
+                break;
+            }
+            Some(b'\'' | b'"') => {}
+            _ => return Err("header dict: expected a quoted key or '}'".into()),
+        }
+        let key = string(&mut i)?;
+        skip_ws(&mut i);
+        if b.get(i) != Some(&b':') {
+            return Err(format!("header dict: no ':' after key {key:?}"));
+        }
+        i += 1;
+        skip_ws(&mut i);
+        let value = match b.get(i) {
+            Some(b'\'' | b'"') => PyValue::Str(string(&mut i)?),
+            Some(b'(') => {
+                i += 1;
+                let mut dims = Vec::new();
+                loop {
+                    skip_ws(&mut i);
+                    if b.get(i) == Some(&b')') {
+                        i += 1;
+                        break;
+                    }
+                    let start = i;
+                    while i < b.len() && b[i].is_ascii_digit() {
+                        i += 1;
+                    }
+                    let d: usize = text[start..i]
+                        .parse()
+                        .map_err(|_| format!("header dict: bad dimension in {key:?}"))?;
+                    // Python 2 wrote long integers with an `L` suffix.
+                    if b.get(i) == Some(&b'L') {
+                        i += 1;
+                    }
+                    dims.push(d);
+                    skip_ws(&mut i);
+                    match b.get(i) {
+                        Some(b',') => i += 1,
+                        Some(b')') => {}
+                        _ => return Err(format!("header dict: bad tuple for {key:?}")),
+                    }
+                }
+                PyValue::Tuple(dims)
+            }
+            _ if text[i..].starts_with("True") => {
+                i += 4;
+                PyValue::Bool(true)
+            }
+            _ if text[i..].starts_with("False") => {
+                i += 5;
+                PyValue::Bool(false)
+            }
+            _ => return Err(format!("header dict: unsupported value for {key:?}")),
+        };
+        out.push((key, value));
+        skip_ws(&mut i);
+        match b.get(i) {
+            Some(b',') => i += 1,
+            Some(b'}') => {}
+            _ => return Err("header dict: expected ',' or '}'".into()),
+        }
+    }
+    skip_ws(&mut i);
+    if i != b.len() {
+        return Err("header: text after the dict".into());
+    }
+    Ok(out)
+}
+
+/// Parses an `.npy` file from memory.
+pub fn decode_npy(bytes: &[u8]) -> Result<Npy, String> {
+    if bytes.len() < NPY_MAGIC.len() + 2 || &bytes[..NPY_MAGIC.len()] != NPY_MAGIC {
+        return Err("not an .npy file (bad magic, expected \\x93NUMPY)".into());
+    }
+    let (major, minor) = (bytes[6], bytes[7]);
+    let (len_size, utf8) = match major {
+        1 => (2, false),
+        2 => (4, false),
+        3 => (4, true),
+        _ => {
+            return Err(format!(
+                "unsupported .npy format version {major}.{minor} (known: 1.0, 2.0, 3.0)"
+            ))
+        }
+    };
+    let start = 8 + len_size;
+    if bytes.len() < start {
+        return Err("truncated: the header length is missing".into());
+    }
+    let header_len = if len_size == 2 {
+        u16::from_le_bytes([bytes[8], bytes[9]]) as usize
+    } else {
+        u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize
+    };
+    let data_start = start
+        .checked_add(header_len)
+        .filter(|&e| e <= bytes.len())
+        .ok_or_else(|| {
+            format!(
+                "truncated: header of {header_len} bytes, file has {} after the preamble",
+                bytes.len() - start
+            )
+        })?;
+    let header = &bytes[start..data_start];
+    let text = if utf8 {
+        std::str::from_utf8(header).map_err(|_| "header is not UTF-8".to_string())?
+    } else {
+        if !header.is_ascii() {
+            return Err("header is not ASCII".into());
+        }
+        std::str::from_utf8(header).expect("ASCII is UTF-8")
+    };
+    let dict = parse_npy_dict(text)?;
+    let get = |k: &str| dict.iter().find(|(key, _)| key == k).map(|(_, v)| v);
+    if let Some((k, _)) = dict
+        .iter()
+        .find(|(k, _)| !["descr", "fortran_order", "shape"].contains(&k.as_str()))
+    {
+        return Err(format!("header has an unknown key {k:?}"));
+    }
+    let descr = match get("descr") {
+        Some(PyValue::Str(s)) => s.as_str(),
+        Some(_) => return Err("header: 'descr' is not a string".into()),
+        None => return Err("header has no 'descr'".into()),
+    };
+    match get("fortran_order") {
+        Some(PyValue::Bool(false)) => {}
+        Some(PyValue::Bool(true)) => return Err("Fortran-order arrays are not supported (write C order)".into()),
+        Some(_) => return Err("header: 'fortran_order' is not a bool".into()),
+        None => return Err("header has no 'fortran_order'".into()),
+    }
+    let shape = match get("shape") {
+        Some(PyValue::Tuple(s)) => s.clone(),
+        Some(_) => return Err("header: 'shape' is not a tuple".into()),
+        None => return Err("header has no 'shape'".into()),
+    };
+    let item = match descr {
+        "<f4" | ">f4" => 4,
+        "|u1" | "<u1" | ">u1" | "=u1" | "u1" => 1,
+        d => return Err(format!("unsupported dtype {d:?} (known: <f4, |u1)")),
+    };
+    let count = npy_count(&shape).ok_or_else(|| format!("shape {shape:?} overflows"))?;
+    let body = &bytes[data_start..];
+    let need = count
+        .checked_mul(item)
+        .ok_or_else(|| format!("shape {shape:?} overflows"))?;
+    if body.len() != need {
+        return Err(format!(
+            "{}: shape {shape:?} of {descr} needs {need} data bytes, file has {}",
+            if body.len() < need {
+                "truncated"
+            } else {
+                "size mismatch"
+            },
+            body.len()
+        ));
+    }
+    let data = if item == 1 {
+        NpyData::U8(body.to_vec())
+    } else {
+        let big = descr.starts_with('>');
+        NpyData::F32(
+            body.chunks_exact(4)
+                .map(|c| {
+                    let b = [c[0], c[1], c[2], c[3]];
+                    if big {
+                        f32::from_be_bytes(b)
+                    } else {
+                        f32::from_le_bytes(b)
+                    }
+                })
+                .collect(),
+        )
+    };
+    Ok(Npy { shape, data })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -552,5 +907,120 @@ mod tests {
         assert!(e.contains("bad.raw") && e.contains("truncated"), "{e}");
         fs::write(&hdr, "ENVI\nsamples = x\n").unwrap();
         assert!(read_envi(&hdr).unwrap_err().to_string().contains("\"samples\""));
+    }
+
+    /// `{'descr': '<f4', 'fortran_order': False, 'shape': (2,), }` is 57 characters; the
+    /// preamble 10 + 57 + '\n' rounds up to 128, so 60 spaces, header length 118 (0x76).
+    #[test]
+    fn npy_golden_bytes_1d_f32() {
+        let mut want = b"\x93NUMPY\x01\x00\x76\x00".to_vec();
+        want.extend_from_slice(b"{'descr': '<f4', 'fortran_order': False, 'shape': (2,), }");
+        want.extend_from_slice(&[b' '; 60]);
+        want.push(b'\n');
+        want.extend_from_slice(&[0x00, 0x00, 0x80, 0x3f, 0x00, 0x00, 0x00, 0x40]); // 1.0, 2.0
+        assert_eq!(want.len(), 128 + 8);
+        assert_eq!(encode_npy_f32(&[2], &[1.0, 2.0]), want);
+        let a = decode_npy(&want).unwrap();
+        assert_eq!(a.shape, vec![2]);
+        assert_eq!(a.data, NpyData::F32(vec![1.0, 2.0]));
+    }
+
+    /// `{'descr': '|u1', 'fortran_order': False, 'shape': (2, 3), }` is 59 characters: 58
+    /// spaces to 128 bytes.
+    #[test]
+    fn npy_golden_bytes_2d_u8() {
+        let mut want = b"\x93NUMPY\x01\x00\x76\x00".to_vec();
+        want.extend_from_slice(b"{'descr': '|u1', 'fortran_order': False, 'shape': (2, 3), }");
+        want.extend_from_slice(&[b' '; 58]);
+        want.push(b'\n');
+        want.extend_from_slice(&[1, 2, 3, 4, 5, 6]);
+        assert_eq!(encode_npy_u8(&[2, 3], &[1, 2, 3, 4, 5, 6]), want);
+        let a = decode_npy(&want).unwrap();
+        assert_eq!(
+            (a.shape.clone(), a.as_u8().unwrap()),
+            (vec![2, 3], &[1u8, 2, 3, 4, 5, 6][..])
+        );
+    }
+
+    #[test]
+    fn npy_roundtrip_shapes_and_files() {
+        for shape in [vec![], vec![0], vec![5], vec![2, 1, 3, 4], vec![1, 1, 1, 1, 7]] {
+            let n: usize = shape.iter().product();
+            let f: Vec<f32> = (0..n).map(|i| i as f32 * 0.25 - 1.0).collect();
+            let u: Vec<u8> = (0..n).map(|i| (i * 37) as u8).collect();
+            for (bytes, item) in [(encode_npy_f32(&shape, &f), 4), (encode_npy_u8(&shape, &u), 1)] {
+                let preamble = bytes.len() - item * n;
+                assert_eq!(preamble % 64, 0, "shape {shape:?}");
+                assert_eq!(bytes[preamble - 1], b'\n');
+            }
+            assert_eq!(
+                decode_npy(&encode_npy_f32(&shape, &f)).unwrap(),
+                Npy {
+                    shape: shape.clone(),
+                    data: NpyData::F32(f)
+                }
+            );
+            assert_eq!(
+                decode_npy(&encode_npy_u8(&shape, &u)).unwrap(),
+                Npy {
+                    shape,
+                    data: NpyData::U8(u)
+                }
+            );
+        }
+        let p = tmp("a.npy");
+        write_npy_f32(&p, &[2, 2], &[1.0, f32::NAN, -0.0, 3.5]).unwrap();
+        let a = read_npy(&p).unwrap();
+        let v = a.as_f32().unwrap();
+        assert!(v[1].is_nan() && v[0] == 1.0 && v[3] == 3.5 && v[2].is_sign_negative());
+        let e = write_npy_u8(&p, &[3], &[1, 2]).unwrap_err().to_string();
+        assert!(e.contains("a.npy") && e.contains("3 elements"), "{e}");
+        // A header numpy 2.x might write: version 2.0, extra spaces, big-endian floats.
+        let dict = b"{ 'shape' : ( 1 , ) , 'descr':'>f4','fortran_order':False}";
+        let mut v2 = b"\x93NUMPY\x02\x00".to_vec();
+        v2.extend_from_slice(&(dict.len() as u32 + 1).to_le_bytes());
+        v2.extend_from_slice(dict);
+        v2.push(b'\n');
+        v2.extend_from_slice(&2.5f32.to_be_bytes());
+        assert_eq!(decode_npy(&v2).unwrap().data, NpyData::F32(vec![2.5]));
+    }
+
+    #[test]
+    fn npy_rejects_bad_files_without_panicking() {
+        let good = encode_npy_f32(&[2, 3], &[0.5; 6]);
+        for cut in 0..good.len() {
+            assert!(decode_npy(&good[..cut]).is_err(), "truncated at {cut} must fail");
+        }
+        let mut extra = good.clone();
+        extra.push(0);
+        assert!(decode_npy(&extra).unwrap_err().contains("size mismatch"));
+        let with_header = |h: &str| {
+            let mut b = b"\x93NUMPY\x01\x00".to_vec();
+            b.extend_from_slice(&(h.len() as u16).to_le_bytes());
+            b.extend_from_slice(h.as_bytes());
+            b.extend_from_slice(&[0u8; 8]);
+            b
+        };
+        let err = |h: &str| decode_npy(&with_header(h)).unwrap_err();
+        assert!(err("{'descr': '<f4', 'fortran_order': True, 'shape': (2,), }\n").contains("Fortran"));
+        assert!(err("{'descr': '<f8', 'fortran_order': False, 'shape': (1,), }\n").contains("dtype"));
+        assert!(err("{'descr': '<f4', 'fortran_order': False, 'shape': (3,), }\n").contains("truncated"));
+        assert!(err("{'descr': '<f4', 'fortran_order': False}\n").contains("shape"));
+        assert!(err("{'descr': '<f4', 'fortran_order': False, 'shape': (2,), 'x': 1}\n").contains("unsupported value"));
+        assert!(err("{'descr': '<f4', 'fortran_order': False, 'shape': (-2,), }\n").contains("dimension"));
+        assert!(err("{'descr': '<f4', 'fortran_order': False, 'shape': (2,) ").contains("expected"));
+        assert!(err("['descr']\n").contains("dict"));
+        let mut bad = good.clone();
+        bad[1] = b'X';
+        assert!(decode_npy(&bad).unwrap_err().contains("magic"));
+        let mut v9 = good.clone();
+        v9[6] = 9;
+        assert!(decode_npy(&v9).unwrap_err().contains("version"));
+        let huge =
+            with_header("{'descr': '<f4', 'fortran_order': False, 'shape': (4294967296, 4294967296, 4294967296), }");
+        assert!(decode_npy(&huge).unwrap_err().contains("overflows"));
+        let p = tmp("bad.npy");
+        fs::write(&p, &good[..20]).unwrap();
+        assert!(read_npy(&p).unwrap_err().to_string().contains("bad.npy"));
     }
 }

@@ -1,12 +1,16 @@
 //! `cargo xtask <setup|demo|ci|bench>`: the project's habits as commands.
 //!
 //! - `setup`: the project-local Python venv (`.cache/venv`) with numpy and spectral for the
-//!   independent format checks in `../shared/tools`; idempotent.
+//!   independent format checks in `../shared/tools`, and the onnxruntime wheel whose
+//!   `libonnxruntime.so` the edge loads for its networks; idempotent.
 //! - `demo`: the main job on simulated cameras: edge and host as processes on loopback,
 //!   scored against the simulator's ground truth; prints where the results are.
 //! - `ci`: what `.ci/run` runs: format, lints, build, all tests, independent checks.
 //! - `bench`: per-stage milliseconds and frames/s at full sensor size (release build), then
 //!   the criterion demosaicing benchmark (`edge/core/benches/demosaic.rs`).
+//! - `bench-nn`: the networks next to the classic methods and OpenCV SGBM, in one run
+//!   (held-out simulated scenes and pairs, Middlebury with tone curves), then the
+//!   pipeline with each disparity method.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -43,13 +47,14 @@ fn shared_tools() -> Result<PathBuf> {
     Ok(p.canonicalize()?)
 }
 
-/// The project-local venv with numpy + spectral (installed from PyPI by name).
+/// The project-local venv with numpy, spectral and onnxruntime (installed from PyPI by
+/// name); the edge finds `libonnxruntime.so` in it.
 fn setup() -> Result<PathBuf> {
     let venv = root().join(".cache/venv");
     let py = venv.join("bin/python");
     let ok = |py: &Path| {
         Command::new(py)
-            .args(["-c", "import numpy, spectral"])
+            .args(["-c", "import numpy, spectral, onnxruntime"])
             .stderr(Stdio::null())
             .status()
             .map(|s| s.success())
@@ -64,10 +69,10 @@ fn setup() -> Result<PathBuf> {
     let mut c = Command::new(&py);
     c.args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check", "-r"])
         .arg(root().join("xtask/requirements-check.txt"));
-    run(c, "installing numpy and spectral into .cache/venv")?;
+    run(c, "installing numpy, spectral and onnxruntime into .cache/venv")?;
     if !ok(&py) {
         bail!(
-            "{} cannot import numpy and spectral after installing them",
+            "{} cannot import numpy, spectral and onnxruntime after installing them",
             py.display()
         );
     }
@@ -208,6 +213,99 @@ fn bench() -> Result<()> {
     run(c, "cargo bench -p specfuse-core --bench demosaic")
 }
 
+/// The bench-only venv with OpenCV (SGBM reference): `.cache/bench-venv`.
+fn bench_venv() -> Result<PathBuf> {
+    let venv = root().join(".cache/bench-venv");
+    let py = venv.join("bin/python");
+    let ok = Command::new(&py)
+        .args(["-c", "import cv2, numpy"])
+        .stderr(Stdio::null())
+        .status()
+        .map(|s| s.success())
+        .unwrap_or(false);
+    if ok {
+        return Ok(py);
+    }
+    let mut c = Command::new("python3");
+    c.args(["-m", "venv"]).arg(&venv);
+    run(c, "creating .cache/bench-venv")?;
+    let mut c = Command::new(&py);
+    c.args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check", "-r"])
+        .arg(root().join("models/tools/requirements-bench.txt"));
+    run(c, "installing opencv-python-headless into .cache/bench-venv")?;
+    Ok(py)
+}
+
+/// The networks against the classic methods, side by side in one run: demosaicing on
+/// held-out simulated scenes (the built-in scenes at their own seeds, which the training
+/// sets never draw), disparity on held-out simulated cross-spectral pairs (seed 77) and on
+/// the Middlebury pairs with tone curves, with OpenCV SGBM as the reference; then the
+/// pipeline with each disparity method.
+fn bench_nn() -> Result<()> {
+    let mut c = cargo();
+    c.args(["build", "--release", "-p", "specfuse-edge", "-p", "hil-sim"]);
+    run(c, "cargo build --release -p specfuse-edge -p hil-sim")?;
+    setup()?;
+    let sgbm_py = bench_venv()?;
+    let w = root().join(".cache/bench");
+    std::fs::create_dir_all(&w)?;
+    let sim = bin("hil-sim", true);
+    let edge = bin("specfuse-edge", true);
+    let mut c = Command::new(&sim);
+    c.args(["render", "--scene", "tissue", "--frames", "0", "--out"]).arg(w.join("sim"));
+    run(c, "hil-sim render (sensor files)")?;
+    for scene in ["tissue", "colorchecker"] {
+        let cube = w.join(scene).join("ref.hdr");
+        if !cube.exists() {
+            let mut c = Command::new(&sim);
+            c.args(["cube", "--scene", scene, "--out"]).arg(&cube);
+            run(c, &format!("hil-sim cube --scene {scene}"))?;
+        }
+        for sensor in ["vis", "nir"] {
+            let mut c = Command::new(&edge);
+            c.args(["eval", "demosaic", "--methods", "bilinear,wb,ppid,cnn", "--cube"])
+                .arg(&cube)
+                .arg("--sensor")
+                .arg(w.join("sim").join(format!("{sensor}_sensor.xml")));
+            run(c, &format!("eval demosaic {scene} {sensor}"))?;
+        }
+    }
+    let heldout = w.join("stereo_heldout");
+    if !heldout.join("disp.npy").exists() {
+        let mut c = Command::new(&sim);
+        c.args([
+            "dataset", "--kind", "stereo", "--count", "24", "--size", "256x320", "--scale", "2", "--seed", "77",
+            "--tone-curves", "--out",
+        ])
+        .arg(&heldout);
+        run(c, "hil-sim dataset (held-out stereo pairs)")?;
+    }
+    let middlebury = root().join("../shared/data/stereo/middlebury");
+    for (label, data_args, save) in [
+        ("simulated", vec!["--dataset".to_string(), heldout.display().to_string(), "--dataset-pairs".into(), "24".into()], w.join("pairs_sim")),
+        ("middlebury", vec!["--middlebury".to_string(), middlebury.display().to_string(), "--tone-curves".into()], w.join("pairs_mb")),
+    ] {
+        let mut c = Command::new(&edge);
+        c.args(["eval", "disparity", "--methods", ""]).args(&data_args).arg("--save").arg(&save);
+        run(c, &format!("saving the {label} pairs"))?;
+        let mut c = Command::new(&sgbm_py);
+        c.arg(root().join("models/tools/sgbm.py")).arg(&save);
+        run(c, &format!("OpenCV SGBM on the {label} pairs"))?;
+        let mut c = Command::new(&edge);
+        c.args(["eval", "disparity", "--methods", "classic,stereonet,raft"])
+            .args(&data_args)
+            .arg("--score")
+            .arg(format!("sgbm={}", save.display()));
+        run(c, &format!("eval disparity ({label})"))?;
+    }
+    for method in ["classic", "stereonet"] {
+        let mut c = Command::new(&edge);
+        c.args(["bench", "--frames", "3", "--disparity", method]);
+        run(c, &format!("specfuse-edge bench --disparity {method}"))?;
+    }
+    Ok(())
+}
+
 fn main() -> Result<()> {
     let task = std::env::args().nth(1).unwrap_or_default();
     match task.as_str() {
@@ -215,6 +313,7 @@ fn main() -> Result<()> {
         "demo" => demo(),
         "ci" => ci(),
         "bench" => bench(),
-        _ => bail!("usage: cargo xtask <setup|demo|ci|bench>"),
+        "bench-nn" => bench_nn(),
+        _ => bail!("usage: cargo xtask <setup|demo|ci|bench|bench-nn|train MODEL>"),
     }
 }

@@ -106,37 +106,66 @@ fn expand(pattern: &str) -> Result<Vec<PathBuf>> {
     Ok(v)
 }
 
-/// Reads an 8- or 16-bit grey (or colour, converted) JPEG, PNG or PGM image.
+/// Reads an 8- or 16-bit grey (or colour, converted by Rec. 601 luma) JPEG, PNG or PGM
+/// image.
 pub fn read_grey(path: &Path) -> Result<Plane> {
+    let c = read_channels(path)?;
+    let n = c.width * c.height;
+    let data = if c.bands >= 3 {
+        (0..n)
+            .map(|i| 0.299 * c.data[i] + 0.587 * c.data[n + i] + 0.114 * c.data[2 * n + i])
+            .collect()
+    } else {
+        c.data[..n].to_vec()
+    };
+    Ok(Plane {
+        width: c.width,
+        height: c.height,
+        data,
+    })
+}
+
+/// Reads a JPEG, PNG or PGM image as a BSQ cube of its colour channels (1 or 3; alpha
+/// dropped), in the file's sample values (8 or 16 bit).
+pub fn read_channels(path: &Path) -> Result<specfuse_core::image::Cube> {
+    use specfuse_core::image::Cube;
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let ext = path
         .extension()
         .and_then(|e| e.to_str())
         .unwrap_or("")
         .to_ascii_lowercase();
-    let luma = |r: f32, g: f32, b: f32| 0.299 * r + 0.587 * g + 0.114 * b;
+    // Interleaved samples with `ch` channels per pixel -> BSQ with 1 or 3 bands.
+    let planar = |w: usize, h: usize, ch: usize, px: &mut dyn Iterator<Item = f32>| -> Cube {
+        let bands = if ch >= 3 { 3 } else { 1 };
+        let mut c = Cube::new(w, h, bands);
+        let n = w * h;
+        for i in 0..n {
+            for k in 0..ch {
+                let v = px.next().unwrap_or(0.0);
+                if k < bands {
+                    c.data[k * n + i] = v;
+                }
+            }
+        }
+        c
+    };
     match ext.as_str() {
         "jpg" | "jpeg" => {
             let mut dec = jpeg_decoder::Decoder::new(&bytes[..]);
             let px = dec.decode().with_context(|| format!("decoding {}", path.display()))?;
             let info = dec.info().context("JPEG info")?;
             let (w, h) = (info.width as usize, info.height as usize);
-            let data: Vec<f32> = match info.pixel_format {
-                jpeg_decoder::PixelFormat::L8 => px.iter().map(|&v| v as f32).collect(),
-                jpeg_decoder::PixelFormat::L16 => px
-                    .chunks_exact(2)
-                    .map(|c| u16::from_be_bytes([c[0], c[1]]) as f32)
-                    .collect(),
-                jpeg_decoder::PixelFormat::RGB24 => px
-                    .chunks_exact(3)
-                    .map(|c| luma(c[0] as f32, c[1] as f32, c[2] as f32))
-                    .collect(),
+            Ok(match info.pixel_format {
+                jpeg_decoder::PixelFormat::L8 => planar(w, h, 1, &mut px.iter().map(|&v| v as f32)),
+                jpeg_decoder::PixelFormat::L16 => planar(
+                    w,
+                    h,
+                    1,
+                    &mut px.chunks_exact(2).map(|c| u16::from_be_bytes([c[0], c[1]]) as f32),
+                ),
+                jpeg_decoder::PixelFormat::RGB24 => planar(w, h, 3, &mut px.iter().map(|&v| v as f32)),
                 f => bail!("{}: unsupported JPEG pixel format {f:?}", path.display()),
-            };
-            Ok(Plane {
-                width: w,
-                height: h,
-                data,
             })
         }
         "png" => {
@@ -146,34 +175,22 @@ pub fn read_grey(path: &Path) -> Result<Plane> {
                 .read_info()
                 .with_context(|| format!("decoding {}", path.display()))?;
             let mut buf = vec![0; reader.output_buffer_size()];
-            let frame = reader.next_frame(&mut buf)?;
+            let frame = reader
+                .next_frame(&mut buf)
+                .with_context(|| format!("decoding {}", path.display()))?;
             let (w, h) = (frame.width as usize, frame.height as usize);
             let ch = frame.color_type.samples();
-            let buf = &buf[..frame.buffer_size()];
-            let data: Vec<f32> = buf
-                .chunks_exact(ch)
-                .map(|c| {
-                    if ch >= 3 {
-                        luma(c[0] as f32, c[1] as f32, c[2] as f32)
-                    } else {
-                        c[0] as f32
-                    }
-                })
-                .collect();
-            Ok(Plane {
-                width: w,
-                height: h,
-                data,
-            })
+            Ok(planar(
+                w,
+                h,
+                ch,
+                &mut buf[..frame.buffer_size()].iter().map(|&v| v as f32),
+            ))
         }
         "pgm" => {
             let p =
                 specfuse_proto::files::decode_pgm(&bytes).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-            Ok(Plane {
-                width: p.width,
-                height: p.height,
-                data: p.data.iter().map(|&v| v as f32).collect(),
-            })
+            Ok(planar(p.width, p.height, 1, &mut p.data.iter().map(|&v| v as f32)))
         }
         _ => bail!("{}: unsupported image type (JPEG, PNG or PGM)", path.display()),
     }

@@ -6,7 +6,9 @@ use std::time::Instant;
 
 use anyhow::{bail, Context, Result};
 use hil_sim::mosaic_io::{integrator, read_cube, read_sensor, write_sorted_cube};
-use specfuse_core::demosaic::{DemosaicMethod, Demosaicer};
+use specfuse_core::demosaic::DemosaicMethod;
+
+use crate::nn_cmd::{DemosaicChoice, DemosaicRunner, NnArgs};
 use specfuse_core::image::Cube;
 use specfuse_core::metrics;
 use specfuse_core::sensor::SensorCalibration;
@@ -45,7 +47,8 @@ fn read_active(path: &Path, cal: &SensorCalibration) -> Result<Pgm> {
 /// `specfuse-edge demosaic`.
 pub fn demosaic_file(
     sensor: &Path,
-    method: DemosaicMethod,
+    method: DemosaicChoice,
+    nn: &NnArgs,
     input: &Path,
     out: &Path,
     dark: Option<&Path>,
@@ -91,8 +94,10 @@ pub fn demosaic_file(
         )
     };
     let mut cube = Cube::new(w, h, cal.pattern_len());
+    let mut runner = DemosaicRunner::new(nn);
+    runner.prepare(method, &cal)?;
     let t = Instant::now();
-    Demosaicer::default().run(method, &src, w, h, cal.pattern_width, cal.pattern_height, &mut cube);
+    runner.run(method, &src, w, h, &cal, &mut cube)?;
     let ms = t.elapsed().as_secs_f64() * 1e3;
     let description = format!(
         "specfuse-edge demosaic {method} of {} ({unit}: {radiometry}), sensor {}",
@@ -124,7 +129,7 @@ pub fn demosaic_file(
 
 /// One row of the evaluation table.
 struct Row {
-    method: DemosaicMethod,
+    method: DemosaicChoice,
     psnr: f64,
     ssim: f64,
     sam: f64,
@@ -144,7 +149,13 @@ fn best_of(runs: usize, mut f: impl FnMut()) -> f64 {
 }
 
 /// `specfuse-edge eval demosaic`.
-pub fn eval_demosaic(cube_path: &Path, sensor: &Path, methods: &[DemosaicMethod], allow_partial: bool) -> Result<()> {
+pub fn eval_demosaic(
+    cube_path: &Path,
+    sensor: &Path,
+    methods: &[DemosaicChoice],
+    allow_partial: bool,
+    nn: &NnArgs,
+) -> Result<()> {
     let cal = read_sensor(sensor)?;
     let cube = read_cube(cube_path)?;
     let bi = integrator(&cal, sensor, &cube, cube_path, allow_partial)?;
@@ -165,13 +176,26 @@ pub fn eval_demosaic(cube_path: &Path, sensor: &Path, methods: &[DemosaicMethod]
     let full: Vec<f32> = (0..fw * fh)
         .map(|i| mosaic[((i / fw) % h) * w + (i % fw) % w])
         .collect();
-    let mut d = Demosaicer::default();
+    let mut d = DemosaicRunner::new(nn);
     let mut out = Cube::new(w, h, bi.bands);
     let mut full_out = Cube::new(fw, fh, bi.bands);
     let mut rows = Vec::new();
     for &m in methods {
-        let secs = best_of(3, || d.run(m, &mosaic, w, h, pw, ph, &mut out));
-        let full_secs = best_of(2, || d.run(m, &full, fw, fh, pw, ph, &mut full_out));
+        d.prepare(m, &cal)?;
+        let mut failed = None;
+        let secs = best_of(3, || {
+            if let Err(e) = d.run(m, &mosaic, w, h, &cal, &mut out) {
+                failed = Some(e);
+            }
+        });
+        let full_secs = best_of(2, || {
+            if let Err(e) = d.run(m, &full, fw, fh, &cal, &mut full_out) {
+                failed = Some(e);
+            }
+        });
+        if let Some(e) = failed {
+            return Err(e.context(format!("demosaicing with {m}")));
+        }
         rows.push(Row {
             method: m,
             psnr: metrics::psnr(&out, &reference, peak),
@@ -183,11 +207,11 @@ pub fn eval_demosaic(cube_path: &Path, sensor: &Path, methods: &[DemosaicMethod]
     }
     let base = rows
         .iter()
-        .find(|r| r.method == DemosaicMethod::Bilinear)
+        .find(|r| r.method == DemosaicChoice::Classic(DemosaicMethod::Bilinear))
         .map(|r| r.psnr);
     println!(
         "specfuse-edge eval demosaic: {} ({w}x{h}, {} bands {:.0}-{:.0} nm) on sensor {} ({pw}x{ph}, responses need {:.0}-{:.0} nm); \
-         reference = band-integrated cube, PSNR peak {peak:.4}, SSIM Gaussian 11x11 sigma 1.5 (mean over bands), one thread",
+         reference = band-integrated cube, PSNR peak {peak:.4}, SSIM Gaussian 11x11 sigma 1.5 (mean over bands); classic methods on one thread, cnn with ONNX Runtime's threads",
         cube_path.display(),
         cube.wavelengths.len(),
         cube.wavelengths.iter().copied().fold(f64::INFINITY, f64::min),
@@ -222,6 +246,21 @@ pub fn parse_methods(list: Option<&str>) -> Result<Vec<DemosaicMethod>> {
     }
 }
 
+/// Parses `a,b,c` lists of any demosaicing method, `cnn` included (default: the classic ones).
+pub fn parse_choices(list: Option<&str>) -> Result<Vec<DemosaicChoice>> {
+    match list {
+        None => Ok(DemosaicMethod::ALL
+            .iter()
+            .map(|&m| DemosaicChoice::Classic(m))
+            .collect()),
+        Some(s) => s
+            .split(',')
+            .filter(|p| !p.trim().is_empty())
+            .map(|p| p.trim().parse::<DemosaicChoice>().map_err(anyhow::Error::msg))
+            .collect(),
+    }
+}
+
 /// `specfuse-edge eval ...`: evaluation protocols.
 #[derive(clap::Subcommand)]
 pub enum EvalCmd {
@@ -234,13 +273,18 @@ pub enum EvalCmd {
         /// XIMEA sensor calibration file.
         #[arg(long)]
         sensor: std::path::PathBuf,
-        /// Comma-separated methods (default: all classic methods).
+        /// Comma-separated methods, `cnn` included (default: all classic methods).
         #[arg(long)]
         methods: Option<String>,
         /// Accept a cube that does not cover the responses (spectrum held at its ends).
         #[arg(long)]
         allow_partial_coverage: bool,
+        #[command(flatten)]
+        nn: NnArgs,
     },
+    /// Disparity methods side by side on pairs with ground truth (Middlebury, with
+    /// cross-spectral tone curves; hil-sim stereo datasets).
+    Disparity(Box<crate::disparity_eval::EvalDisparityArgs>),
     /// Mosaic a cube, demosaic, and score the bands with and without the unit's
     /// correction matrix against the cube smoothed by each band's Gaussian.
     Correction {
@@ -270,12 +314,15 @@ impl EvalCmd {
                 sensor,
                 methods,
                 allow_partial_coverage,
+                nn,
             } => eval_demosaic(
                 &cube,
                 &sensor,
-                &parse_methods(methods.as_deref())?,
+                &parse_choices(methods.as_deref())?,
                 allow_partial_coverage,
+                &nn,
             ),
+            EvalCmd::Disparity(a) => crate::disparity_eval::run(&a),
             EvalCmd::Correction {
                 cube,
                 sensor,

@@ -64,6 +64,7 @@ pub struct RunOptions {
     /// Frame pairs to acquire; `None` streams until the host disconnects.
     pub frames: Option<u64>,
     pub fps: Option<f64>,
+    pub disparity: crate::nn_cmd::DisparityArgs,
 }
 
 /// Serves one host: waits for it to connect, then acquires frame pairs from the
@@ -76,7 +77,7 @@ pub fn run(sim: Simulator, opts: &RunOptions) -> Result<()> {
     let refs = sim.pipeline_references();
     let rig = sim.calibration();
     let calibration_id = rig.id.clone();
-    let mut pipeline = Pipeline::new(
+    let pipeline = Pipeline::new(
         sim.vis.cal.clone(),
         sim.nir.cal.clone(),
         rig,
@@ -85,6 +86,8 @@ pub fn run(sim: Simulator, opts: &RunOptions) -> Result<()> {
     )
     .context("setting up the pipeline")?
     .with_join(crate::par::threads);
+    let (forward, reverse) = opts.disparity.methods()?;
+    let mut pipeline = pipeline.with_disparity(forward, reverse);
     let (width, height) = pipeline.size();
     let descriptor = StreamDescriptor {
         width: width as u32,

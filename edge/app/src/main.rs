@@ -3,7 +3,9 @@
 mod calibrate_cmd;
 mod correction_cmd;
 mod demosaic_cmd;
+mod disparity_eval;
 mod live;
+mod nn_cmd;
 mod par;
 
 /// Prints a line to stdout, ignoring a closed pipe (`specfuse-edge process ... | head`
@@ -42,6 +44,8 @@ enum Cmd {
         /// Calibration to use instead of the recording's calibration.toml.
         #[arg(long)]
         calibration: Option<PathBuf>,
+        #[command(flatten)]
+        disparity: nn_cmd::DisparityArgs,
     },
     /// Live mode: acquire from the cameras, fuse, and stream to a host.
     Run {
@@ -61,6 +65,8 @@ enum Cmd {
         /// Reference data folder for the simulator (default: shared/data beside the repository).
         #[arg(long)]
         data: Option<PathBuf>,
+        #[command(flatten)]
+        disparity: nn_cmd::DisparityArgs,
     },
     /// USB3 Vision cameras (`cameras list --source usbip://HOST:PORT`).
     Cameras {
@@ -79,15 +85,17 @@ enum Cmd {
         /// Reference data folder for the simulator.
         #[arg(long)]
         data: Option<PathBuf>,
+        #[command(flatten)]
+        disparity: nn_cmd::DisparityArgs,
     },
     /// Demosaic one raw mosaic (PGM) into an ENVI cube, bands sorted by wavelength.
     Demosaic {
         /// XIMEA sensor calibration file.
         #[arg(long)]
         sensor: PathBuf,
-        /// bilinear, wb, ppid or ppi-ratio.
+        /// bilinear, wb, ppid, ppi-ratio or cnn (ONNX Runtime).
         #[arg(long, default_value = "ppid")]
-        method: specfuse_core::demosaic::DemosaicMethod,
+        method: nn_cmd::DemosaicChoice,
         #[arg(long)]
         input: PathBuf,
         #[arg(long)]
@@ -102,7 +110,11 @@ enum Cmd {
         /// are then the matrix's virtual bands.
         #[arg(long, num_args = 0..=1, default_missing_value = "hsi_reflectance")]
         correct: Option<String>,
+        #[command(flatten)]
+        nn: nn_cmd::NnArgs,
     },
+    /// Disparity of an already rectified pair (Middlebury convention) into a PFM.
+    Disparity(nn_cmd::DisparityCmd),
     /// Evaluation protocols (`eval demosaic`, `eval correction`).
     Eval {
         #[command(subcommand)]
@@ -116,13 +128,15 @@ fn main() -> Result<()> {
             input,
             out,
             calibration,
-        } => process(&input, &out, calibration.as_deref()),
+            disparity,
+        } => process(&input, &out, calibration.as_deref(), &disparity),
         Cmd::Run {
             listen,
             source,
             frames,
             fps,
             data,
+            disparity,
         } => {
             let Some(scene) = source.strip_prefix("sim:") else {
                 anyhow::bail!(
@@ -133,9 +147,17 @@ fn main() -> Result<()> {
             let data = hil_sim::data::locate(data.as_deref())?;
             let scene = hil_sim::scene::Scene::resolve(scene)?;
             let sim = hil_sim::render::Simulator::new(&scene, &data)?;
-            live::run(sim, &live::RunOptions { listen, frames, fps })
+            live::run(
+                sim,
+                &live::RunOptions {
+                    listen,
+                    frames,
+                    fps,
+                    disparity,
+                },
+            )
         }
-        Cmd::Bench { frames, data } => bench(frames, data.as_deref()),
+        Cmd::Bench { frames, data, disparity } => bench(frames, data.as_deref(), &disparity),
         Cmd::Calibrate(a) => calibrate_cmd::run(&a),
         Cmd::Cameras { what } => what.run(),
         Cmd::Acquire(a) => a.run(),
@@ -147,9 +169,11 @@ fn main() -> Result<()> {
             dark,
             white,
             correct,
+            nn,
         } => demosaic_cmd::demosaic_file(
             &sensor,
             method,
+            &nn,
             &input,
             &out,
             dark.as_deref(),
@@ -157,6 +181,7 @@ fn main() -> Result<()> {
             correct.as_deref(),
         ),
         Cmd::Eval { what } => what.run(),
+        Cmd::Disparity(d) => d.run(),
     }
 }
 
@@ -166,18 +191,18 @@ fn median(mut v: Vec<f64>) -> f64 {
     v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
 }
 
-fn bench(frames: u64, data: Option<&std::path::Path>) -> Result<()> {
+fn bench(frames: u64, data: Option<&std::path::Path>, disparity: &nn_cmd::DisparityArgs) -> Result<()> {
     use specfuse_core::pipeline::Camera;
     let data = hil_sim::data::locate(data)?;
     let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-    println!("specfuse-edge bench: full sensor size (VIS 2048x1088 4x4, NIR 2045x1085 5x5), {frames} frame pair(s) per scene, {threads} hardware thread(s); median per stage");
+    println!("specfuse-edge bench: full sensor size (VIS 2048x1088 4x4, NIR 2045x1085 5x5), {frames} frame pair(s) per scene, {threads} hardware thread(s), disparity {}; median per stage", disparity.disparity.name());
     /// Per scene: median ms per stage, median total ms.
     type Row = (String, Vec<(&'static str, f64)>, f64);
     let mut rows: Vec<Row> = Vec::new();
     for scene in hil_sim::scene::Scene::BUILTIN {
         let sim = hil_sim::render::Simulator::new(&hil_sim::scene::Scene::resolve(scene)?, &data)?;
         let refs = sim.pipeline_references();
-        let mut p = Pipeline::new(
+        let p = Pipeline::new(
             sim.vis.cal.clone(),
             sim.nir.cal.clone(),
             sim.calibration(),
@@ -185,6 +210,8 @@ fn bench(frames: u64, data: Option<&std::path::Path>) -> Result<()> {
             PipelineConfig::default(),
         )?
         .with_join(par::threads);
+        let (forward, reverse) = disparity.methods()?;
+        let mut p = p.with_disparity(forward, reverse);
         let pairs: Vec<_> = (0..frames)
             .map(|k| (sim.raw_frame(Camera::Vis, k).data, sim.raw_frame(Camera::Nir, k).data))
             .collect();
@@ -228,7 +255,12 @@ fn bench(frames: u64, data: Option<&std::path::Path>) -> Result<()> {
     Ok(())
 }
 
-fn process(input: &std::path::Path, out: &std::path::Path, calibration: Option<&std::path::Path>) -> Result<()> {
+fn process(
+    input: &std::path::Path,
+    out: &std::path::Path,
+    calibration: Option<&std::path::Path>,
+    disparity: &nn_cmd::DisparityArgs,
+) -> Result<()> {
     let mut run = recording::RunFiles::read(input)?;
     if let Some(c) = calibration {
         run.rig = recording::read_calibration(c)?;
@@ -241,9 +273,11 @@ fn process(input: &std::path::Path, out: &std::path::Path, calibration: Option<&
     let (vis, nir) = (run.vis.clone(), run.nir.clone());
     let ref_meta = run.meta.clone();
     let mut warned = std::collections::HashSet::new();
+    let (forward, reverse) = disparity.methods()?;
     let mut pipeline = Pipeline::new(run.vis, run.nir, run.rig, run.refs, PipelineConfig::default())
         .with_context(|| format!("setting up the pipeline for {}", input.display()))?
-        .with_join(par::threads);
+        .with_join(par::threads)
+        .with_disparity(forward, reverse);
     for (k, dir) in frames {
         for w in recording::stale_warnings(&ref_meta, &dir)? {
             if warned.insert(w.clone()) {

@@ -503,6 +503,70 @@ fn upsample_disparity(src: &Plane, w: usize, h: usize) -> Plane {
     out
 }
 
+/// A dense disparity method the pipeline can run: the classic coarse-to-fine search
+/// ([`ClassicDisparity`]) or a network through ONNX Runtime (the edge application's
+/// `specfuse-nn` crate). The pipeline keeps one instance per direction, so a method may
+/// keep state between frames (a warm start from the previous frame's field).
+pub trait DisparityMethod: Send {
+    /// The method's command-line name (`classic`, `stereonet`, `raft`).
+    fn name(&self) -> &str;
+    /// The field of the rectified pair with `reference` as the reference grid:
+    /// `x_other = x_reference + d` (full-resolution pixels). `params` carries the search
+    /// interval of the configured working distances. An `Err` names what failed (a network
+    /// run); the pipeline turns it into [`crate::pipeline::PipelineError::Disparity`].
+    fn estimate(
+        &mut self,
+        reference: &Plane,
+        other: &Plane,
+        params: &DisparityParams,
+    ) -> Result<DisparityField, String>;
+    /// Forgets any state carried between frames (a new scene, a reconnect).
+    fn reset(&mut self) {}
+}
+
+/// [`disparity_coarse_to_fine`] as a [`DisparityMethod`] (stateless).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct ClassicDisparity;
+
+impl DisparityMethod for ClassicDisparity {
+    fn name(&self) -> &str {
+        "classic"
+    }
+
+    fn estimate(
+        &mut self,
+        reference: &Plane,
+        other: &Plane,
+        params: &DisparityParams,
+    ) -> Result<DisparityField, String> {
+        Ok(disparity_coarse_to_fine(reference, other, params))
+    }
+}
+
+impl DisparityField {
+    /// A field from a dense estimate on the grid of level `level` (full-resolution size
+    /// divided by `2^level`), in full-resolution pixels, NaN where unknown: every finite
+    /// value counts as interpolated (support 1), as a dense method's output is.
+    pub fn dense(level: usize, disparity: Plane) -> Self {
+        let support = Plane {
+            width: disparity.width,
+            height: disparity.height,
+            data: disparity
+                .data
+                .iter()
+                .map(|d| if d.is_finite() { 1.0 } else { 0.0 })
+                .collect(),
+        };
+        DisparityField {
+            level,
+            matches: disparity.clone(),
+            confidence: support.clone(),
+            disparity,
+            support,
+        }
+    }
+}
+
 /// Computes the disparity field of a rectified pair (`nir` is the reference view).
 pub fn disparity_coarse_to_fine(nir: &Plane, vis: &Plane, p: &DisparityParams) -> DisparityField {
     assert_eq!((nir.width, nir.height), (vis.width, vis.height));

@@ -10,7 +10,7 @@
 use std::time::Instant;
 
 use crate::calib::RigCalibration;
-use crate::disparity::{disparity_coarse_to_fine, DisparityField, DisparityParams};
+use crate::disparity::{ClassicDisparity, DisparityField, DisparityMethod, DisparityParams};
 use crate::image::{Cube, Plane};
 use crate::rectify::{remap_bilinear, Rectification};
 use crate::sensor::SensorCalibration;
@@ -30,6 +30,8 @@ pub enum PipelineError {
     },
     #[error("{0}")]
     Config(String),
+    #[error("disparity method {method}: {message}")]
+    Disparity { method: String, message: String },
 }
 
 /// Which camera a fused band comes from.
@@ -265,6 +267,9 @@ pub struct Pipeline {
     /// Rectified NIR coordinates of every raw NIR pixel.
     nir_rect_of_raw: Vec<[f32; 2]>,
     join: Join,
+    /// Disparity with the NIR view as reference, and the reverse direction.
+    forward: Box<dyn DisparityMethod>,
+    reverse: Box<dyn DisparityMethod>,
 }
 
 fn check_size(what: &str, got: (usize, usize), want: (usize, usize), hint: &'static str) -> Result<(), PipelineError> {
@@ -392,6 +397,8 @@ impl Pipeline {
             bands,
             nir_rect_of_raw,
             join: sequential_join,
+            forward: Box::new(ClassicDisparity),
+            reverse: Box::new(ClassicDisparity),
         })
     }
 
@@ -400,6 +407,26 @@ impl Pipeline {
     pub fn with_join(mut self, join: Join) -> Self {
         self.join = join;
         self
+    }
+
+    /// Replaces the classic disparity search: `forward` runs with the NIR view as
+    /// reference, `reverse` with the VIS view (the left-right check); two instances so
+    /// that each may carry its own warm start.
+    pub fn with_disparity(mut self, forward: Box<dyn DisparityMethod>, reverse: Box<dyn DisparityMethod>) -> Self {
+        self.forward = forward;
+        self.reverse = reverse;
+        self
+    }
+
+    /// The disparity method's name.
+    pub fn disparity_method(&self) -> &str {
+        self.forward.name()
+    }
+
+    /// The disparity search interval (full-resolution rectified pixels) of the
+    /// configured working distances.
+    pub fn disparity_range(&self) -> (f64, f64) {
+        (self.config.disparity.min_disparity, self.config.disparity.max_disparity)
     }
 
     pub fn bands(&self) -> &[FusedBand] {
@@ -480,12 +507,19 @@ impl Pipeline {
             ..forward.clone()
         };
         let (nir_rect, vis_rect) = (&self.nir.rect, &self.vis.rect);
+        let (fwd, rev) = (&mut self.forward, &mut self.reverse);
         let (mut field, mut field_rev) = (None, None);
         (self.join)(
-            &mut || field = Some(disparity_coarse_to_fine(nir_rect, vis_rect, forward)),
-            &mut || field_rev = Some(disparity_coarse_to_fine(vis_rect, nir_rect, &reverse)),
+            &mut || field = Some(fwd.estimate(nir_rect, vis_rect, forward)),
+            &mut || field_rev = Some(rev.estimate(vis_rect, nir_rect, &reverse)),
         );
-        let (field, field_rev) = (field.expect("join ran a"), field_rev.expect("join ran b"));
+        let method = self.forward.name().to_string();
+        let failed = |e: String| PipelineError::Disparity {
+            method: method.clone(),
+            message: e,
+        };
+        let field = field.expect("join ran a").map_err(failed)?;
+        let field_rev = field_rev.expect("join ran b").map_err(failed)?;
         timings.lap("disparity", &mut t);
         Ok(self.fuse(field, &field_rev, timings, t))
     }

@@ -1,0 +1,384 @@
+//! `specfuse-edge eval disparity`: disparity methods side by side on pairs with ground
+//! truth, in one run.
+//!
+//! Data:
+//! - `--middlebury DIR`: the Middlebury 2001/2003 pairs of `../shared/data/stereo/
+//!   middlebury` (tsukuba im3/im4 disp3 x16, venus im2/im6 disp2 x8, teddy and cones
+//!   im2/im6 disp2 x4; 0 = unknown). With `--tone-curves` each view gets its own random
+//!   monotonic curve per colour channel before the grey conversion (the paper's
+//!   cross-spectral simulation; seeded by `--seed`).
+//! - `--dataset DIR`: a `hil-sim dataset --kind stereo` folder (`left/right/disp/valid.npy`,
+//!   Middlebury convention), e.g. held-out simulated cross-spectral pairs.
+//!
+//! Metrics on the ground truth's known pixels: EPE (mean |d - gt| where the method gave a
+//! value), bad-N (% of known pixels whose error exceeds N px, a missing value counting as
+//! bad, so sparse and dense methods compare fairly), density (% with a value), and the
+//! median time per pair. `--save DIR` writes each pair's grey inputs (8-bit PNG, as the
+//! methods saw them) so external references (OpenCV SGBM, `models/tools/sgbm.py`) run on
+//! the same images; `--score NAME=DIR` adds the PFMs `DIR/<pair>.pfm` of such a reference
+//! to the table.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use hil_sim::rng::Rng;
+use hil_sim::tone::ToneCurve;
+use specfuse_core::image::{Cube, Plane};
+use specfuse_nn::stereo::DisparityNet;
+use specfuse_proto::files::{read_npy, read_pfm};
+
+use crate::nn_cmd::{classic_middlebury, DisparityChoice, NnArgs};
+
+#[derive(clap::Args, Debug)]
+pub struct EvalDisparityArgs {
+    /// Comma-separated methods: classic, stereonet, raft.
+    #[arg(long, default_value = "classic,stereonet,raft")]
+    pub methods: String,
+    /// Folder with the Middlebury pairs (tsukuba, venus, teddy, cones).
+    #[arg(long)]
+    pub middlebury: Option<PathBuf>,
+    /// A `hil-sim dataset --kind stereo` folder.
+    #[arg(long)]
+    pub dataset: Option<PathBuf>,
+    /// At most this many pairs of the dataset (from its end: the held-out part).
+    #[arg(long, default_value_t = 20)]
+    pub dataset_pairs: usize,
+    /// Different random tone curves per view and channel (Middlebury pairs).
+    #[arg(long)]
+    pub tone_curves: bool,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Write each pair's grey inputs here (PNG) for external references.
+    #[arg(long)]
+    pub save: Option<PathBuf>,
+    /// Score a reference's PFMs: NAME=DIR with DIR/<pair>.pfm.
+    #[arg(long)]
+    pub score: Vec<String>,
+    #[command(flatten)]
+    pub nn: NnArgs,
+}
+
+/// One pair with ground truth (Middlebury convention, NaN = unknown).
+struct Pair {
+    name: String,
+    left: Plane,
+    right: Plane,
+    gt: Vec<f32>,
+    max_disp: f64,
+}
+
+/// Middlebury pairs: (folder, left, right, ground truth, scale).
+const MIDDLEBURY: [(&str, &str, &str, &str, f32); 4] = [
+    ("tsukuba", "im3", "im4", "disp3", 16.0),
+    ("venus", "im2", "im6", "disp2", 8.0),
+    ("teddy", "im2", "im6", "disp2", 4.0),
+    ("cones", "im2", "im6", "disp2", 4.0),
+];
+
+fn find(dir: &Path, stem: &str) -> Result<PathBuf> {
+    for ext in ["png", "ppm", "pgm"] {
+        let p = dir.join(format!("{stem}.{ext}"));
+        if p.is_file() {
+            return Ok(p);
+        }
+    }
+    bail!("{}: no {stem}.png/.ppm/.pgm", dir.display())
+}
+
+/// Grey as the pipeline makes it, after optional per-channel tone curves (on [0, 1]).
+fn toned_grey(path: &Path, curves: Option<&[ToneCurve]>) -> Result<Plane> {
+    let mut c: Cube = crate::calibrate_cmd::read_channels(path)?;
+    let maxv = c.data.iter().copied().fold(0.0f32, f32::max);
+    let full = if maxv > 255.0 { 65535.0 } else { 255.0 };
+    if let Some(curves) = curves {
+        for b in 0..c.bands {
+            let t = curves[b % curves.len()];
+            for v in c.band_mut(b) {
+                *v = t.apply(*v / full);
+            }
+        }
+    }
+    let mut g = Plane::new(c.width, c.height);
+    specfuse_core::pipeline::grey_from_cube(&c, &mut g);
+    Ok(g)
+}
+
+fn middlebury_pairs(dir: &Path, tone: bool, seed: u64) -> Result<Vec<Pair>> {
+    let mut pairs = Vec::new();
+    let mut rng = Rng::new(&[seed, 0x70_6e_65]);
+    for (name, l, r, d, scale) in MIDDLEBURY {
+        let sub = dir.join(name);
+        if !sub.is_dir() {
+            continue;
+        }
+        let curves: Vec<Vec<ToneCurve>> = (0..2)
+            .map(|_| (0..3).map(|_| ToneCurve::random(&mut rng)).collect())
+            .collect();
+        let left = toned_grey(&find(&sub, l)?, tone.then_some(&curves[0][..]))?;
+        let right = toned_grey(&find(&sub, r)?, tone.then_some(&curves[1][..]))?;
+        let gt_img = crate::calibrate_cmd::read_channels(&find(&sub, d)?)?;
+        if (gt_img.width, gt_img.height) != (left.width, left.height) {
+            bail!("{}: ground truth size differs from the images", sub.display());
+        }
+        let gt: Vec<f32> = gt_img.data[..left.width * left.height]
+            .iter()
+            .map(|&v| if v > 0.0 { v / scale } else { f32::NAN })
+            .collect();
+        let max_disp = gt.iter().copied().filter(|v| v.is_finite()).fold(0.0f32, f32::max) as f64;
+        let label = if tone {
+            format!(
+                "{name} (tone {} | {})",
+                curves[0].iter().map(|c| c.name()).collect::<Vec<_>>().join(","),
+                curves[1].iter().map(|c| c.name()).collect::<Vec<_>>().join(",")
+            )
+        } else {
+            name.to_string()
+        };
+        pairs.push(Pair {
+            name: label,
+            left,
+            right,
+            gt,
+            // The search interval a user would give: the scene's range rounded up.
+            max_disp: (max_disp * 1.1).ceil(),
+        });
+    }
+    if pairs.is_empty() {
+        bail!("{}: none of tsukuba, venus, teddy, cones found", dir.display());
+    }
+    Ok(pairs)
+}
+
+fn dataset_pairs(dir: &Path, max: usize) -> Result<Vec<Pair>> {
+    let load = |n: &str| -> Result<specfuse_proto::files::Npy> {
+        let p = dir.join(format!("{n}.npy"));
+        read_npy(&p).with_context(|| format!("reading {}", p.display()))
+    };
+    let (l, r, d) = (load("left")?, load("right")?, load("disp")?);
+    let s = l.shape.clone();
+    if s.len() != 4 || s[1] != 1 || r.shape != s || d.shape != s {
+        bail!(
+            "{}: left/right/disp.npy must share a shape [N,1,H,W] (got {:?})",
+            dir.display(),
+            s
+        );
+    }
+    let (n, h, w) = (s[0], s[2], s[3]);
+    let f = |a: &specfuse_proto::files::Npy| -> Result<Vec<f32>> {
+        a.as_f32()
+            .map(<[f32]>::to_vec)
+            .with_context(|| format!("{}: arrays must be float32", dir.display()))
+    };
+    let (l, r, d) = (f(&l)?, f(&r)?, f(&d)?);
+    let mut pairs = Vec::new();
+    for k in n.saturating_sub(max)..n {
+        let sl = k * w * h..(k + 1) * w * h;
+        let plane = |v: &[f32]| Plane {
+            width: w,
+            height: h,
+            data: v[sl.clone()].to_vec(),
+        };
+        let gt = d[sl.clone()].to_vec();
+        let (lo, hi) = gt
+            .iter()
+            .filter(|v| v.is_finite())
+            .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+        if !lo.is_finite() {
+            continue;
+        }
+        pairs.push(Pair {
+            name: format!(
+                "{}#{k}",
+                dir.file_name()
+                    .map(|s| s.to_string_lossy().to_string())
+                    .unwrap_or_default()
+            ),
+            left: plane(&l),
+            right: plane(&r),
+            gt,
+            max_disp: (hi.max(1.0) as f64 * 1.1).ceil().max(lo.abs() as f64),
+        });
+    }
+    Ok(pairs)
+}
+
+#[derive(Default)]
+struct Score {
+    err_sum: f64,
+    err_n: usize,
+    known: usize,
+    bad: [usize; 3],
+    ms: Vec<f64>,
+}
+
+impl Score {
+    fn add(&mut self, est: &[f32], gt: &[f32]) {
+        for (&e, &g) in est.iter().zip(gt) {
+            if !g.is_finite() {
+                continue;
+            }
+            self.known += 1;
+            if e.is_finite() {
+                let err = (e - g).abs() as f64;
+                self.err_sum += err;
+                self.err_n += 1;
+                for (k, t) in [1.0, 2.0, 3.0].iter().enumerate() {
+                    if err > *t {
+                        self.bad[k] += 1;
+                    }
+                }
+            } else {
+                for b in &mut self.bad {
+                    *b += 1;
+                }
+            }
+        }
+    }
+
+    fn row(&self) -> String {
+        let pct = |n: usize| 100.0 * n as f64 / self.known.max(1) as f64;
+        format!(
+            "{:.2} | {:.1} | {:.1} | {:.1} | {:.1} | {}",
+            self.err_sum / self.err_n.max(1) as f64,
+            pct(self.bad[0]),
+            pct(self.bad[1]),
+            pct(self.bad[2]),
+            pct(self.err_n),
+            if self.ms.is_empty() {
+                "-".to_string()
+            } else {
+                format!("{:.0}", crate::median(self.ms.clone()))
+            }
+        )
+    }
+}
+
+fn save_grey(path: &Path, p: &Plane) -> Result<()> {
+    let (lo, hi) = p
+        .data
+        .iter()
+        .filter(|v| v.is_finite())
+        .fold((f32::INFINITY, f32::NEG_INFINITY), |(a, b), &v| (a.min(v), b.max(v)));
+    let k = if hi > lo { 255.0 / (hi - lo) } else { 0.0 };
+    let bytes: Vec<u8> = p
+        .data
+        .iter()
+        .map(|&v| {
+            if v.is_finite() {
+                ((v - lo) * k).round().clamp(0.0, 255.0) as u8
+            } else {
+                0
+            }
+        })
+        .collect();
+    let file = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), p.width as u32, p.height as u32);
+    enc.set_color(png::ColorType::Grayscale);
+    enc.set_depth(png::BitDepth::Eight);
+    enc.write_header()?.write_image_data(&bytes)?;
+    Ok(())
+}
+
+fn file_stem(name: &str) -> String {
+    name.split_whitespace().next().unwrap_or(name).replace(['#', '/'], "_")
+}
+
+pub fn run(a: &EvalDisparityArgs) -> Result<()> {
+    let methods: Vec<DisparityChoice> = a
+        .methods
+        .split(',')
+        .filter(|m| !m.trim().is_empty())
+        .map(|m| <DisparityChoice as clap::ValueEnum>::from_str(m.trim(), true).map_err(anyhow::Error::msg))
+        .collect::<Result<_>>()?;
+    let mut sets: Vec<(String, Vec<Pair>)> = Vec::new();
+    if let Some(d) = &a.middlebury {
+        let label = if a.tone_curves {
+            "middlebury + tone curves"
+        } else {
+            "middlebury"
+        };
+        sets.push((label.into(), middlebury_pairs(d, a.tone_curves, a.seed)?));
+    }
+    if let Some(d) = &a.dataset {
+        sets.push((format!("{}", d.display()), dataset_pairs(d, a.dataset_pairs)?));
+    }
+    if sets.is_empty() {
+        bail!("give --middlebury DIR and/or --dataset DIR");
+    }
+    let refs: Vec<(String, PathBuf)> = a
+        .score
+        .iter()
+        .map(|s| {
+            s.split_once('=')
+                .map(|(n, d)| (n.to_string(), PathBuf::from(d)))
+                .with_context(|| format!("--score {s:?}: expected NAME=DIR"))
+        })
+        .collect::<Result<_>>()?;
+    let mut nets = Vec::new();
+    for m in &methods {
+        if *m != DisparityChoice::Classic {
+            let rt = a.nn.start()?;
+            let kind = match m {
+                DisparityChoice::Stereonet => specfuse_nn::stereo::NetKind::StereoNet,
+                _ => specfuse_nn::stereo::NetKind::Raft,
+            };
+            nets.push((*m, DisparityNet::new(&rt, kind)?));
+        }
+    }
+    println!("specfuse-edge eval disparity: EPE over pixels with a value; bad-N over all known pixels (missing = bad); median ms per pair (session set-up excluded)");
+    println!("| data | method | EPE px | bad-1 % | bad-2 % | bad-3 % | density % | ms/pair |");
+    println!("|---|---|---:|---:|---:|---:|---:|---:|");
+    for (label, pairs) in &sets {
+        if let Some(s) = &a.save {
+            std::fs::create_dir_all(s).with_context(|| format!("creating {}", s.display()))?;
+            for p in pairs {
+                let stem = file_stem(&p.name);
+                save_grey(&s.join(format!("{stem}_left.png")), &p.left)?;
+                save_grey(&s.join(format!("{stem}_right.png")), &p.right)?;
+                std::fs::write(s.join(format!("{stem}.maxdisp")), format!("{}\n", p.max_disp))?;
+            }
+        }
+        for m in &methods {
+            let mut score = Score::default();
+            for p in pairs {
+                let t = Instant::now();
+                let est = match m {
+                    DisparityChoice::Classic => classic_middlebury(&p.left, &p.right, p.max_disp),
+                    _ => {
+                        let net = &mut nets.iter_mut().find(|(k, _)| k == m).expect("loaded").1;
+                        net.disparity_middlebury(&p.left, &p.right, p.max_disp)?
+                    }
+                };
+                score.ms.push(t.elapsed().as_secs_f64() * 1e3);
+                score.add(&est.data, &p.gt);
+                if sets.len() == 1 && pairs.len() <= 8 {
+                    let mut one = Score::default();
+                    one.add(&est.data, &p.gt);
+                    eprintln!("  {} {}: {}", p.name, m.name(), one.row());
+                }
+            }
+            println!("| {label} | {} | {} |", m.name(), score.row());
+        }
+        for (name, dir) in &refs {
+            let mut score = Score::default();
+            for p in pairs {
+                let path = dir.join(format!("{}.pfm", file_stem(&p.name)));
+                let pfm = read_pfm(&path).with_context(|| format!("reading {}", path.display()))?;
+                if (pfm.width, pfm.height) != (p.left.width, p.left.height) {
+                    bail!(
+                        "{}: {}x{}, the pair is {}x{}",
+                        path.display(),
+                        pfm.width,
+                        pfm.height,
+                        p.left.width,
+                        p.left.height
+                    );
+                }
+                score.add(&pfm.data, &p.gt);
+            }
+            println!("| {label} | {name} | {} |", score.row());
+        }
+    }
+    Ok(())
+}

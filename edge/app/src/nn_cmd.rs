@@ -1,0 +1,337 @@
+//! The network methods in the edge's commands: `--method cnn` for demosaicing,
+//! `--disparity classic|stereonet|raft` for the pipeline, and `specfuse-edge disparity` on
+//! an already rectified pair (Middlebury convention, PFM out).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use specfuse_core::demosaic::{DemosaicMethod, Demosaicer};
+use specfuse_core::disparity::{ClassicDisparity, DisparityMethod, DisparityParams};
+use specfuse_core::image::{Cube, Plane};
+use specfuse_core::sensor::SensorCalibration;
+use specfuse_nn::demosaic::CnnDemosaicer;
+use specfuse_nn::stereo::{DisparityNet, NetDisparity, NetKind};
+use specfuse_nn::{NnConfig, Provider, Runtime};
+
+/// How the networks run (ONNX Runtime location, execution provider, threads, models).
+#[derive(clap::Args, Clone, Debug, Default)]
+pub struct NnArgs {
+    /// libonnxruntime.so to load (default: ORT_DYLIB_PATH, then the setup cache
+    /// .cache/venv from `cargo xtask setup`).
+    #[arg(long)]
+    pub ort_dylib: Option<PathBuf>,
+    /// Execution provider for the networks: cpu, cuda or tensorrt.
+    #[arg(long, default_value = "cpu")]
+    pub provider: Provider,
+    /// Intra-op threads per network run (0: all cores).
+    #[arg(long, default_value_t = 0)]
+    pub nn_threads: usize,
+    /// Folder with <model>/model.onnx (default: SPECFUSE_MODELS, then models/ of the repository).
+    #[arg(long)]
+    pub models_dir: Option<PathBuf>,
+}
+
+impl NnArgs {
+    pub fn config(&self) -> NnConfig {
+        NnConfig {
+            ort_dylib: self.ort_dylib.clone(),
+            provider: self.provider,
+            device_id: 0,
+            intra_threads: self.nn_threads,
+            models_dir: self.models_dir.clone(),
+        }
+    }
+
+    /// Starts ONNX Runtime and logs what was loaded (stderr, once per command).
+    pub fn start(&self) -> Result<Runtime> {
+        let rt = Runtime::start(&self.config())?;
+        eprintln!("specfuse-edge: {}", rt.describe());
+        Ok(rt)
+    }
+}
+
+/// A demosaicing method of the edge: a classic one of specfuse-core or the CNN.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum DemosaicChoice {
+    Classic(DemosaicMethod),
+    Cnn,
+}
+
+impl std::str::FromStr for DemosaicChoice {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        if s.trim().eq_ignore_ascii_case("cnn") {
+            return Ok(DemosaicChoice::Cnn);
+        }
+        s.parse::<DemosaicMethod>()
+            .map(DemosaicChoice::Classic)
+            .map_err(|_| format!("unknown demosaicing method {s:?} (known: bilinear, wb, ppid, ppi-ratio, cnn)"))
+    }
+}
+
+impl std::fmt::Display for DemosaicChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            DemosaicChoice::Classic(m) => m.fmt(f),
+            DemosaicChoice::Cnn => f.write_str("cnn"),
+        }
+    }
+}
+
+/// Runs any [`DemosaicChoice`] for one sensor; the CNN session is built on first use.
+pub struct DemosaicRunner {
+    classic: Demosaicer,
+    cnn: Option<CnnDemosaicer>,
+    nn: NnArgs,
+}
+
+impl DemosaicRunner {
+    pub fn new(nn: &NnArgs) -> Self {
+        DemosaicRunner {
+            classic: Demosaicer::default(),
+            cnn: None,
+            nn: nn.clone(),
+        }
+    }
+
+    /// Loads the CNN for `cal` now (so that timing excludes session set-up).
+    pub fn prepare(&mut self, choice: DemosaicChoice, cal: &SensorCalibration) -> Result<()> {
+        if choice == DemosaicChoice::Cnn && self.cnn.is_none() {
+            let rt = self.nn.start()?;
+            let cnn = CnnDemosaicer::for_sensor(&rt, cal)?;
+            eprintln!("specfuse-edge: demosaicing CNN {}", cnn.model().path().display());
+            self.cnn = Some(cnn);
+        }
+        Ok(())
+    }
+
+    pub fn run(
+        &mut self,
+        choice: DemosaicChoice,
+        src: &[f32],
+        w: usize,
+        h: usize,
+        cal: &SensorCalibration,
+        dst: &mut Cube,
+    ) -> Result<()> {
+        match choice {
+            DemosaicChoice::Classic(m) => {
+                self.classic
+                    .run(m, src, w, h, cal.pattern_width, cal.pattern_height, dst);
+                Ok(())
+            }
+            DemosaicChoice::Cnn => {
+                self.prepare(choice, cal)?;
+                let cnn = self.cnn.as_mut().expect("prepared");
+                cnn.run(src, w, h, dst)?;
+                Ok(())
+            }
+        }
+    }
+}
+
+/// A disparity method of the pipeline and of `specfuse-edge disparity`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum DisparityChoice {
+    /// Coarse-to-fine |ZNCC| search (specfuse-core).
+    Classic,
+    /// The compact rectified stereo network (models/stereonet).
+    Stereonet,
+    /// RAFT-small on grey images, 2 iterations (models/raft_gray).
+    Raft,
+}
+
+impl DisparityChoice {
+    /// The command-line name.
+    pub fn name(self) -> &'static str {
+        match self {
+            DisparityChoice::Classic => "classic",
+            DisparityChoice::Stereonet => "stereonet",
+            DisparityChoice::Raft => "raft",
+        }
+    }
+
+    fn net(self) -> Option<NetKind> {
+        match self {
+            DisparityChoice::Classic => None,
+            DisparityChoice::Stereonet => Some(NetKind::StereoNet),
+            DisparityChoice::Raft => Some(NetKind::Raft),
+        }
+    }
+}
+
+/// Disparity options of `process` and `run`.
+#[derive(clap::Args, Clone, Debug)]
+pub struct DisparityArgs {
+    /// Disparity method: classic, stereonet or raft.
+    #[arg(long, value_enum, default_value = "classic")]
+    pub disparity: DisparityChoice,
+    /// The networks run at 1/N of the rectified size (a power of two; 2: 1024x544).
+    #[arg(long, default_value_t = 2)]
+    pub disparity_scale: usize,
+    /// Start every frame's network afresh instead of from the previous frame's field.
+    #[arg(long)]
+    pub no_warm_start: bool,
+    #[command(flatten)]
+    pub nn: NnArgs,
+}
+
+impl DisparityArgs {
+    /// The forward and reverse methods for [`specfuse_core::pipeline::Pipeline::with_disparity`].
+    pub fn methods(&self) -> Result<(Box<dyn DisparityMethod>, Box<dyn DisparityMethod>)> {
+        let Some(kind) = self.disparity.net() else {
+            return Ok((Box::new(ClassicDisparity), Box::new(ClassicDisparity)));
+        };
+        let rt = self.nn.start()?;
+        // The two directions run side by side (the pipeline's join): split the cores.
+        let rt = if self.nn.nn_threads == 0 {
+            rt.with_intra_threads((rt.intra_threads() / 2).max(1))
+        } else {
+            rt
+        };
+        let make = || -> Result<Box<dyn DisparityMethod>> {
+            let net = DisparityNet::new(&rt, kind)?;
+            Ok(Box::new(
+                NetDisparity::new(net, self.disparity_scale)?.with_warm_start(!self.no_warm_start),
+            ))
+        };
+        let (f, r) = (make()?, make()?);
+        eprintln!(
+            "specfuse-edge: disparity {} at 1/{} size{}",
+            kind.method_name(),
+            self.disparity_scale,
+            if self.no_warm_start { "" } else { ", warm-started" }
+        );
+        Ok((f, r))
+    }
+}
+
+/// `specfuse-edge disparity` arguments.
+#[derive(clap::Args, Debug)]
+pub struct DisparityCmd {
+    /// classic, stereonet or raft.
+    #[arg(long, value_enum, default_value = "classic")]
+    pub method: DisparityChoice,
+    /// Left (reference) image of a rectified pair: PNG, PGM or JPEG, grey or RGB.
+    #[arg(long)]
+    pub left: PathBuf,
+    #[arg(long)]
+    pub right: PathBuf,
+    /// Largest disparity to search, pixels (default: a quarter of the width).
+    #[arg(long)]
+    pub max_disp: Option<f64>,
+    /// Disparity map to write: PFM as Middlebury writes it (left view, positive,
+    /// `x_right = x_left - d`, +inf where invalid).
+    #[arg(long)]
+    pub out: PathBuf,
+    #[command(flatten)]
+    pub nn: NnArgs,
+}
+
+/// Grey image as the pipeline makes it: each channel divided by its mean, then averaged.
+pub fn read_pipeline_grey(path: &Path) -> Result<Plane> {
+    let c = crate::calibrate_cmd::read_channels(path)?;
+    let mut g = Plane::new(c.width, c.height);
+    specfuse_core::pipeline::grey_from_cube(&c, &mut g);
+    Ok(g)
+}
+
+impl DisparityCmd {
+    pub fn run(&self) -> Result<()> {
+        let left = read_pipeline_grey(&self.left)?;
+        let right = read_pipeline_grey(&self.right)?;
+        if (left.width, left.height) != (right.width, right.height) {
+            bail!(
+                "{} is {}x{} but {} is {}x{}: a rectified pair has one size",
+                self.left.display(),
+                left.width,
+                left.height,
+                self.right.display(),
+                right.width,
+                right.height
+            );
+        }
+        let max_disp = self.max_disp.unwrap_or((left.width / 4) as f64);
+        if !(max_disp > 0.0 && max_disp.is_finite()) {
+            bail!("--max-disp {max_disp} must be positive");
+        }
+        let t = Instant::now();
+        let d = match self.method.net() {
+            None => classic_middlebury(&left, &right, max_disp),
+            Some(kind) => {
+                let rt = self.nn.start()?;
+                let mut net = DisparityNet::new(&rt, kind)?;
+                let t = Instant::now();
+                let d = net.disparity_middlebury(&left, &right, max_disp)?;
+                eprintln!(
+                    "specfuse-edge: {} inference {:.0} ms (session set-up excluded)",
+                    kind.method_name(),
+                    t.elapsed().as_secs_f64() * 1e3
+                );
+                d
+            }
+        };
+        let ms = t.elapsed().as_secs_f64() * 1e3;
+        let data: Vec<f32> = d
+            .data
+            .iter()
+            .map(|&v| if v.is_finite() { v } else { f32::INFINITY })
+            .collect();
+        specfuse_proto::files::write_pfm(&self.out, d.width, d.height, 1, &data)
+            .with_context(|| format!("writing {}", self.out.display()))?;
+        let valid = data.iter().filter(|v| v.is_finite()).count();
+        println!(
+            "specfuse-edge: {} ({}x{}, {}, {:.1} % valid, {ms:.0} ms)",
+            self.out.display(),
+            d.width,
+            d.height,
+            self.method.name(),
+            100.0 * valid as f64 / data.len().max(1) as f64
+        );
+        Ok(())
+    }
+}
+
+/// The classic search on a Middlebury-convention pair: the pipeline's convention is
+/// `x_other = x_ref + d`, so the interval is `-max_disp..0` and `D = -d`. The pyramid
+/// depth follows the image size (the coarsest level at least ~48 pixels wide) and the
+/// result is sampled at full resolution.
+pub fn classic_middlebury(left: &Plane, right: &Plane, max_disp: f64) -> Plane {
+    let mut levels = 0;
+    while levels < 5 && (left.width >> (levels + 1)) >= 48 && (left.height >> (levels + 1)) >= 32 {
+        levels += 1;
+    }
+    let p = DisparityParams {
+        min_disparity: -max_disp,
+        max_disparity: 0.0,
+        coarsest_level: levels,
+        finest_level: 0,
+        ..DisparityParams::default()
+    };
+    let field = specfuse_core::disparity::disparity_coarse_to_fine(left, right, &p);
+    let mut out = Plane::new(left.width, left.height);
+    for y in 0..left.height {
+        for x in 0..left.width {
+            let d = field.at(x as f64, y as f64);
+            let ok = d.is_finite() && field.support_at(x as f64, y as f64) > 0.0;
+            out.data[y * left.width + x] = if ok { -d } else { f32::NAN };
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn demosaic_choices_parse() {
+        assert_eq!("cnn".parse::<DemosaicChoice>(), Ok(DemosaicChoice::Cnn));
+        assert_eq!(
+            "ppid".parse::<DemosaicChoice>(),
+            Ok(DemosaicChoice::Classic(DemosaicMethod::Ppid))
+        );
+        assert!("foo".parse::<DemosaicChoice>().unwrap_err().contains("cnn"));
+    }
+}

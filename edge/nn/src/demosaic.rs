@@ -1,0 +1,237 @@
+//! The demosaicing CNNs (`models/demosaic_vis16`, `models/demosaic_nir25`) as a method
+//! beside the classic ones of `specfuse_core::demosaic`.
+//!
+//! Contract (models/<name>/card.md): input `mosaic` f32 `[1, 1, H, W]`, white-referenced
+//! reflectance, H and W multiples of the pattern size n, pixel (0, 0) at the filter area's
+//! origin (band `row * n + col` at `(y % n, x % n)`); output `cube` f32 `[1, n*n, H, W]` in
+//! that pattern order, which is the order of every demosaicer's output here.
+//!
+//! Images whose size is not a multiple of n are padded on the right and bottom by
+//! repeating the last whole pattern period (the phase stays right) and cropped after.
+//! Large images can run in tiles that overlap by a margin (a multiple of n) wider than the
+//! network's receptive field, so tiled output equals untiled output away from numerical
+//! noise. Non-finite samples (saturation, dead pixels: radiometry marks them NaN) enter as
+//! 0 and their pixel is NaN in every band of the output, so the validity mask keeps them
+//! out (the classic `wb` fills them instead).
+
+use std::path::Path;
+
+use specfuse_core::image::Cube;
+use specfuse_core::sensor::SensorCalibration;
+
+use crate::model::{Input, Model};
+use crate::runtime::{NnError, Runtime};
+
+/// The model folder for a sensor's mosaic: `demosaic_vis16` for 4x4, `demosaic_nir25`
+/// for 5x5.
+pub fn model_name_for(n_rows: usize, n_cols: usize) -> Option<&'static str> {
+    match (n_rows, n_cols) {
+        (4, 4) => Some("demosaic_vis16"),
+        (5, 5) => Some("demosaic_nir25"),
+        _ => None,
+    }
+}
+
+/// A demosaicing CNN session for one mosaic pattern, with its reusable buffers.
+pub struct CnnDemosaicer {
+    model: Model,
+    n: usize,
+    /// Tile side in pixels (a multiple of n); 0 runs whole images.
+    tile: usize,
+    /// Overlap on each side of a tile (a multiple of n).
+    margin: usize,
+    input: Vec<f32>,
+    output: Vec<f32>,
+}
+
+impl std::fmt::Debug for CnnDemosaicer {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("CnnDemosaicer")
+            .field("model", &self.model)
+            .field("n", &self.n)
+            .field("tile", &self.tile)
+            .finish()
+    }
+}
+
+impl CnnDemosaicer {
+    /// Loads the model for `sensor`'s mosaic from the runtime's models folder.
+    pub fn for_sensor(rt: &Runtime, sensor: &SensorCalibration) -> Result<CnnDemosaicer, NnError> {
+        let (rows, cols) = (sensor.pattern_height, sensor.pattern_width);
+        let name = model_name_for(rows, cols).ok_or_else(|| {
+            NnError::Input(format!(
+                "no demosaicing CNN for a {rows}x{cols} mosaic (models exist for 4x4 and 5x5)"
+            ))
+        })?;
+        let dir = rt
+            .models_dir()
+            .ok_or_else(|| NnError::Input("no models/ folder found (set models_dir or SPECFUSE_MODELS)".into()))?;
+        Self::load(rt, name, &dir.join(name).join("model.onnx"), rows)
+    }
+
+    /// Loads the model at `path` for an `n x n` mosaic and checks its contract on a small
+    /// input.
+    pub fn load(rt: &Runtime, name: &str, path: &Path, n: usize) -> Result<CnnDemosaicer, NnError> {
+        let model = Model::load(rt, name, path, &["mosaic"], &["cube"])?;
+        let mut d = CnnDemosaicer {
+            model,
+            n,
+            tile: 0,
+            margin: 4 * n,
+            input: Vec::new(),
+            output: Vec::new(),
+        };
+        let probe = vec![0.5f32; 4 * n * n * 4];
+        let mut cube = Cube::new(2 * n, 2 * n, n * n);
+        d.run(&probe, 2 * n, 2 * n, &mut cube).map_err(|e| NnError::Contract {
+            path: path.to_path_buf(),
+            message: format!("a {0}x{0} test mosaic did not give {1} bands: {e}", 2 * n, n * n),
+        })?;
+        Ok(d)
+    }
+
+    /// Runs in tiles of `tile` pixels (rounded to the pattern; 0 = whole images) with
+    /// `margin` pixels of overlap (rounded up to the pattern).
+    pub fn with_tiles(mut self, tile: usize, margin: usize) -> Self {
+        let n = self.n;
+        self.tile = if tile == 0 { 0 } else { tile.div_ceil(n).max(1) * n };
+        self.margin = margin.div_ceil(n) * n;
+        self
+    }
+
+    pub fn bands(&self) -> usize {
+        self.n * self.n
+    }
+
+    pub fn model(&self) -> &Model {
+        &self.model
+    }
+
+    /// Demosaics `src` (`width x height`, row-major reflectance) into `dst` (pattern order).
+    pub fn run(&mut self, src: &[f32], width: usize, height: usize, dst: &mut Cube) -> Result<(), NnError> {
+        let nb = self.bands();
+        if src.len() != width * height {
+            return Err(NnError::Input(format!(
+                "mosaic has {} samples, {width}x{height} needs {}",
+                src.len(),
+                width * height
+            )));
+        }
+        if (dst.width, dst.height, dst.bands) != (width, height, nb) {
+            return Err(NnError::Input(format!(
+                "destination cube is {}x{}x{}, expected {width}x{height}x{nb}",
+                dst.width, dst.height, dst.bands
+            )));
+        }
+        if width < self.n || height < self.n {
+            return Err(NnError::Input(format!(
+                "mosaic {width}x{height} is smaller than one {0}x{0} pattern period",
+                self.n
+            )));
+        }
+        let tile = if self.tile == 0 { usize::MAX } else { self.tile };
+        let mut y0 = 0;
+        while y0 < height {
+            let y1 = y0.saturating_add(tile).min(height);
+            let mut x0 = 0;
+            while x0 < width {
+                let x1 = x0.saturating_add(tile).min(width);
+                self.run_region(src, width, height, (x0, y0, x1, y1), dst)?;
+                x0 = x1;
+            }
+            y0 = y1;
+        }
+        Ok(())
+    }
+
+    /// Runs the network on `region` (output rectangle) plus the margin, padded to whole
+    /// periods, and writes the region into `dst`.
+    fn run_region(
+        &mut self,
+        src: &[f32],
+        width: usize,
+        height: usize,
+        (x0, y0, x1, y1): (usize, usize, usize, usize),
+        dst: &mut Cube,
+    ) -> Result<(), NnError> {
+        let n = self.n;
+        let whole = self.tile == 0;
+        let m = if whole { 0 } else { self.margin };
+        // Input window: the region grown by the margin, clamped to the image, starting on
+        // a period boundary (x0, y0 are multiples of n: tiles and margins are).
+        let ix0 = x0.saturating_sub(m);
+        let iy0 = y0.saturating_sub(m);
+        let ix1 = (x1 + m).min(width);
+        let iy1 = (y1 + m).min(height);
+        let (iw, ih) = (ix1 - ix0, iy1 - iy0);
+        let (pw, ph) = (iw.div_ceil(n) * n, ih.div_ceil(n) * n);
+        self.input.resize(pw * ph, 0.0);
+        for y in 0..ph {
+            // Rows past the image repeat the last whole period above them.
+            let sy = phase_clamp(iy0 + y, height, n);
+            let row = &src[sy * width..(sy + 1) * width];
+            let out = &mut self.input[y * pw..(y + 1) * pw];
+            for (x, o) in out.iter_mut().enumerate() {
+                let v = row[phase_clamp(ix0 + x, width, n)];
+                *o = if v.is_finite() { v } else { 0.0 };
+            }
+        }
+        let nb = n * n;
+        self.output.resize(nb * pw * ph, 0.0);
+        let input = Input {
+            name: "mosaic",
+            shape: [1, 1, ph, pw],
+            data: &self.input,
+        };
+        self.model.run(&[input], &mut [([1, nb, ph, pw], &mut self.output)])?;
+        for b in 0..nb {
+            let plane = &self.output[b * pw * ph..(b + 1) * pw * ph];
+            let out = dst.band_mut(b);
+            for y in y0..y1 {
+                let ry = (y - iy0) * pw;
+                for x in x0..x1 {
+                    let i = y * width + x;
+                    out[i] = if src[i].is_finite() {
+                        plane[ry + x - ix0]
+                    } else {
+                        f32::NAN
+                    };
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+/// `i` if inside `0..len`, else the pixel with the same phase (mod n) in the last whole
+/// period inside the image.
+fn phase_clamp(i: usize, len: usize, n: usize) -> usize {
+    if i < len {
+        return i;
+    }
+    let periods = (i + 1 - len).div_ceil(n);
+    i.saturating_sub(periods * n).min(len - 1)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn padding_keeps_the_phase() {
+        // len 11, n 4: 11 -> 7, 12 -> 8, 13 -> 9, 14 -> 10, 15 -> 11 -> 7? (15 - 8 = 7)
+        for i in 11..20 {
+            let j = phase_clamp(i, 11, 4);
+            assert!(j < 11);
+            assert_eq!(j % 4, i % 4, "{i} -> {j}");
+        }
+        assert_eq!(phase_clamp(5, 11, 4), 5);
+    }
+
+    #[test]
+    fn pattern_names() {
+        assert_eq!(model_name_for(4, 4), Some("demosaic_vis16"));
+        assert_eq!(model_name_for(5, 5), Some("demosaic_nir25"));
+        assert_eq!(model_name_for(3, 3), None);
+    }
+}

@@ -1,0 +1,478 @@
+//! The disparity networks (`models/stereonet`, `models/raft_gray`) as
+//! [`DisparityMethod`]s for the pipeline, and a plain Middlebury-style entry point for
+//! already rectified pairs.
+//!
+//! Network contract (Middlebury convention; see the model cards): the left image is the
+//! reference and `x_right = x_left - D`. Inputs are grey images of any brightness mapping
+//! (the networks normalise each view themselves); H, W multiples of 8.
+//! - `stereonet`: `left`, `right` `[1,1,H,W]`, `disp_init` `[1,1,H/4,W/4]` (input pixels)
+//!   -> `disparity` `[1,1,H,W]`, `disparity_low` `[1,1,H/4,W/4]` (input pixels).
+//! - `raft_gray`: `left`, `right` `[1,1,H,W]`, `flow_init` `[1,2,H/8,W/8]` (input pixels)
+//!   -> `flow` `[1,2,H,W]`, `flow_low` `[1,2,H/8,W/8]`; `flow_x = -D`.
+//!
+//! In the pipeline the reference grid is the rectified NIR image and `x_other = x_ref + d`.
+//! Mirroring both images (`x' = W - 1 - x`) turns that into `x'_other = x'_ref - d`, the
+//! networks' convention, so the pipeline runs them on mirrored images and `d = D`.
+//!
+//! The networks run at a reduced size (`scale`, default 2: 1088x2048 -> 544x1024) and
+//! search +-64 input pixels around their initial disparity. The initial disparity is the
+//! previous frame's low-resolution output when there is one (warm start); otherwise a
+//! coarse pass at a further reduced size, initialised at the middle of the working
+//! distances' disparity interval, whose size is chosen so that the whole interval lies
+//! within its search range. The result is upsampled by the pipeline's bilinear lookup
+//! ([`DisparityField::at`]).
+
+use std::path::Path;
+
+use specfuse_core::disparity::{DisparityField, DisparityMethod, DisparityParams};
+use specfuse_core::image::Plane;
+
+use crate::model::{Input, Model};
+use crate::runtime::{NnError, Runtime};
+
+/// Half-width of the networks' search around their initial disparity, input pixels (the
+/// cost volume spans +-16 at quarter resolution); the coarse pass keeps the interval
+/// within 75% of it.
+pub const SEARCH_RADIUS_PX: f64 = 64.0;
+
+/// Which network.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum NetKind {
+    /// The compact rectified stereo network (cost volume around the initial disparity).
+    StereoNet,
+    /// RAFT-small adapted to grey input, 2 iterations from `flow_init`.
+    Raft,
+}
+
+impl NetKind {
+    /// The model folder under `models/`.
+    pub fn model_name(self) -> &'static str {
+        match self {
+            NetKind::StereoNet => "stereonet",
+            NetKind::Raft => "raft_gray",
+        }
+    }
+
+    /// The method's command-line name.
+    pub fn method_name(self) -> &'static str {
+        match self {
+            NetKind::StereoNet => "stereonet",
+            NetKind::Raft => "raft",
+        }
+    }
+
+    /// Grid reduction of the initial/low-resolution field.
+    fn low_factor(self) -> usize {
+        match self {
+            NetKind::StereoNet => 4,
+            NetKind::Raft => 8,
+        }
+    }
+}
+
+/// A grey image as the network sees it (padded, NaN filled).
+struct Prepared {
+    w: usize,
+    h: usize,
+    data: Vec<f32>,
+}
+
+/// One disparity network session and its buffers.
+pub struct DisparityNet {
+    kind: NetKind,
+    model: Model,
+    init: Vec<f32>,
+    out_full: Vec<f32>,
+    out_low: Vec<f32>,
+}
+
+impl std::fmt::Debug for DisparityNet {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("DisparityNet")
+            .field("kind", &self.kind)
+            .field("model", &self.model)
+            .finish()
+    }
+}
+
+impl DisparityNet {
+    /// Loads `kind`'s model from the runtime's models folder.
+    pub fn new(rt: &Runtime, kind: NetKind) -> Result<DisparityNet, NnError> {
+        let dir = rt
+            .models_dir()
+            .ok_or_else(|| NnError::Input("no models/ folder found (set models_dir or SPECFUSE_MODELS)".into()))?;
+        Self::load(rt, kind, &dir.join(kind.model_name()).join("model.onnx"))
+    }
+
+    /// Loads the model at `path` and checks its contract.
+    pub fn load(rt: &Runtime, kind: NetKind, path: &Path) -> Result<DisparityNet, NnError> {
+        let model = match kind {
+            NetKind::StereoNet => Model::load(
+                rt,
+                kind.model_name(),
+                path,
+                &["left", "right", "disp_init"],
+                &["disparity", "disparity_low"],
+            )?,
+            NetKind::Raft => Model::load(
+                rt,
+                kind.model_name(),
+                path,
+                &["left", "right", "flow_init"],
+                &["flow", "flow_low"],
+            )?,
+        };
+        Ok(DisparityNet {
+            kind,
+            model,
+            init: Vec::new(),
+            out_full: Vec::new(),
+            out_low: Vec::new(),
+        })
+    }
+
+    pub fn kind(&self) -> NetKind {
+        self.kind
+    }
+
+    /// Runs the network on prepared `left`/`right` (same size, multiples of 8) from the
+    /// initial disparity `init` (on the low grid, `w/f x h/f`, input pixels). Returns the
+    /// full-resolution and the low-resolution disparity (Middlebury convention).
+    fn infer(&mut self, left: &Prepared, right: &Prepared, init: &[f32]) -> Result<(Vec<f32>, Vec<f32>), NnError> {
+        let (w, h) = (left.w, left.h);
+        let f = self.kind.low_factor();
+        let (lw, lh) = (w / f, h / f);
+        debug_assert_eq!(init.len(), lw * lh);
+        match self.kind {
+            NetKind::StereoNet => {
+                self.out_full.resize(w * h, 0.0);
+                self.out_low.resize(lw * lh, 0.0);
+                let inputs = [
+                    img("left", left),
+                    img("right", right),
+                    Input {
+                        name: "disp_init",
+                        shape: [1, 1, lh, lw],
+                        data: init,
+                    },
+                ];
+                self.model.run(
+                    &inputs,
+                    &mut [([1, 1, h, w], &mut self.out_full), ([1, 1, lh, lw], &mut self.out_low)],
+                )?;
+                Ok((self.out_full.clone(), self.out_low.clone()))
+            }
+            NetKind::Raft => {
+                // flow = (-D, 0).
+                self.init.clear();
+                self.init.extend(init.iter().map(|d| -d));
+                self.init.resize(2 * lw * lh, 0.0);
+                self.out_full.resize(2 * w * h, 0.0);
+                self.out_low.resize(2 * lw * lh, 0.0);
+                let inputs = [
+                    img("left", left),
+                    img("right", right),
+                    Input {
+                        name: "flow_init",
+                        shape: [1, 2, lh, lw],
+                        data: &self.init,
+                    },
+                ];
+                self.model.run(
+                    &inputs,
+                    &mut [([1, 2, h, w], &mut self.out_full), ([1, 2, lh, lw], &mut self.out_low)],
+                )?;
+                let full = self.out_full[..w * h].iter().map(|v| -v).collect();
+                let low = self.out_low[..lw * lh].iter().map(|v| -v).collect();
+                Ok((full, low))
+            }
+        }
+    }
+
+    /// Disparity of an already rectified pair in the Middlebury convention (left view,
+    /// `x_right = x_left - D`, D in pixels of these images), searched around the middle of
+    /// `0..=max_disp` with a coarse pass where that interval is wider than the network's
+    /// search. NaN where an input is not finite.
+    pub fn disparity_middlebury(&mut self, left: &Plane, right: &Plane, max_disp: f64) -> Result<Plane, NnError> {
+        check_pair(left, right)?;
+        let (d, _) = self.coarse_to_fine(left, right, 1, (0.0, max_disp.max(1.0)), None, false)?;
+        Ok(d)
+    }
+
+    /// Runs at reduction `scale` of `reference`/`other`, optionally mirrored, over the
+    /// interval `range` (input pixels of the full-size images) from the warm start `warm`
+    /// (a low-grid field of this size from the previous call) or a coarse pass. Returns the
+    /// disparity at the reduced size in full-size pixels and the low-grid field to keep.
+    fn coarse_to_fine(
+        &mut self,
+        reference: &Plane,
+        other: &Plane,
+        scale: usize,
+        range: (f64, f64),
+        warm: Option<&Plane>,
+        mirror: bool,
+    ) -> Result<(Plane, Plane), NnError> {
+        let f = self.kind.low_factor();
+        let l = prepare(reference, scale, mirror);
+        let r = prepare(other, scale, mirror);
+        let (lw, lh) = (l.w / f, l.h / f);
+        let s = scale as f64;
+        let init: Vec<f32> = match warm {
+            Some(p) if (p.width, p.height) == (lw, lh) => p.data.clone(),
+            _ => {
+                let mid = 0.5 * (range.0 + range.1);
+                let half = 0.5 * (range.1 - range.0);
+                // A coarse pass whose search covers the interval, if the fine one does not.
+                let mut cs = scale;
+                while half / cs as f64 > 0.75 * SEARCH_RADIUS_PX && reference.width / (2 * cs) >= 32 {
+                    cs *= 2;
+                }
+                if cs == scale {
+                    vec![(mid / s) as f32; lw * lh]
+                } else {
+                    let cl = prepare(reference, cs, mirror);
+                    let cr = prepare(other, cs, mirror);
+                    let cinit = vec![(mid / cs as f64) as f32; (cl.w / f) * (cl.h / f)];
+                    let (_, clow) = self.infer(&cl, &cr, &cinit)?;
+                    let k = (cs / scale) as f32;
+                    resample(&clow, cl.w / f, cl.h / f, lw, lh, scale as f64 / cs as f64)
+                        .into_iter()
+                        .map(|v| v * k)
+                        .collect()
+                }
+            }
+        };
+        let (full, low) = self.infer(&l, &r, &init)?;
+        // Crop the padding, undo the mirror, convert to full-size pixels, NaN where the
+        // reference had no data.
+        let (vw, vh) = (valid_w(reference.width, scale), valid_w(reference.height, scale));
+        let mut out = Plane::new(vw, vh);
+        for y in 0..vh {
+            for x in 0..vw {
+                let sx = if mirror { vw - 1 - x } else { x };
+                out.data[y * vw + x] = full[y * l.w + sx] * scale as f32;
+            }
+        }
+        mask_unknown(&mut out, reference, scale);
+        let low_plane = Plane {
+            width: lw,
+            height: lh,
+            data: low,
+        };
+        Ok((out, low_plane))
+    }
+}
+
+fn img<'a>(name: &'static str, p: &'a Prepared) -> Input<'a> {
+    Input {
+        name,
+        shape: [1, 1, p.h, p.w],
+        data: &p.data,
+    }
+}
+
+fn check_pair(a: &Plane, b: &Plane) -> Result<(), NnError> {
+    if (a.width, a.height) != (b.width, b.height) {
+        return Err(NnError::Input(format!(
+            "left is {}x{}, right is {}x{}: a rectified pair has one size",
+            a.width, a.height, b.width, b.height
+        )));
+    }
+    if a.width < 16 || a.height < 16 {
+        return Err(NnError::Input(format!(
+            "images of {}x{} are too small (16x16 at least)",
+            a.width, a.height
+        )));
+    }
+    Ok(())
+}
+
+/// Pixels of the reduced image that hold data: `len / scale` rounded down, at least 1.
+fn valid_w(len: usize, scale: usize) -> usize {
+    (len / scale).max(1)
+}
+
+/// Box-reduces by `scale` (NaN-aware), optionally mirrors, fills unknown pixels with the
+/// mean, and pads right/bottom to multiples of 8 by repeating the edge.
+fn prepare(src: &Plane, scale: usize, mirror: bool) -> Prepared {
+    let (vw, vh) = (valid_w(src.width, scale), valid_w(src.height, scale));
+    let mut small = vec![f32::NAN; vw * vh];
+    for y in 0..vh {
+        for x in 0..vw {
+            let (mut s, mut c) = (0.0f32, 0usize);
+            for yy in y * scale..((y + 1) * scale).min(src.height) {
+                for xx in x * scale..((x + 1) * scale).min(src.width) {
+                    let v = src.data[yy * src.width + xx];
+                    if v.is_finite() {
+                        s += v;
+                        c += 1;
+                    }
+                }
+            }
+            let xo = if mirror { vw - 1 - x } else { x };
+            if c > 0 {
+                small[y * vw + xo] = s / c as f32;
+            }
+        }
+    }
+    let (s, c) = small
+        .iter()
+        .filter(|v| v.is_finite())
+        .fold((0.0f64, 0usize), |(s, c), &v| (s + v as f64, c + 1));
+    let mean = if c > 0 { (s / c as f64) as f32 } else { 0.0 };
+    let (w, h) = (vw.div_ceil(8) * 8, vh.div_ceil(8) * 8);
+    let mut data = vec![0.0f32; w * h];
+    for y in 0..h {
+        let sy = y.min(vh - 1);
+        for x in 0..w {
+            let v = small[sy * vw + x.min(vw - 1)];
+            data[y * w + x] = if v.is_finite() { v } else { mean };
+        }
+    }
+    Prepared { w, h, data }
+}
+
+/// Bilinear resampling of a `sw x sh` grid to `dw x dh`, where one destination cell is
+/// `ratio` source cells (grids anchored at the origin, pixel centres aligned); clamped at
+/// the edges.
+fn resample(src: &[f32], sw: usize, sh: usize, dw: usize, dh: usize, ratio: f64) -> Vec<f32> {
+    let mut out = vec![0.0f32; dw * dh];
+    for y in 0..dh {
+        let fy = ((y as f64 + 0.5) * ratio - 0.5).clamp(0.0, (sh - 1) as f64);
+        let y0 = fy.floor() as usize;
+        let y1 = (y0 + 1).min(sh - 1);
+        let ty = (fy - y0 as f64) as f32;
+        for x in 0..dw {
+            let fx = ((x as f64 + 0.5) * ratio - 0.5).clamp(0.0, (sw - 1) as f64);
+            let x0 = fx.floor() as usize;
+            let x1 = (x0 + 1).min(sw - 1);
+            let tx = (fx - x0 as f64) as f32;
+            let a = src[y0 * sw + x0] + (src[y0 * sw + x1] - src[y0 * sw + x0]) * tx;
+            let b = src[y1 * sw + x0] + (src[y1 * sw + x1] - src[y1 * sw + x0]) * tx;
+            out[y * dw + x] = a + (b - a) * ty;
+        }
+    }
+    out
+}
+
+/// NaN where no pixel of the reference's `scale x scale` box is finite.
+fn mask_unknown(out: &mut Plane, reference: &Plane, scale: usize) {
+    for y in 0..out.height {
+        for x in 0..out.width {
+            let mut any = false;
+            'b: for yy in y * scale..((y + 1) * scale).min(reference.height) {
+                for xx in x * scale..((x + 1) * scale).min(reference.width) {
+                    if reference.data[yy * reference.width + xx].is_finite() {
+                        any = true;
+                        break 'b;
+                    }
+                }
+            }
+            if !any {
+                out.data[y * out.width + x] = f32::NAN;
+            }
+        }
+    }
+}
+
+/// A network as the pipeline's [`DisparityMethod`]: runs at `1/scale` of the rectified
+/// size (a power of two), warm-started from its own previous output.
+pub struct NetDisparity {
+    net: DisparityNet,
+    scale: usize,
+    warm: Option<Plane>,
+    warm_start: bool,
+}
+
+impl NetDisparity {
+    /// `scale` must be a power of two (1, 2, 4, ...): the field's level is its log2.
+    pub fn new(net: DisparityNet, scale: usize) -> Result<NetDisparity, NnError> {
+        if !scale.is_power_of_two() {
+            return Err(NnError::Input(format!(
+                "network scale {scale} must be a power of two (1, 2, 4)"
+            )));
+        }
+        Ok(NetDisparity {
+            net,
+            scale,
+            warm: None,
+            warm_start: true,
+        })
+    }
+
+    /// Whether each frame starts from the previous frame's field (default) or afresh.
+    pub fn with_warm_start(mut self, on: bool) -> Self {
+        self.warm_start = on;
+        self
+    }
+}
+
+impl DisparityMethod for NetDisparity {
+    fn name(&self) -> &str {
+        self.net.kind.method_name()
+    }
+
+    fn estimate(
+        &mut self,
+        reference: &Plane,
+        other: &Plane,
+        params: &DisparityParams,
+    ) -> Result<DisparityField, String> {
+        check_pair(reference, other).map_err(|e| e.to_string())?;
+        let warm = if self.warm_start { self.warm.as_ref() } else { None };
+        let (d, low) = self
+            .net
+            .coarse_to_fine(
+                reference,
+                other,
+                self.scale,
+                (params.min_disparity, params.max_disparity),
+                warm,
+                true,
+            )
+            .map_err(|e| e.to_string())?;
+        self.warm = Some(low);
+        Ok(DisparityField::dense(self.scale.trailing_zeros() as usize, d))
+    }
+
+    fn reset(&mut self) {
+        self.warm = None;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn prepare_reduces_mirrors_and_pads() {
+        let mut p = Plane::new(20, 10);
+        for y in 0..10 {
+            for x in 0..20 {
+                p.data[y * 20 + x] = x as f32;
+            }
+        }
+        p.data[0] = f32::NAN;
+        let q = prepare(&p, 2, false);
+        assert_eq!((q.w, q.h), (16, 8));
+        // Box mean of x = 2, 3 is 2.5; the NaN at (0, 0) is skipped: (1 + 0 + 1) / 3.
+        assert_eq!(q.data[1], 2.5);
+        assert!((q.data[0] - 2.0 / 3.0).abs() < 1e-6);
+        // Padding repeats the last valid column (x = 9: 18.5).
+        assert_eq!(q.data[12], 18.5);
+        let m = prepare(&p, 2, true);
+        assert_eq!(m.data[9], q.data[0]);
+        assert_eq!(m.data[0], 18.5);
+    }
+
+    #[test]
+    fn resample_is_identity_on_the_same_grid_and_keeps_planes() {
+        let src: Vec<f32> = (0..12).map(|i| (i % 4) as f32 * 2.0 + (i / 4) as f32).collect();
+        assert_eq!(resample(&src, 4, 3, 4, 3, 1.0), src);
+        let up = resample(&src, 4, 3, 8, 6, 0.5);
+        // A plane stays a plane inside the hull: d(x, y) with x in low-grid units.
+        let v = up[2 * 8 + 3];
+        let (fx, fy) = ((3.0 + 0.5) / 2.0 - 0.5, (2.0 + 0.5) / 2.0 - 0.5);
+        assert!((v - (fx * 2.0 + fy) as f32).abs() < 1e-5, "{v}");
+    }
+}

@@ -1,0 +1,114 @@
+//! ONNX Runtime reproduces each committed model's golden outputs (written by
+//! `models/tools/export.py` from the same inputs through PyTorch and onnxruntime) within
+//! 1e-4, through this crate's session and binding code.
+//!
+//! Needs ONNX Runtime (`cargo xtask setup` installs it; `cargo xtask ci` does so first).
+//! Without it these tests fail with the runtime's message, unless SPECFUSE_SKIP_ORT=1 is
+//! set on purpose.
+
+use std::path::{Path, PathBuf};
+
+use specfuse_nn::model::{Input, Model};
+use specfuse_nn::{NnConfig, Runtime};
+use specfuse_proto::files::read_npy;
+
+fn models() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models")
+}
+
+fn runtime() -> Option<Runtime> {
+    match Runtime::start(&NnConfig::default()) {
+        Ok(rt) => Some(rt),
+        Err(e) if std::env::var_os("SPECFUSE_SKIP_ORT").is_some() => {
+            eprintln!("skipped (SPECFUSE_SKIP_ORT): {e}");
+            None
+        }
+        Err(e) => panic!("{e}"),
+    }
+}
+
+fn tensor(dir: &Path, name: &str) -> ([usize; 4], Vec<f32>) {
+    let p = dir.join("golden").join(format!("{name}.npy"));
+    let npy = read_npy(&p).unwrap_or_else(|e| panic!("{}: {e}", p.display()));
+    let s = &npy.shape;
+    assert_eq!(s.len(), 4, "{}: rank {}", p.display(), s.len());
+    let data = npy
+        .as_f32()
+        .unwrap_or_else(|| panic!("{}: not f32", p.display()))
+        .to_vec();
+    ([s[0], s[1], s[2], s[3]], data)
+}
+
+fn check(model: &str, inputs: &[&'static str], outputs: &[&'static str]) {
+    let Some(rt) = runtime() else { return };
+    let dir = models().join(model);
+    let mut m = Model::load(&rt, model, &dir.join("model.onnx"), inputs, outputs).unwrap();
+    let ins: Vec<([usize; 4], Vec<f32>)> = inputs.iter().map(|n| tensor(&dir, &format!("input_{n}"))).collect();
+    let want: Vec<([usize; 4], Vec<f32>)> = outputs.iter().map(|n| tensor(&dir, &format!("output_{n}"))).collect();
+    let bound: Vec<Input<'_>> = inputs
+        .iter()
+        .zip(&ins)
+        .map(|(n, (shape, data))| Input {
+            name: n,
+            shape: *shape,
+            data,
+        })
+        .collect();
+    let mut got: Vec<Vec<f32>> = want.iter().map(|(_, d)| vec![f32::NAN; d.len()]).collect();
+    {
+        let mut outs: Vec<([usize; 4], &mut [f32])> = want
+            .iter()
+            .zip(got.iter_mut())
+            .map(|((s, _), g)| (*s, g.as_mut_slice()))
+            .collect();
+        m.run(&bound, &mut outs).unwrap();
+    }
+    for ((name, (_, w)), g) in outputs.iter().zip(&want).zip(&got) {
+        let max = w.iter().zip(g).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+        let scale = w.iter().map(|v| v.abs()).fold(0.0f32, f32::max);
+        assert!(scale > 0.0, "{model}/{name}: golden output is all zero");
+        assert!(max <= 1e-4, "{model}/{name}: max |ort - golden| = {max:e} (> 1e-4)");
+        eprintln!("{model}/{name}: max |ort - golden| = {max:e}, |golden| <= {scale:.3}");
+    }
+}
+
+#[test]
+fn demosaic_vis16_matches_its_golden_tensors() {
+    check("demosaic_vis16", &["mosaic"], &["cube"]);
+}
+
+#[test]
+fn demosaic_nir25_matches_its_golden_tensors() {
+    check("demosaic_nir25", &["mosaic"], &["cube"]);
+}
+
+#[test]
+fn stereonet_matches_its_golden_tensors() {
+    check(
+        "stereonet",
+        &["left", "right", "disp_init"],
+        &["disparity", "disparity_low"],
+    );
+}
+
+#[test]
+fn raft_gray_matches_its_golden_tensors() {
+    check("raft_gray", &["left", "right", "flow_init"], &["flow", "flow_low"]);
+}
+
+#[test]
+fn a_missing_runtime_says_how_to_install_it() {
+    // A path that does not exist is reported with the fix; nothing panics. (Only checked
+    // when no runtime is loaded yet in this process: the library loads once.)
+    let cfg = NnConfig {
+        ort_dylib: Some("/nonexistent/libonnxruntime.so".into()),
+        ..NnConfig::default()
+    };
+    if let Err(e) = Runtime::start(&cfg) {
+        let m = e.to_string();
+        assert!(
+            m.contains("cargo xtask setup") && m.contains("/nonexistent/libonnxruntime.so"),
+            "{m}"
+        );
+    }
+}

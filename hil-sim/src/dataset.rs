@@ -1,0 +1,1132 @@
+//! Training and evaluation datasets for the project's networks (`hil-sim dataset`):
+//! demosaicing patches and rectified cross-spectral stereo pairs with ground truth, as
+//! NumPy `.npy` arrays (`specfuse_proto::files`) and a `meta.json`.
+//!
+//! Every sample comes from a freshly drawn scene ([`SceneDraw`]): a built-in scene kind
+//! (tissue or colorchecker) with its own seed, distance ([`DISTANCE_RANGE_M`]), tilts (up
+//! to [`MAX_TILT_DEG`]), illuminant ([`KELVIN_RANGE`]), white level and frame index (the
+//! scene's motion). All randomness is [`crate::rng::Rng`] keyed by the seed and the
+//! render's index, so a seed gives the same bytes on every machine and thread count.
+//!
+//! **Demosaicing** ([`demosaic_set`]): a dense reference cube of the scene
+//! ([`crate::refcube::reference_cube`], the NIR camera's centre window, white-referenced
+//! reflectance times shading, every [`DEMOSAIC_STEP_NM`] nm) is band-integrated for the
+//! chosen sensor ([`crate::mosaic::BandIntegrator::reference`]; a flat unit spectrum gives
+//! 1). Patches are cut at origins that are multiples of the pattern size, so band
+//! `row * m + col` sits at `(y % n, x % m) == (row, col)` from the patch origin
+//! (`specfuse_core::sensor`). Each patch gets a random global gain ([`GAIN_RANGE`],
+//! exposure) on both the mosaic and the truth; the mosaic alone gets shot and read noise
+//! in white-referenced units, `sigma = k * sqrt(a x + b^2)` ([`NOISE_SHOT_A`],
+//! [`NOISE_READ_B`], `k` = `--noise-scale`).
+//!
+//! **Stereo** ([`stereo_set`]): a frame pair from [`Simulator`] with sensor noise goes
+//! through the edge pipeline's view preparation (`specfuse_core::pipeline`): reflectance
+//! from the dark/white references, PPID demosaicing, `grey_from_cube`, bilinear remap into
+//! the common rectified grid (`specfuse_core::rectify`; the grid is the pipeline's,
+//! extended right and down to a multiple of the scale). Ground truth on the rectified NIR
+//! grid: each rectified NIR pixel's ray is intersected with the scene, the point is
+//! projected into the rectified VIS view (`x_vis_rect = x_nir_rect + d`), and the pixel is
+//! valid where the NIR sensor sees it and the VIS camera sees the same point (inside its
+//! image, not occluded). Then a box filter by `scale` (grey: mean; disparity: mean / scale,
+//! valid only if the whole box is), random crops (finite images, at least
+//! [`MIN_VALID_FRACTION`] valid), and the networks' Middlebury convention: both views and
+//! all maps flipped horizontally (`x' = W - 1 - x`), `left` = NIR (the reference), `right`
+//! = VIS, `x_right = x_left - disp`. Each grey crop is normalised to `[0, 1]` by its own
+//! 1st / 99th percentiles (clamped); with tone curves each view of each crop then goes
+//! through its own random [`ToneCurve`].
+
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Mutex;
+
+use anyhow::{bail, Context, Result};
+use nalgebra::Vector3;
+use serde::Serialize;
+use serde_json::json;
+use specfuse_core::demosaic::{DemosaicMethod, Demosaicer};
+use specfuse_core::image::{Cube, Plane};
+use specfuse_core::pipeline::grey_from_cube;
+use specfuse_core::rectify::{remap_bilinear, Rectification};
+use specfuse_core::reference::{reflectance_scaled, DarkModel};
+use specfuse_core::sensor::SensorCalibration;
+use specfuse_proto::files::{write_atomic, write_npy_f32, write_npy_u8};
+
+use crate::mosaic::BandIntegrator;
+use crate::render::{RigCamera, Simulator};
+use crate::rng::Rng;
+use crate::scene::Scene;
+use crate::spectra::{grid_nm, GRID_LEN};
+use crate::tone::ToneCurve;
+
+/// Range of the surface's distance from the rig, metres.
+pub const DISTANCE_RANGE_M: (f64, f64) = (0.24, 0.38);
+/// Largest tilt about either axis, degrees.
+pub const MAX_TILT_DEG: f64 = 25.0;
+/// Range of the halogen illuminant's colour temperature, kelvin.
+pub const KELVIN_RANGE: (f64, f64) = (2700.0, 6500.0);
+/// Range of the white reference's level (fraction of full well).
+pub const WHITE_LEVEL_RANGE: (f64, f64) = (0.55, 0.85);
+/// Frame indices are drawn from `0..MAX_FRAME` (the scene's motion between them).
+pub const MAX_FRAME: u64 = 48;
+/// The built-in scenes samples are drawn from.
+pub const SCENES: [&str; 2] = ["tissue", "colorchecker"];
+
+/// Global gain (exposure) range of the demosaicing patches.
+pub const GAIN_RANGE: (f64, f64) = (0.5, 1.3);
+/// Shot-noise variance per unit of white-referenced signal.
+pub const NOISE_SHOT_A: f64 = 1.0 / 600.0;
+/// Read-noise standard deviation, white-referenced units.
+pub const NOISE_READ_B: f64 = 0.002;
+/// Wavelength step of the demosaicing reference cubes, nm.
+pub const DEMOSAIC_STEP_NM: usize = 5;
+/// Side of the reference cube window, pixels.
+pub const DEMOSAIC_WINDOW: usize = 512;
+/// Patches cut from each reference cube.
+pub const PATCHES_PER_RENDER: usize = 32;
+
+/// Least fraction of valid ground-truth pixels in a stereo crop.
+pub const MIN_VALID_FRACTION: f64 = 0.7;
+
+/// The pair convention of the stereo files, as written into `meta.json`.
+pub const STEREO_CONVENTION: &str = "Middlebury: both views and all maps flipped horizontally from the rig's \
+    rectified grid (x' = W-1-x); left = NIR grey (the reference view), right = VIS grey; x_right = x_left - disp \
+    (disp in pixels of this scale, NaN where valid = 0); before the flip the pipeline's x_vis_rect = x_nir_rect + disp";
+
+/// One drawn scene: the built-in kind and what was varied.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct SceneDraw {
+    pub scene: String,
+    pub seed: u64,
+    pub distance_m: f64,
+    pub tilt_x_deg: f64,
+    pub tilt_y_deg: f64,
+    pub illuminant_kelvin: f64,
+    pub white_level: f64,
+    pub frame: u64,
+}
+
+fn uniform(rng: &mut Rng, (lo, hi): (f64, f64)) -> f64 {
+    lo + (hi - lo) * rng.uniform()
+}
+
+fn below(rng: &mut Rng, n: usize) -> usize {
+    (rng.next_u64() % n as u64) as usize
+}
+
+impl SceneDraw {
+    pub fn random(rng: &mut Rng) -> Self {
+        let scene = SCENES[below(rng, SCENES.len())].to_string();
+        SceneDraw {
+            scene,
+            seed: rng.next_u64() >> 16,
+            distance_m: uniform(rng, DISTANCE_RANGE_M),
+            tilt_x_deg: uniform(rng, (-MAX_TILT_DEG, MAX_TILT_DEG)),
+            tilt_y_deg: uniform(rng, (-MAX_TILT_DEG, MAX_TILT_DEG)),
+            illuminant_kelvin: uniform(rng, KELVIN_RANGE),
+            white_level: uniform(rng, WHITE_LEVEL_RANGE),
+            frame: rng.next_u64() % MAX_FRAME,
+        }
+    }
+
+    /// The built-in scene with the drawn values.
+    pub fn scene(&self) -> Scene {
+        let mut s = Scene::builtin(&self.scene).expect("SCENES are built-in");
+        s.seed = self.seed;
+        s.distance_m = self.distance_m;
+        s.tilt_x_deg = self.tilt_x_deg;
+        s.tilt_y_deg = self.tilt_y_deg;
+        s.illuminant_kelvin = self.illuminant_kelvin;
+        s.white_level = self.white_level;
+        s
+    }
+}
+
+/// Runs `jobs` jobs on up to `threads` threads; results in job order.
+fn par_jobs<T: Send>(jobs: usize, threads: usize, f: impl Fn(usize) -> T + Sync) -> Vec<T> {
+    let next = AtomicUsize::new(0);
+    let results: Mutex<Vec<Option<T>>> = Mutex::new((0..jobs).map(|_| None).collect());
+    std::thread::scope(|s| {
+        for _ in 0..threads.clamp(1, jobs.max(1)) {
+            s.spawn(|| loop {
+                let j = next.fetch_add(1, Ordering::Relaxed);
+                if j >= jobs {
+                    break;
+                }
+                let r = f(j);
+                results.lock().expect("no job panicked")[j] = Some(r);
+            });
+        }
+    });
+    results
+        .into_inner()
+        .expect("no job panicked")
+        .into_iter()
+        .map(|r| r.expect("every job ran"))
+        .collect()
+}
+
+fn threads() -> usize {
+    std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+        .min(16)
+}
+
+/// Splits `out` (rows of `row_len`) across threads; `f(y, row)`.
+fn par_rows<T: Send>(out: &mut [T], row_len: usize, f: impl Fn(usize, &mut [T]) + Sync) {
+    let rows = out.len() / row_len.max(1);
+    let per = rows.div_ceil(threads()).max(1);
+    std::thread::scope(|s| {
+        for (c, chunk) in out.chunks_mut(per * row_len).enumerate() {
+            let f = &f;
+            s.spawn(move || {
+                for (k, row) in chunk.chunks_mut(row_len).enumerate() {
+                    f(c * per + k, row);
+                }
+            });
+        }
+    });
+}
+
+// ---------------------------------------------------------------------------------------
+// Demosaicing patches
+// ---------------------------------------------------------------------------------------
+
+/// Which sensor's mosaic the patches follow.
+#[derive(Clone, Debug, PartialEq)]
+pub enum SensorChoice {
+    /// The simulator's VIS unit ([`crate::units::vis_unit`]).
+    Vis,
+    /// The simulator's NIR unit ([`crate::units::nir_unit`]).
+    Nir,
+    /// A XIMEA calibration file.
+    File(PathBuf),
+}
+
+impl SensorChoice {
+    pub fn parse(s: &str) -> SensorChoice {
+        match s {
+            "vis" => SensorChoice::Vis,
+            "nir" => SensorChoice::Nir,
+            f => SensorChoice::File(PathBuf::from(f)),
+        }
+    }
+
+    /// The name written into `meta.json`.
+    pub fn name(&self) -> String {
+        match self {
+            SensorChoice::Vis => "vis".into(),
+            SensorChoice::Nir => "nir".into(),
+            SensorChoice::File(p) => p.display().to_string(),
+        }
+    }
+
+    pub fn load(&self, data: &Path) -> Result<SensorCalibration> {
+        match self {
+            SensorChoice::Vis => crate::units::vis_unit(data),
+            SensorChoice::Nir => crate::units::nir_unit(data),
+            SensorChoice::File(p) => {
+                let text =
+                    std::fs::read_to_string(p).with_context(|| format!("reading sensor file {}", p.display()))?;
+                SensorCalibration::from_xml(&text).with_context(|| format!("sensor file {}", p.display()))
+            }
+        }
+    }
+}
+
+/// What a demosaicing set is made of.
+#[derive(Clone, Debug)]
+pub struct DemosaicOptions {
+    pub count: usize,
+    /// Requested patch side; rounded down to a multiple of the pattern size.
+    pub patch: usize,
+    pub seed: u64,
+    pub noise_scale: f64,
+    /// Side of each rendered reference cube window.
+    pub window: usize,
+    pub step_nm: usize,
+    pub patches_per_render: usize,
+}
+
+impl DemosaicOptions {
+    pub fn new(count: usize, patch: usize, seed: u64) -> Self {
+        DemosaicOptions {
+            count,
+            patch,
+            seed,
+            noise_scale: 1.0,
+            window: DEMOSAIC_WINDOW,
+            step_nm: DEMOSAIC_STEP_NM,
+            patches_per_render: PATCHES_PER_RENDER,
+        }
+    }
+}
+
+/// Where one patch came from.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct PatchRecord {
+    /// Origin in the render's window (multiples of the pattern size).
+    pub x: usize,
+    pub y: usize,
+    pub gain: f64,
+}
+
+/// One rendered reference cube and the patches cut from it.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct DemosaicRender {
+    #[serde(flatten)]
+    pub draw: SceneDraw,
+    pub patches: Vec<PatchRecord>,
+}
+
+/// A demosaicing set in memory.
+#[derive(Clone, Debug)]
+pub struct DemosaicSet {
+    pub sensor: String,
+    pub sensor_id: String,
+    /// `(n, m)`: pattern rows, columns.
+    pub pattern: (usize, usize),
+    pub bands: usize,
+    /// Band centres in pattern order.
+    pub wavelengths_nm: Vec<f64>,
+    pub patch: usize,
+    pub count: usize,
+    pub seed: u64,
+    pub noise_scale: f64,
+    pub window: usize,
+    pub step_nm: usize,
+    /// `[count, 1, patch, patch]`.
+    pub mosaic: Vec<f32>,
+    /// `[count, bands, patch, patch]`, pattern order.
+    pub cube: Vec<f32>,
+    pub renders: Vec<DemosaicRender>,
+}
+
+/// Noise standard deviation of a white-referenced value `x`.
+pub fn noise_sigma(x: f32, scale: f64) -> f64 {
+    scale * (NOISE_SHOT_A * (x.max(0.0) as f64) + NOISE_READ_B * NOISE_READ_B).sqrt()
+}
+
+/// Renders and cuts a demosaicing set (see the module docs); `progress` gets a line per
+/// rendered cube.
+pub fn demosaic_set(
+    sensor: &SensorChoice,
+    data: &Path,
+    opts: &DemosaicOptions,
+    progress: &(dyn Fn(&str) + Sync),
+) -> Result<DemosaicSet> {
+    let cal = sensor.load(data)?;
+    let (pw, ph) = (cal.pattern_width, cal.pattern_height);
+    let bands = cal.pattern_len();
+    // The least common multiple of the pattern's sides (the side itself when square).
+    let period = (1..=pw * ph).find(|q| q % pw == 0 && q % ph == 0).unwrap_or(pw * ph);
+    let p = opts.patch / period * period;
+    if p == 0 {
+        bail!("--patch {} is smaller than the {ph}x{pw} pattern", opts.patch);
+    }
+    if opts.count == 0 {
+        bail!("--count must be at least 1");
+    }
+    let window = opts.window;
+    if p > window {
+        bail!("--patch {p} is larger than the rendered window ({window} pixels)");
+    }
+    if !(opts.noise_scale >= 0.0 && opts.noise_scale.is_finite()) {
+        bail!("--noise-scale {} must be a non-negative number", opts.noise_scale);
+    }
+    let step = opts.step_nm.max(1);
+    let wavelengths: Vec<f64> = (0..GRID_LEN).step_by(step).map(grid_nm).collect();
+    let bi = BandIntegrator::new(&cal, &wavelengths, false)
+        .with_context(|| format!("sensor {} against {step} nm reference cubes", sensor.name()))?;
+    let per = opts.patches_per_render.max(1);
+    let jobs = opts.count.div_ceil(per);
+    let np = p * p;
+    let done = AtomicUsize::new(0);
+    let results = par_jobs(jobs, threads(), |j| -> Result<(DemosaicRender, Vec<f32>, Vec<f32>)> {
+        let mut rng = Rng::new(&[opts.seed, 0xDE05_A1C0, j as u64]);
+        let draw = SceneDraw::random(&mut rng);
+        let sim = Simulator::new(&draw.scene(), data)?;
+        let rc = crate::refcube::reference_cube(&sim, draw.frame, step, window, window);
+        let (w, h) = (rc.width, rc.height);
+        let mut full = vec![0f32; bands * w * h];
+        bi.reference(&rc.data, w, h, &mut full);
+        let n = per.min(opts.count - j * per);
+        let mut mosaic = vec![0f32; n * np];
+        let mut cube = vec![0f32; n * bands * np];
+        let mut patches = Vec::with_capacity(n);
+        for k in 0..n {
+            let x0 = pw * below(&mut rng, (w - p) / pw + 1);
+            let y0 = ph * below(&mut rng, (h - p) / ph + 1);
+            let gain = uniform(&mut rng, GAIN_RANGE);
+            let g = gain as f32;
+            let c = &mut cube[k * bands * np..(k + 1) * bands * np];
+            for b in 0..bands {
+                for y in 0..p {
+                    let src = &full[b * w * h + (y0 + y) * w + x0..][..p];
+                    for (o, &v) in c[b * np + y * p..][..p].iter_mut().zip(src) {
+                        *o = g * v;
+                    }
+                }
+            }
+            let m = &mut mosaic[k * np..(k + 1) * np];
+            for y in 0..p {
+                for x in 0..p {
+                    let v = c[cal.band_at(x, y) * np + y * p + x];
+                    m[y * p + x] = (v as f64 + noise_sigma(v, opts.noise_scale) * rng.normal()) as f32;
+                }
+            }
+            patches.push(PatchRecord { x: x0, y: y0, gain });
+        }
+        let d = done.fetch_add(1, Ordering::Relaxed) + 1;
+        progress(&format!(
+            "render {d}/{jobs}: {} seed {} at {:.3} m, {} patches",
+            draw.scene, draw.seed, draw.distance_m, n
+        ));
+        Ok((DemosaicRender { draw, patches }, mosaic, cube))
+    });
+    let mut mosaic = Vec::with_capacity(opts.count * np);
+    let mut cube = Vec::with_capacity(opts.count * bands * np);
+    let mut renders = Vec::with_capacity(jobs);
+    for r in results {
+        let (rec, m, c) = r?;
+        mosaic.extend_from_slice(&m);
+        cube.extend_from_slice(&c);
+        renders.push(rec);
+    }
+    Ok(DemosaicSet {
+        sensor: sensor.name(),
+        sensor_id: cal.sensor_id.clone(),
+        pattern: (ph, pw),
+        bands,
+        wavelengths_nm: cal.band_centres().iter().map(|c| c.0).collect(),
+        patch: p,
+        count: opts.count,
+        seed: opts.seed,
+        noise_scale: opts.noise_scale,
+        window,
+        step_nm: step,
+        mosaic,
+        cube,
+        renders,
+    })
+}
+
+fn summary(path: &Path, dtype: &str, shape: &[usize]) -> String {
+    let bytes = std::fs::metadata(path).map(|m| m.len()).unwrap_or(0);
+    format!("{} {dtype} {:?} ({:.1} MB)", path.display(), shape, bytes as f64 / 1e6)
+}
+
+fn write_json(path: &Path, value: &serde_json::Value) -> Result<String> {
+    let text = serde_json::to_string_pretty(value)? + "\n";
+    write_atomic(path, text.as_bytes())?;
+    Ok(format!("{} ({:.1} kB)", path.display(), text.len() as f64 / 1e3))
+}
+
+/// Writes `mosaic.npy`, `cube.npy` and `meta.json` into `out` (created); one summary
+/// line per file.
+pub fn write_demosaic(set: &DemosaicSet, out: &Path) -> Result<Vec<String>> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let (n, p, b) = (set.count, set.patch, set.bands);
+    let mut lines = Vec::new();
+    let path = out.join("mosaic.npy");
+    write_npy_f32(&path, &[n, 1, p, p], &set.mosaic)?;
+    lines.push(summary(&path, "f32", &[n, 1, p, p]));
+    let path = out.join("cube.npy");
+    write_npy_f32(&path, &[n, b, p, p], &set.cube)?;
+    lines.push(summary(&path, "f32", &[n, b, p, p]));
+    let meta = json!({
+        "kind": "demosaic",
+        "sensor": set.sensor,
+        "sensor_id": set.sensor_id,
+        "pattern": [set.pattern.0, set.pattern.1],
+        "bands": b,
+        "wavelengths_nm": set.wavelengths_nm,
+        "patch": p,
+        "count": n,
+        "seed": set.seed,
+        "mosaic_convention": "band row*m+col at (y % n, x % m) == (row, col) from the patch origin; cube bands in that (pattern) order",
+        "truth": "band-integrated white-referenced reflectance x shading (v_b = integral(R S_b) / integral(S_b)) of the NIR camera's centre window, times the patch's gain",
+        "noise": {
+            "model": "mosaic only: x + sigma * N(0,1), sigma = scale * sqrt(a * max(x, 0) + b^2)",
+            "a": NOISE_SHOT_A,
+            "b": NOISE_READ_B,
+            "scale": set.noise_scale,
+        },
+        "gain_range": [GAIN_RANGE.0, GAIN_RANGE.1],
+        "window": set.window,
+        "step_nm": set.step_nm,
+        "scenes": set.renders,
+    });
+    lines.push(write_json(&out.join("meta.json"), &meta)?);
+    Ok(lines)
+}
+
+// ---------------------------------------------------------------------------------------
+// Stereo pairs
+// ---------------------------------------------------------------------------------------
+
+/// What a stereo set is made of.
+#[derive(Clone, Debug)]
+pub struct StereoOptions {
+    pub count: usize,
+    pub height: usize,
+    pub width: usize,
+    /// 1, 2, 4 or 8.
+    pub scale: usize,
+    pub seed: u64,
+    pub tone_curves: bool,
+    /// Crops cut from each rendered pair (default: from the area ratio).
+    pub crops_per_render: Option<usize>,
+}
+
+impl StereoOptions {
+    pub fn new(count: usize, height: usize, width: usize, scale: usize, seed: u64) -> Self {
+        StereoOptions {
+            count,
+            height,
+            width,
+            scale,
+            seed,
+            tone_curves: false,
+            crops_per_render: None,
+        }
+    }
+}
+
+/// Where one stereo crop came from.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct StereoSample {
+    /// Index into the set's renders.
+    pub render: usize,
+    /// Crop origin on the (unflipped) rectified grid at this scale.
+    pub crop_x: usize,
+    pub crop_y: usize,
+    pub left_curve: Option<String>,
+    pub right_curve: Option<String>,
+    /// 1st and 99th percentiles of the grey crop before normalisation.
+    pub left_range: [f32; 2],
+    pub right_range: [f32; 2],
+    pub valid_fraction: f64,
+    /// Fraction of the valid pixels whose match `x_left - disp` lies inside the right crop.
+    pub in_crop_fraction: f64,
+    pub disp_min: f32,
+    pub disp_max: f32,
+    pub disp_mean: f32,
+}
+
+/// A stereo set in memory; arrays `[count, 1, height, width]`.
+#[derive(Clone, Debug)]
+pub struct StereoSet {
+    pub count: usize,
+    pub height: usize,
+    pub width: usize,
+    pub scale: usize,
+    pub seed: u64,
+    pub tone_curves: bool,
+    pub left: Vec<f32>,
+    pub right: Vec<f32>,
+    pub disp: Vec<f32>,
+    pub valid: Vec<u8>,
+    pub renders: Vec<SceneDraw>,
+    pub samples: Vec<StereoSample>,
+    /// Size of the rectified grid at this scale.
+    pub grid: (usize, usize),
+}
+
+/// The rig's rectified grid and remap tables (the same for every scene).
+pub struct StereoGeometry {
+    pub rect: Rectification,
+    pub vis_cam: RigCamera,
+    pub nir_cam: RigCamera,
+    pub vis_remap: Vec<[f32; 2]>,
+    pub nir_remap: Vec<[f32; 2]>,
+}
+
+impl StereoGeometry {
+    /// The pipeline's rectification of `sim`'s rig, its grid extended to multiples of `scale`.
+    pub fn new(sim: &Simulator, scale: usize) -> Self {
+        let rig = sim.calibration();
+        let mut rect = Rectification::new(&rig);
+        rect.width = rect.width.div_ceil(scale) * scale;
+        rect.height = rect.height.div_ceil(scale) * scale;
+        let (vis_remap, nir_remap) = std::thread::scope(|s| {
+            let v = s.spawn(|| rect.remap_table(&rig.vis, true));
+            let n = rect.remap_table(&rig.nir, false);
+            (v.join().expect("remap thread"), n)
+        });
+        StereoGeometry {
+            rect,
+            vis_cam: sim.vis_cam.clone(),
+            nir_cam: sim.nir_cam.clone(),
+            vis_remap,
+            nir_remap,
+        }
+    }
+
+    fn same_rig(&self, sim: &Simulator) -> bool {
+        let same = |a: &RigCamera, b: &RigCamera| {
+            a.model == b.model && a.centre == b.centre && a.rig_from_camera == b.rig_from_camera
+        };
+        same(&self.vis_cam, &sim.vis_cam) && same(&self.nir_cam, &sim.nir_cam)
+    }
+
+    /// The VIS camera's view of the scene point seen by rectified NIR pixel `(u, v)`:
+    /// `Some((x_vis_rect, y_vis_rect))` where the NIR sensor sees a surface there and the
+    /// VIS camera sees the same point (inside its image, not occluded).
+    pub fn vis_rect_of_nir_rect(&self, sim: &Simulator, u: f64, v: f64, frame: u64) -> Option<(f64, f64)> {
+        let [rx, ry] = self.nir_remap[v as usize * self.rect.width + u as usize];
+        if !self.nir_cam.model.contains(rx as f64, ry as f64, 0.0) {
+            return None;
+        }
+        let r = &self.rect;
+        let dir_cam = r.rect_from_nir.transpose() * Vector3::new((u - r.cx_nir) / r.f, (v - r.cy) / r.f, 1.0);
+        let dir = (self.nir_cam.rig_from_camera * dir_cam).normalize();
+        let hit = sim.model.intersect(self.nir_cam.centre, dir, frame)?;
+        self.vis_rect_of_point(sim, hit.point, frame)
+    }
+
+    /// Rectified VIS coordinates of a rig-frame surface point the VIS camera sees.
+    fn vis_rect_of_point(&self, sim: &Simulator, p: Vector3<f64>, frame: u64) -> Option<(f64, f64)> {
+        let pv = self.vis_cam.camera_from_rig(p);
+        let q = self.vis_cam.model.project(pv)?;
+        if !self.vis_cam.model.contains(q.x, q.y, 0.0) {
+            return None;
+        }
+        let back = (p - self.vis_cam.centre).normalize();
+        let vh = sim.model.intersect(self.vis_cam.centre, back, frame)?;
+        if (vh.point - p).norm() >= 1e-6 {
+            return None;
+        }
+        let r = &self.rect;
+        let pr = r.rect_from_vis * pv;
+        Some((r.f * pr.x / pr.z + r.cx_vis, r.f * pr.y / pr.z + r.cy))
+    }
+}
+
+/// The rectified grey image of one view, made as the pipeline makes it.
+pub fn rectified_grey(
+    raw: &[u16],
+    dark: &[u16],
+    white: &[u16],
+    cal: &SensorCalibration,
+    remap: &[[f32; 2]],
+) -> Vec<f32> {
+    let (w, h) = (cal.filter_area.width, cal.filter_area.height);
+    let n = w * h;
+    let saturation = ((1u32 << cal.bit_depth) - 1) as u16;
+    let mut refl = vec![0f32; n];
+    let mut flags = vec![0u8; n];
+    reflectance_scaled(
+        raw,
+        1.0,
+        &DarkModel::from_one(dark),
+        white,
+        1.0,
+        saturation,
+        &mut refl,
+        &mut flags,
+    );
+    let mut cube = Cube::new(w, h, cal.pattern_len());
+    Demosaicer::default().run(
+        DemosaicMethod::Ppid,
+        &refl,
+        w,
+        h,
+        cal.pattern_width,
+        cal.pattern_height,
+        &mut cube,
+    );
+    let mut grey = Plane::new(w, h);
+    grey_from_cube(&cube, &mut grey);
+    let mut rect = vec![0f32; remap.len()];
+    remap_bilinear(&grey.data, w, h, remap, &mut rect);
+    rect
+}
+
+/// Ground-truth disparity `x_vis_rect - x_nir_rect` on the rectified NIR grid (NaN where
+/// not valid).
+pub fn rectified_disparity(geo: &StereoGeometry, sim: &Simulator, frame: u64) -> Vec<f32> {
+    let (w, h) = (geo.rect.width, geo.rect.height);
+    let mut d = vec![f32::NAN; w * h];
+    par_rows(&mut d, w, |v, row| {
+        for (u, o) in row.iter_mut().enumerate() {
+            if let Some((xv, _)) = geo.vis_rect_of_nir_rect(sim, u as f64, v as f64, frame) {
+                *o = (xv - u as f64) as f32;
+            }
+        }
+    });
+    d
+}
+
+/// Box filter by `k` (`w`, `h` multiples of `k`): the mean of the finite samples where at
+/// least half are finite, else NaN.
+pub fn downsample_grey(src: &[f32], w: usize, h: usize, k: usize) -> Vec<f32> {
+    let (wd, hd) = (w / k, h / k);
+    let mut out = vec![f32::NAN; wd * hd];
+    for yd in 0..hd {
+        for xd in 0..wd {
+            let (mut s, mut c) = (0f64, 0usize);
+            for y in yd * k..(yd + 1) * k {
+                for &v in &src[y * w + xd * k..][..k] {
+                    if v.is_finite() {
+                        s += v as f64;
+                        c += 1;
+                    }
+                }
+            }
+            if 2 * c >= k * k {
+                out[yd * wd + xd] = (s / c as f64) as f32;
+            }
+        }
+    }
+    out
+}
+
+/// Disparity at scale `k`: the box mean divided by `k`, NaN unless the whole box is valid.
+pub fn downsample_disparity(src: &[f32], w: usize, h: usize, k: usize) -> Vec<f32> {
+    let (wd, hd) = (w / k, h / k);
+    let mut out = vec![f32::NAN; wd * hd];
+    for yd in 0..hd {
+        for xd in 0..wd {
+            let mut s = 0f64;
+            let mut all = true;
+            for y in yd * k..(yd + 1) * k {
+                for &v in &src[y * w + xd * k..][..k] {
+                    all &= v.is_finite();
+                    s += v as f64;
+                }
+            }
+            if all {
+                out[yd * wd + xd] = (s / (k * k) as f64 / k as f64) as f32;
+            }
+        }
+    }
+    out
+}
+
+/// The `q`-quantile (0..1) of finite values (NaN if none).
+fn quantile(values: &[f32], q: f64) -> f32 {
+    let mut v: Vec<f32> = values.iter().copied().filter(|v| v.is_finite()).collect();
+    if v.is_empty() {
+        return f32::NAN;
+    }
+    let k = ((v.len() - 1) as f64 * q).round() as usize;
+    *v.select_nth_unstable_by(k, f32::total_cmp).1
+}
+
+/// Normalises to `[0, 1]` by the 1st / 99th percentiles (clamped); returns them.
+fn normalise(v: &mut [f32]) -> [f32; 2] {
+    let (lo, hi) = (quantile(v, 0.01), quantile(v, 0.99));
+    let span = if hi > lo { hi - lo } else { 1.0 };
+    for x in v.iter_mut() {
+        *x = ((*x - lo) / span).clamp(0.0, 1.0);
+    }
+    [lo, hi]
+}
+
+/// One rendered pair at the set's scale: grey views and disparity on the rectified grid.
+struct StereoRender {
+    w: usize,
+    h: usize,
+    left: Vec<f32>,
+    right: Vec<f32>,
+    disp: Vec<f32>,
+}
+
+fn render_pair(geo: &StereoGeometry, sim: &Simulator, draw: &SceneDraw, scale: usize) -> StereoRender {
+    use specfuse_core::pipeline::Camera;
+    let refs = sim.pipeline_references();
+    let ((vis_grey, nir_grey), disp) = std::thread::scope(|s| {
+        let views = s.spawn(|| {
+            std::thread::scope(|s2| {
+                let vis = s2.spawn(|| {
+                    let raw = sim.raw_frame(Camera::Vis, draw.frame);
+                    rectified_grey(&raw.data, &refs.vis_dark, &refs.vis_white, &sim.vis.cal, &geo.vis_remap)
+                });
+                let raw = sim.raw_frame(Camera::Nir, draw.frame);
+                let nir = rectified_grey(&raw.data, &refs.nir_dark, &refs.nir_white, &sim.nir.cal, &geo.nir_remap);
+                (vis.join().expect("vis view"), nir)
+            })
+        });
+        let disp = rectified_disparity(geo, sim, draw.frame);
+        (views.join().expect("views"), disp)
+    });
+    let (w, h) = (geo.rect.width, geo.rect.height);
+    StereoRender {
+        w: w / scale,
+        h: h / scale,
+        left: downsample_grey(&nir_grey, w, h, scale),
+        right: downsample_grey(&vis_grey, w, h, scale),
+        disp: downsample_disparity(&disp, w, h, scale),
+    }
+}
+
+/// Renders and cuts a stereo set (see the module docs); `progress` gets a line per render.
+pub fn stereo_set(data: &Path, opts: &StereoOptions, progress: &(dyn Fn(&str) + Sync)) -> Result<StereoSet> {
+    let k = opts.scale;
+    if ![1, 2, 4, 8].contains(&k) {
+        bail!("--scale {k} must be 1, 2, 4 or 8");
+    }
+    if opts.count == 0 || opts.height == 0 || opts.width == 0 {
+        bail!("--count and --size must be positive");
+    }
+    let (ch, cw) = (opts.height, opts.width);
+    let mut geo: Option<StereoGeometry> = None;
+    let mut out = StereoSet {
+        count: opts.count,
+        height: ch,
+        width: cw,
+        scale: k,
+        seed: opts.seed,
+        tone_curves: opts.tone_curves,
+        left: Vec::with_capacity(opts.count * ch * cw),
+        right: Vec::with_capacity(opts.count * ch * cw),
+        disp: Vec::with_capacity(opts.count * ch * cw),
+        valid: Vec::with_capacity(opts.count * ch * cw),
+        renders: Vec::new(),
+        samples: Vec::new(),
+        grid: (0, 0),
+    };
+    let mut barren = 0;
+    let mut r = 0u64;
+    while out.samples.len() < opts.count {
+        let mut rng = Rng::new(&[opts.seed, 0x57E2_E0, r]);
+        let draw = SceneDraw::random(&mut rng);
+        let t = std::time::Instant::now();
+        let sim = Simulator::new(&draw.scene(), data)?;
+        let g = match &geo {
+            Some(g) => {
+                assert!(g.same_rig(&sim), "every scene is rendered with the paper's rig");
+                g
+            }
+            None => geo.insert(StereoGeometry::new(&sim, k)),
+        };
+        let rp = render_pair(g, &sim, &draw, k);
+        let (w, h) = (rp.w, rp.h);
+        out.grid = (w, h);
+        if cw > w || ch > h {
+            bail!("--size {ch}x{cw} does not fit the rectified grid at scale {k} ({h}x{w}, HxW)",);
+        }
+        let per = opts.crops_per_render.unwrap_or_else(|| {
+            let ratio = (w * h) as f64 / (cw * ch) as f64;
+            (ratio.floor() as usize).max(1)
+        });
+        let want = per.min(opts.count - out.samples.len());
+        let render_index = out.renders.len();
+        let mut got = 0;
+        let mut used: Vec<(usize, usize)> = Vec::new();
+        for _attempt in 0..64 * want {
+            if got == want {
+                break;
+            }
+            let (x0, y0) = (below(&mut rng, w - cw + 1), below(&mut rng, h - ch + 1));
+            if used.contains(&(x0, y0)) {
+                continue;
+            }
+            let mut left = vec![0f32; ch * cw];
+            let mut right = vec![0f32; ch * cw];
+            let mut disp = vec![f32::NAN; ch * cw];
+            let mut finite = true;
+            let mut nvalid = 0usize;
+            for y in 0..ch {
+                for x in 0..cw {
+                    let src = (y0 + y) * w + x0 + x;
+                    let dst = y * cw + (cw - 1 - x);
+                    left[dst] = rp.left[src];
+                    right[dst] = rp.right[src];
+                    disp[dst] = rp.disp[src];
+                    finite &= rp.left[src].is_finite() && rp.right[src].is_finite();
+                    nvalid += rp.disp[src].is_finite() as usize;
+                }
+            }
+            let valid_fraction = nvalid as f64 / (ch * cw) as f64;
+            if !finite || valid_fraction < MIN_VALID_FRACTION {
+                continue;
+            }
+            used.push((x0, y0));
+            let left_range = normalise(&mut left);
+            let right_range = normalise(&mut right);
+            let (mut lc, mut rc) = (None, None);
+            if opts.tone_curves {
+                let (a, b) = (ToneCurve::random(&mut rng), ToneCurve::random(&mut rng));
+                left.iter_mut().for_each(|v| *v = a.apply(*v));
+                right.iter_mut().for_each(|v| *v = b.apply(*v));
+                (lc, rc) = (Some(a.name()), Some(b.name()));
+            }
+            let dv: Vec<f32> = disp.iter().copied().filter(|d| d.is_finite()).collect();
+            let in_crop = disp
+                .iter()
+                .enumerate()
+                .filter(|(i, d)| d.is_finite() && (0.0..=(cw - 1) as f32).contains(&((i % cw) as f32 - **d)))
+                .count();
+            let mean = dv.iter().map(|&d| d as f64).sum::<f64>() / dv.len() as f64;
+            out.samples.push(StereoSample {
+                render: render_index,
+                crop_x: x0,
+                crop_y: y0,
+                left_curve: lc,
+                right_curve: rc,
+                left_range,
+                right_range,
+                valid_fraction,
+                in_crop_fraction: in_crop as f64 / dv.len() as f64,
+                disp_min: dv.iter().copied().fold(f32::INFINITY, f32::min),
+                disp_max: dv.iter().copied().fold(f32::NEG_INFINITY, f32::max),
+                disp_mean: mean as f32,
+            });
+            out.left.extend_from_slice(&left);
+            out.right.extend_from_slice(&right);
+            out.valid.extend(disp.iter().map(|d| d.is_finite() as u8));
+            out.disp.extend_from_slice(&disp);
+            got += 1;
+        }
+        progress(&format!(
+            "render {}: {} seed {} at {:.3} m, frame {}: {got} crop(s), {}/{} ({:.1} s)",
+            r + 1,
+            draw.scene,
+            draw.seed,
+            draw.distance_m,
+            draw.frame,
+            out.samples.len(),
+            opts.count,
+            t.elapsed().as_secs_f64()
+        ));
+        out.renders.push(draw);
+        r += 1;
+        barren = if got == 0 { barren + 1 } else { 0 };
+        if barren >= 16 {
+            bail!(
+                "16 renders in a row gave no {ch}x{cw} crop with finite images and {:.0} % valid disparity; use a smaller --size",
+                MIN_VALID_FRACTION * 100.0
+            );
+        }
+    }
+    Ok(out)
+}
+
+/// Disparity statistics over the valid pixels: (min, max, mean).
+pub fn disparity_stats(disp: &[f32]) -> (f32, f32, f64) {
+    let (mut lo, mut hi, mut s, mut n) = (f32::INFINITY, f32::NEG_INFINITY, 0f64, 0usize);
+    for &d in disp.iter().filter(|d| d.is_finite()) {
+        lo = lo.min(d);
+        hi = hi.max(d);
+        s += d as f64;
+        n += 1;
+    }
+    (lo, hi, s / n.max(1) as f64)
+}
+
+/// Writes `left.npy`, `right.npy`, `disp.npy`, `valid.npy` and `meta.json` into `out`
+/// (created); one summary line per file.
+pub fn write_stereo(set: &StereoSet, out: &Path) -> Result<Vec<String>> {
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let shape = [set.count, 1, set.height, set.width];
+    let mut lines = Vec::new();
+    for (name, data) in [
+        ("left.npy", &set.left),
+        ("right.npy", &set.right),
+        ("disp.npy", &set.disp),
+    ] {
+        let path = out.join(name);
+        write_npy_f32(&path, &shape, data)?;
+        lines.push(summary(&path, "f32", &shape));
+    }
+    let path = out.join("valid.npy");
+    write_npy_u8(&path, &shape, &set.valid)?;
+    lines.push(summary(&path, "u8", &shape));
+    let (lo, hi, mean) = disparity_stats(&set.disp);
+    let valid = set.valid.iter().map(|&v| v as f64).sum::<f64>() / set.valid.len().max(1) as f64;
+    let meta = json!({
+        "kind": "stereo",
+        "size": [set.height, set.width],
+        "scale": set.scale,
+        "count": set.count,
+        "seed": set.seed,
+        "tone_curves": set.tone_curves,
+        "convention": STEREO_CONVENTION,
+        "grey": "pipeline grey (reflectance, PPID demosaic, mean of mean-normalised bands), rectified, box-filtered by scale, each crop normalised to [0,1] by its own 1st/99th percentiles, then the tone curve if any",
+        "rectified_grid": [set.grid.1, set.grid.0],
+        "disparity": {"min": lo, "max": hi, "mean": mean, "valid_fraction": valid},
+        "renders": set.renders,
+        "samples": set.samples,
+    });
+    lines.push(write_json(&out.join("meta.json"), &meta)?);
+    Ok(lines)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn data() -> PathBuf {
+        crate::data::locate(None).unwrap()
+    }
+
+    fn quiet(_: &str) {}
+
+    #[test]
+    fn downsampling_and_normalisation_hand_computed() {
+        let src = [1.0, 3.0, 5.0, f32::NAN, 2.0, 2.0, 7.0, 9.0];
+        assert_eq!(downsample_grey(&src, 4, 2, 2), vec![2.0, 7.0]);
+        let d = downsample_disparity(&src, 4, 2, 2);
+        assert_eq!(d[0], 1.0); // mean 2 at scale 2
+        assert!(d[1].is_nan());
+        let mut v: Vec<f32> = (0..101).map(|i| i as f32).collect();
+        assert_eq!(normalise(&mut v), [1.0, 99.0]);
+        assert_eq!((v[0], v[50], v[100]), (0.0, 0.5, 1.0));
+    }
+
+    /// Small demosaicing sets: deterministic, shaped as documented, and the mosaic is the
+    /// truth sampled at the convention's positions plus noise of the documented size.
+    #[test]
+    fn demosaic_patches_follow_the_mosaic_convention() {
+        let data = data();
+        let mut opts = DemosaicOptions::new(6, 17, 7);
+        opts.window = 96;
+        opts.patches_per_render = 3;
+        let set = demosaic_set(&SensorChoice::Nir, &data, &opts, &quiet).unwrap();
+        assert_eq!((set.patch, set.bands, set.pattern), (15, 25, (5, 5)));
+        assert_eq!(set.mosaic.len(), 6 * 15 * 15);
+        assert_eq!(set.cube.len(), 6 * 25 * 15 * 15);
+        assert_eq!(set.renders.len(), 2);
+        assert_ne!(set.renders[0].draw, set.renders[1].draw);
+        let cal = crate::units::nir_unit(&data).unwrap();
+        let (p, np) = (set.patch, 15 * 15);
+        let (mut sum_abs, mut sum_sigma) = (0f64, 0f64);
+        for k in 0..6 {
+            for y in 0..p {
+                for x in 0..p {
+                    let t = set.cube[k * 25 * np + cal.band_at(x, y) * np + y * p + x];
+                    let m = set.mosaic[k * np + y * p + x];
+                    sum_abs += (m - t).abs() as f64;
+                    sum_sigma += noise_sigma(t, 1.0);
+                }
+            }
+        }
+        // E|N(0, s)| = s sqrt(2 / pi).
+        let ratio = sum_abs / (sum_sigma * (2.0 / std::f64::consts::PI).sqrt());
+        assert!(
+            (0.85..1.15).contains(&ratio),
+            "mean |mosaic - truth| / expected = {ratio}"
+        );
+        let truth_mean = set.cube.iter().map(|&v| v as f64).sum::<f64>() / set.cube.len() as f64;
+        assert!((0.05..2.0).contains(&truth_mean), "{truth_mean}");
+        for r in &set.renders {
+            for pr in &r.patches {
+                assert!(pr.x % 5 == 0 && pr.y % 5 == 0 && pr.x + p <= 96 && pr.y + p <= 96);
+                assert!((GAIN_RANGE.0..=GAIN_RANGE.1).contains(&pr.gain));
+            }
+        }
+        // Same seed, same bytes; other seed, other bytes.
+        let dir = std::env::temp_dir().join(format!("hil-sim-dataset-dm-{}", std::process::id()));
+        let lines = write_demosaic(&set, &dir.join("a")).unwrap();
+        assert_eq!(lines.len(), 3);
+        let again = demosaic_set(&SensorChoice::Nir, &data, &opts, &quiet).unwrap();
+        write_demosaic(&again, &dir.join("b")).unwrap();
+        for f in ["mosaic.npy", "cube.npy", "meta.json"] {
+            assert!(
+                std::fs::read(dir.join("a").join(f)).unwrap() == std::fs::read(dir.join("b").join(f)).unwrap(),
+                "{f} differs between two runs with one seed"
+            );
+        }
+        let m = specfuse_proto::files::read_npy(&dir.join("a/cube.npy")).unwrap();
+        assert_eq!(m.shape, vec![6, 25, 15, 15]);
+        let meta: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("a/meta.json")).unwrap()).unwrap();
+        assert_eq!(meta["pattern"], json!([5, 5]));
+        assert_eq!(meta["wavelengths_nm"].as_array().unwrap().len(), 25);
+        assert_eq!(meta["scenes"].as_array().unwrap().len(), 2);
+        opts.seed = 8;
+        opts.count = 3;
+        let other = demosaic_set(&SensorChoice::Vis, &data, &opts, &quiet).unwrap();
+        assert_eq!((other.patch, other.bands), (16, 16));
+        assert_ne!(other.renders[0].draw, set.renders[0].draw);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    fn zncc(a: &[f32], b: &[f32]) -> f64 {
+        let n = a.len() as f64;
+        let (ma, mb) = (
+            a.iter().map(|&v| v as f64).sum::<f64>() / n,
+            b.iter().map(|&v| v as f64).sum::<f64>() / n,
+        );
+        let (mut sab, mut saa, mut sbb) = (0.0, 0.0, 0.0);
+        for (&x, &y) in a.iter().zip(b) {
+            let (x, y) = (x as f64 - ma, y as f64 - mb);
+            sab += x * y;
+            saa += x * x;
+            sbb += y * y;
+        }
+        sab / (saa * sbb).sqrt().max(1e-12)
+    }
+
+    /// ZNCC between `left` and `right` sampled at `x - sign * disp` over valid pixels whose
+    /// match lies inside the crop.
+    fn warp_zncc(set: &StereoSet, k: usize, sign: f32, mask_from: &[f32]) -> f64 {
+        let (h, w) = (set.height, set.width);
+        let off = k * h * w;
+        let (l, r, d) = (
+            &set.left[off..][..h * w],
+            &set.right[off..][..h * w],
+            &mask_from[off..][..h * w],
+        );
+        let (mut a, mut b) = (Vec::new(), Vec::new());
+        for y in 0..h {
+            for x in 0..w {
+                let i = y * w + x;
+                if !d[i].is_finite() {
+                    continue;
+                }
+                let xr = x as f64 - (sign * set.disp[off + i]) as f64;
+                if let Some(v) = specfuse_core::image::sample_bilinear(r, w, h, xr, y as f64) {
+                    a.push(l[i]);
+                    b.push(v);
+                }
+            }
+        }
+        assert!(a.len() > h * w / 4, "too few in-crop matches: {}", a.len());
+        zncc(&a, &b)
+    }
+
+    /// One small stereo set shared by the stereo tests (one full-size render pair).
+    fn small_stereo(tone: bool) -> StereoSet {
+        let mut opts = StereoOptions::new(4, 48, 64, 8, 11);
+        opts.tone_curves = tone;
+        stereo_set(&data(), &opts, &quiet).unwrap()
+    }
+
+    #[test]
+    fn stereo_pairs_warp_onto_each_other_and_follow_the_convention() {
+        let set = small_stereo(false);
+        assert_eq!(set.left.len(), 4 * 48 * 64);
+        assert_eq!(set.valid.len(), set.disp.len());
+        for (v, d) in set.valid.iter().zip(&set.disp) {
+            assert_eq!(*v == 1, d.is_finite());
+        }
+        assert!(set.left.iter().chain(&set.right).all(|v| (0.0..=1.0).contains(v)));
+        for k in 0..set.count {
+            let s = &set.samples[k];
+            assert!(s.valid_fraction >= MIN_VALID_FRACTION);
+            // A point-wise disparity shift with the documented sign beats no shift and
+            // the opposite sign.
+            let with = warp_zncc(&set, k, 1.0, &set.disp);
+            let zero: Vec<f32> = set.disp.iter().map(|d| d * 0.0).collect();
+            let none = {
+                let mut s0 = set.clone();
+                s0.disp = zero.clone();
+                warp_zncc(&s0, k, 1.0, &set.disp)
+            };
+            let opposite = warp_zncc(&set, k, -1.0, &set.disp);
+            eprintln!(
+                "crop {k}: zncc warped {with:.3}, unwarped {none:.3}, opposite sign {opposite:.3}; disp {:.1}..{:.1}",
+                s.disp_min, s.disp_max
+            );
+            assert!(with > 0.5, "crop {k}: warped ZNCC {with}");
+            if s.disp_max.abs().max(s.disp_min.abs()) > 2.0 {
+                assert!(
+                    with > none + 0.1 && with > opposite + 0.1,
+                    "crop {k}: {with} vs {none} / {opposite}"
+                );
+            }
+        }
+    }
+}

@@ -1,0 +1,504 @@
+"""Evaluate an exported model on held-out data and write its metrics and model card.
+
+    python models/tools/evaluate.py <model> --data DIR [DIR...] [--onnx models/<model>/<model>.onnx]
+
+Runs the exported ONNX file in onnxruntime (2 intra-op threads) on the validation split
+(the last 10 % of each folder, the same split as train.py) and writes
+models/<model>/metrics.json and models/<model>/card.md (the card takes train.json and
+export.json from the same folder when present).
+
+- demosaic: PSNR (peak 1.0, per image over all bands, averaged), SSIM (Gaussian window
+  11, sigma 1.5, data range 1.0, per band, averaged) and mean spectral angle (degrees) of
+  the network versus bilinear (per band between its own samples, nearest sample held
+  beyond the outermost) and weighted bilinear (Brauers & Aach, tri(d/n) normalised
+  convolution) computed here. PPID is computed by the Rust side.
+- stereo (stereonet, raft_gray): EPE (px, on valid pixels), bad-1/2/3 (% of valid pixels
+  with |error| > 1/2/3 px) of the network versus its input initialisation alone
+  (bilinearly upsampled), per initialisation kind (warm: ground truth + small noise, the
+  previous frame; offset: ground truth + a constant up to +-48 px + smooth noise; const:
+  the mean disparity, a cold start) and per data set (held-out hil-sim pairs, synthetic
+  pairs, Middlebury-like synthetic pairs at 368x448 with disparities 0..64).
+"""
+
+from __future__ import annotations
+
+import os
+
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import argparse
+import json
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import data as D  # noqa: E402
+import nets  # noqa: E402
+from export import ort_session  # noqa: E402
+
+MACHINE = "2-core x86_64 CPU, torch 2.15 CPU"
+
+# --------------------------------------------------------------------------------------
+# Demosaic metrics and classic baselines
+
+
+def _lin_matrix(n_out: int, phase: int, period: int) -> np.ndarray:
+    """[n_out, count] linear interpolation between a band's samples at phase + period*i,
+    nearest sample held beyond the outermost ones (the Rust `bilinear`)."""
+    count = (n_out - phase + period - 1) // period
+    pos = phase + period * np.arange(count)
+    m = np.zeros((n_out, count), np.float64)
+    for p in range(n_out):
+        f = (p - phase) / period
+        if f <= 0:
+            m[p, 0] = 1
+        elif f >= count - 1:
+            m[p, count - 1] = 1
+        else:
+            i0 = int(np.floor(f))
+            a = f - i0
+            m[p, i0] += 1 - a
+            m[p, i0 + 1] += a
+    assert np.allclose(pos[0], phase)
+    return m
+
+
+def bilinear(mosaic: np.ndarray, n: int) -> np.ndarray:
+    """mosaic [H,W] -> cube [n*n,H,W] (pattern order)."""
+    h, w = mosaic.shape
+    out = np.zeros((n * n, h, w), np.float32)
+    for b in range(n * n):
+        r, c = divmod(b, n)
+        s = mosaic[r::n, c::n].astype(np.float64)
+        out[b] = _lin_matrix(h, r, n) @ s @ _lin_matrix(w, c, n).T
+    return out
+
+
+def weighted_bilinear(mosaic: np.ndarray, n: int) -> np.ndarray:
+    with torch.no_grad():
+        return nets.wb_reference(torch.from_numpy(mosaic[None, None].astype(np.float32)), n)[0].numpy()
+
+
+def psnr(a: np.ndarray, b: np.ndarray) -> float:
+    mse = float(np.mean((a.astype(np.float64) - b) ** 2))
+    return 10 * np.log10(1.0 / max(mse, 1e-20))
+
+
+def _gauss_win(size: int = 11, sigma: float = 1.5) -> torch.Tensor:
+    x = torch.arange(size, dtype=torch.float64) - size // 2
+    g = torch.exp(-(x**2) / (2 * sigma**2))
+    g = g / g.sum()
+    return (g[:, None] * g[None, :])[None, None]
+
+
+def ssim(a: np.ndarray, b: np.ndarray, data_range: float = 1.0) -> float:
+    """Mean SSIM over bands (Wang et al. 2004, Gaussian 11x11 window, valid region)."""
+    x = torch.from_numpy(a.astype(np.float64))[:, None]
+    y = torch.from_numpy(b.astype(np.float64))[:, None]
+    w = _gauss_win()
+    c1, c2 = (0.01 * data_range) ** 2, (0.03 * data_range) ** 2
+    mx, my = F.conv2d(x, w), F.conv2d(y, w)
+    sxx = F.conv2d(x * x, w) - mx**2
+    syy = F.conv2d(y * y, w) - my**2
+    sxy = F.conv2d(x * y, w) - mx * my
+    s = ((2 * mx * my + c1) * (2 * sxy + c2)) / ((mx**2 + my**2 + c1) * (sxx + syy + c2))
+    return float(s.mean())
+
+
+def sam_deg(a: np.ndarray, b: np.ndarray) -> float:
+    """Mean spectral angle (degrees) over pixels; a, b [B,H,W]."""
+    a = a.reshape(a.shape[0], -1).astype(np.float64)
+    b = b.reshape(b.shape[0], -1).astype(np.float64)
+    num = (a * b).sum(0)
+    den = np.linalg.norm(a, axis=0) * np.linalg.norm(b, axis=0)
+    ok = den > 1e-12
+    cos = np.clip(num[ok] / den[ok], -1, 1)
+    return float(np.degrees(np.arccos(cos)).mean())
+
+
+def eval_demosaic(name: str, onnx_path: str, dirs: list[str]) -> dict:
+    n = nets.MODELS[name]["n"]
+    ds = D.DemosaicData(dirs)
+    sess = ort_session(onnx_path)
+    methods = {"cnn": [], "bilinear": [], "wb": []}
+    t0 = time.time()
+    for k, i in ds.val:
+        mos = np.nan_to_num(np.asarray(ds.mosaic[k][i, 0], np.float32))
+        truth = np.asarray(ds.cube[k][i], np.float32)
+        outs = {
+            "cnn": sess.run(["cube"], {"mosaic": mos[None, None]})[0][0],
+            "bilinear": bilinear(mos, n),
+            "wb": weighted_bilinear(mos, n),
+        }
+        for m, o in outs.items():
+            methods[m].append((psnr(o, truth), ssim(o, truth), sam_deg(o, truth)))
+    res = {}
+    for m, v in methods.items():
+        v = np.array(v)
+        res[m] = {
+            "psnr_db": round(float(v[:, 0].mean()), 3),
+            "ssim": round(float(v[:, 1].mean()), 5),
+            "sam_deg": round(float(v[:, 2].mean()), 4),
+        }
+    return {
+        "split": "validation: last 10 % of each folder",
+        "samples": len(ds.val),
+        "patch": list(ds.mosaic[0].shape[-2:]),
+        "metrics": res,
+        "notes": "PSNR peak 1.0 per image over all bands, averaged; SSIM Gaussian 11x11 sigma 1.5 per band on the "
+        "valid region, averaged; SAM mean over pixels, degrees. Truth is the noise-free band-integrated cube; the "
+        "mosaic carries the simulator's noise, so the network also denoises. PPID is computed by the Rust side.",
+        "eval_s": round(time.time() - t0, 1),
+    }
+
+
+# --------------------------------------------------------------------------------------
+# Stereo metrics
+
+
+def disp_metrics(pred: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> tuple:
+    e = np.abs(pred[valid] - gt[valid])
+    return float(e.mean()), float((e > 1).mean() * 100), float((e > 2).mean() * 100), float((e > 3).mean() * 100), int(e.size)
+
+
+def eval_stereo(name: str, onnx_path: str, dirs: list[str], n_synth: int, n_mb: int, seed: int = 7) -> dict:
+    r = nets.MODELS[name]["down"]
+    sess = ort_session(onnx_path)
+    sdata = D.StereoData(dirs) if dirs else None
+    groups: dict[str, list[dict]] = {}
+    if sdata is not None:
+        for k, s in enumerate(sdata.sets):
+            g = []
+            for i in s["val"]:
+                smp = sdata.get(k, i)
+                hh, ww = smp["left"].shape
+                g.append({q: v[: hh // 8 * 8, : ww // 8 * 8] for q, v in smp.items()})
+            groups[s["name"]] = g
+    groups["synthetic_128x256"] = [D.synthetic_stereo(seed + 7000, i, 128, 256) for i in range(n_synth)]
+    groups["middlebury_like_368x448_d0-64"] = [D.synthetic_stereo(seed + 9000, i, 368, 448, dmax=64.0) for i in range(n_mb)]
+    rng = np.random.default_rng(seed)
+    res = {}
+    t0 = time.time()
+    for gname, samples in groups.items():
+        res[gname] = {}
+        for mode in ("warm", "offset", "const"):
+            acc = {"net": [], "init": []}
+            for s in samples:
+                init = D.make_init(s["disp"], r, rng, mode)
+                left = s["left"][None, None].astype(np.float32)
+                right = s["right"][None, None].astype(np.float32)
+                if name == "stereonet":
+                    out = sess.run(["disparity"], {"left": left, "right": right, "disp_init": init[None, None]})[0]
+                    pred = out[0, 0]
+                else:
+                    fi = np.stack([-init, np.zeros_like(init)])[None].astype(np.float32)
+                    out = sess.run(["flow"], {"left": left, "right": right, "flow_init": fi})[0]
+                    pred = -out[0, 0]
+                up = F.interpolate(torch.from_numpy(init)[None, None], scale_factor=r, mode="bilinear", align_corners=False)[0, 0].numpy()
+                v = s["valid"] & np.isfinite(s["disp"])
+                if v.sum() == 0:
+                    continue
+                gt = np.nan_to_num(s["disp"])
+                acc["net"].append(disp_metrics(pred, gt, v))
+                acc["init"].append(disp_metrics(up, gt, v))
+            out_m = {}
+            for k, v in acc.items():
+                a = np.array(v)
+                wts = a[:, 4] / a[:, 4].sum()  # pixel-weighted over the group
+                out_m[k] = {
+                    "epe_px": round(float((a[:, 0] * wts).sum()), 3),
+                    "bad1_pct": round(float((a[:, 1] * wts).sum()), 2),
+                    "bad2_pct": round(float((a[:, 2] * wts).sum()), 2),
+                    "bad3_pct": round(float((a[:, 3] * wts).sum()), 2),
+                }
+            out_m["pairs"] = len(acc["net"])
+            res[gname][mode] = out_m
+    return {
+        "split": "hil-sim folders: validation = last 10 % of each; synthetic sets drawn with seeds unseen in training",
+        "metrics": res,
+        "notes": "EPE and bad-k over valid ground-truth pixels, pixel-weighted over each set; 'init' is the input "
+        "initialisation alone, bilinearly upsampled. Init kinds: warm = ground truth (block mean) + up to +-3 px "
+        "offset + smooth noise (previous frame); offset = ground truth + uniform +-48 px constant + up to 8 px smooth "
+        "noise; const = the mean ground-truth disparity +-8 px (cold start).",
+        "eval_s": round(time.time() - t0, 1),
+    }
+
+
+# --------------------------------------------------------------------------------------
+# Model cards
+
+CONTRACT = {
+    "demosaic_vis16": """| tensor | name | dtype | shape | range / unit |
+|---|---|---|---|---|
+| input | `mosaic` | float32 | [N, 1, H, W], H and W multiples of 4 | white-referenced reflectance, about 0..1.3 (dark-subtracted, divided by the white reference); no NaN (replace missing samples before) |
+| output | `cube` | float32 | [N, 16, H, W] | reflectance, same scale as the input |
+
+Mosaic convention: pixel (0, 0) is band 0; band `row*4 + col` sits at `(y % 4, x % 4) == (row, col)`.
+Output bands are in that pattern order (band k = pattern position k), not sorted by
+wavelength. N, H and W are dynamic axes.""",
+    "demosaic_nir25": """| tensor | name | dtype | shape | range / unit |
+|---|---|---|---|---|
+| input | `mosaic` | float32 | [N, 1, H, W], H and W multiples of 5 | white-referenced reflectance, about 0..1.3 (dark-subtracted, divided by the white reference); no NaN (replace missing samples before) |
+| output | `cube` | float32 | [N, 25, H, W] | reflectance, same scale as the input |
+
+Mosaic convention: pixel (0, 0) is band 0; band `row*5 + col` sits at `(y % 5, x % 5) == (row, col)`.
+Output bands are in that pattern order (band k = pattern position k), not sorted by
+wavelength. N, H and W are dynamic axes (the NIR sensor's 2045 x 1085 is a multiple of 5).""",
+    "stereonet": """| tensor | name | dtype | shape | range / unit |
+|---|---|---|---|---|
+| input | `left` | float32 | [N, 1, H, W], H and W multiples of 8 | grey, roughly 0..1 (any brightness mapping: normalised in-graph per image to zero mean, unit std) |
+| input | `right` | float32 | [N, 1, H, W] | grey, roughly 0..1 (normalised in-graph independently of `left`) |
+| input | `disp_init` | float32 | [N, 1, H/4, W/4] | initial disparity, input-resolution pixels (e.g. the previous frame's `disparity_low`, or a constant for a cold start) |
+| output | `disparity` | float32 | [N, 1, H, W] | disparity, input-resolution pixels |
+| output | `disparity_low` | float32 | [N, 1, H/4, W/4] | disparity, input-resolution pixels (feed back as the next `disp_init`) |
+
+Convention (Middlebury): `left` is the reference view and `x_right = x_left - disparity`
+(positive for points in front of infinity on a rectified pair). Cell (i, j) of the H/4 grids
+covers input pixels 4i..4i+3 x 4j..4j+3 (centre 4i+1.5). The network searches residuals
+of +-16 cells (+-64 input pixels) around `disp_init`; farther errors of the
+initialisation are not recovered in one call. N, H and W are dynamic axes.""",
+    "raft_gray": """| tensor | name | dtype | shape | range / unit |
+|---|---|---|---|---|
+| input | `left` | float32 | [N, 1, H, W], H and W multiples of 8 | grey, roughly 0..1 (normalised in-graph per image) |
+| input | `right` | float32 | [N, 1, H, W] | grey, roughly 0..1 (normalised in-graph independently) |
+| input | `flow_init` | float32 | [N, 2, H/8, W/8] | initial flow (x, y), input-resolution pixels (e.g. the previous `flow_low`; zeros or (-d, 0) for a cold start) |
+| output | `flow` | float32 | [N, 2, H, W] | flow (x, y), input-resolution pixels |
+| output | `flow_low` | float32 | [N, 2, H/8, W/8] | flow (x, y), input-resolution pixels (feed back as the next `flow_init`) |
+
+Convention: `x_right = x_left + flow_x`, `y_right = y_left + flow_y`; on a rectified pair
+`flow_x = -disparity` and `flow_y` is about 0. Cell (i, j) of the H/8 grids covers input
+pixels 8i..8i+7 x 8j..8j+7. N, H and W are dynamic axes.""",
+}
+
+ARCH = {
+    "demosaic_vis16": "demosaic",
+    "demosaic_nir25": "demosaic",
+}
+
+
+def arch_text(name: str, params: int) -> str:
+    if name.startswith("demosaic"):
+        n = nets.MODELS[name]["n"]
+        return f"""After Wisotzky et al. (the demosaicking network the paper cites): two parallel feature
+branches at H/{n} x W/{n}, a mosaic-to-cube converter (Conv2d(1, 64, k={n}, stride {n})) and a
+ResNet branch (pixel_unshuffle({n}) -> Conv 3x3 -> 3 residual blocks of 64 channels), feature
+add, then two transposed convolutions up to full resolution (ConvTranspose2d(64, 32, k={n},
+stride {n}) and ConvTranspose2d(32, {n*n}, 3, padding 1)). In the exported graph they appear as
+their exact equivalents (1x1 Conv + DepthToSpace, and a Conv with the flipped kernel),
+which onnxruntime runs several times faster than ConvTranspose. The paper's 3D spectral
+refinement CNN is not reproduced.
+
+**The network predicts a residual on top of a fixed, non-trainable, in-graph weighted
+bilinear interpolation** (Brauers & Aach: per band, normalised convolution of its samples
+with the separable kernel tri(d/{n}), support {2*n-1}; the denominator is the same filter of
+the sample mask computed in-graph, so image borders are right). It is computed
+polyphase at H/{n} x W/{n} (a fixed grouped 3x3 Conv, then DepthToSpace), identical to
+placing the samples sparsely and filtering at full resolution, and equal to the Rust
+`wb` method on a complete mosaic. With the last layer zero-initialised the untrained
+network is exactly weighted bilinear. {params:,} trainable parameters."""
+    if name == "stereonet":
+        return f"""Compact rectified stereo network with a warm start (this project's design, not from the
+paper). Each view is normalised in-graph (per-image mean/std: the two views are
+cross-spectral and need not share a brightness mapping); a shared encoder (Conv 5x5 s2
+16ch, Conv 3x3 s2 32ch, 2 residual blocks, the second dilated) gives 32-channel features at
+1/4 resolution. Cost volume: correlation of left features with right features at
+`x - disp_init/4 - k`, k = -16..16 cells (+-64 input pixels), with linear interpolation
+along the row (one Gather of channel vectors at integer columns, then blending of the
+integer-column correlations: exact, no GridSample). Cost filtering (3 convs on [cost,
+left features]) -> softmax -> soft-argmin residual; refinement (3 convs on [left features,
+right features warped at the new disparity, residual, peakedness]) -> `disparity_low`;
+convex upsampling x4 (RAFT-style 3x3 softmax masks) -> `disparity`. {params:,} parameters.
+Softmax is written as Exp/ReduceSum (onnxruntime's Softmax over axis 1 transposes and is
+slow)."""
+    return f"""RAFT-small (Teed & Deng 2020) adapted to grey input, written here after the reference
+implementation (torchvision is not a dependency): feature encoder (SmallEncoder, bottleneck
+blocks 32-64-96, instance norm, 128-d at 1/8) shared by both views, context encoder (same,
+no norm, 96 hidden + 64 context), all-pairs correlation (1/sqrt(128)) with a 4-level
+average-pooled pyramid, lookup radius 3 (GridSample, align_corners=True, zeros outside),
+SmallUpdateBlock (motion encoder, ConvGRU 96, flow head), 2 unrolled iterations from
+`flow_init`, bilinear x8 upsampling (RAFT-small has no convex mask). Inputs normalised
+in-graph per image (mean/std). {params:,} parameters. The all-pairs correlation is
+O((HW/64)^2): 303 MB at 544x1024."""
+
+
+def data_text(name: str, tr: dict | None) -> str:
+    if name == "demosaic_vis16":
+        cmd = "hil-sim dataset --kind demosaic --sensor vis --count 2000 --patch 64 --seed 1 --out D/demosaic_vis"
+    elif name == "demosaic_nir25":
+        cmd = "hil-sim dataset --kind demosaic --sensor nir --count 2000 --patch 65 --seed 2 --out D/demosaic_nir"
+    else:
+        cmd = (
+            "hil-sim dataset --kind stereo --count 400 --size 256x320 --scale 2 --seed 3 --tone-curves --out D/stereo_s2\n"
+            "hil-sim dataset --kind stereo --count 200 --size 128x256 --scale 8 --seed 4 --tone-curves --out D/stereo_s8"
+        )
+    s = f"```sh\n{cmd}\n```\n\n"
+    if name.startswith("demosaic"):
+        s += (
+            "Patches of simulated scenes (white-referenced mosaic with the simulator's noise model, "
+            "noise-free band-integrated cube as the target). No flips or other augmentation (they would change the "
+            "pattern phase). Loss: Charbonnier (L1-like, eps 1e-3) on the cube. Validation: the last 10 % of the "
+            "folder."
+        )
+    else:
+        s += (
+            "Training mixes the hil-sim pairs (random 128x256 crops, per-view tone curves from the paper's set "
+            "y=x, sqrt(x), 1-sqrt(1-x), x^2, x^4, 1-(1-x)^2, 1-(1-x)^4, log2(x+1), 1-log2(2-x) applied "
+            "independently to each view, noise, vertical flips of both views) with about 50 % procedural "
+            "synthetic pairs (models/tools/data.py: textured layers - value noise, stripes, blobs, nearly flat "
+            "walls - at piecewise planar disparities with occlusions, each view with its own spectral mix, tone "
+            "curve, gain and noise; disparities 0..96). Initialisations are drawn from the ground truth: 30 % "
+            "warm (+-3 px plus smooth noise), 45 % offset (+-48 px constant plus up to 8 px smooth noise), 25 % "
+            "constant mean disparity (cold start). "
+        )
+        if name == "stereonet":
+            s += "Loss: smooth L1 on valid pixels of `disparity` + 0.5 x `disparity_low` + 0.3 x the pre-refinement low-res disparity."
+        else:
+            s += "Loss: smooth L1 on valid pixels of the upsampled flow of both iterations (weights 0.8, 1), flow = (-disparity, 0)."
+    if tr:
+        s += (
+            f"\n\nSeed {tr['seed']}; {tr['steps']} steps of batch {tr['batch']} in {tr['wall_s'] / 60:.1f} min "
+            f"wall time on a {tr['machine']} (AdamW, lr {tr['lr']}, warm-up then cosine decay over the "
+            f"wall-time budget; the best validation checkpoint was at step {tr['best'].get('step')}). The step "
+            f"count depends on the machine's speed and load: the budget is wall time."
+        )
+    return s
+
+
+def metrics_text(name: str, m: dict) -> str:
+    if name.startswith("demosaic"):
+        rows = ["| method | PSNR (dB) | SSIM | SAM (deg) |", "|---|---|---|---|"]
+        label = {"cnn": "this network", "bilinear": "bilinear", "wb": "weighted bilinear"}
+        for k in ("cnn", "wb", "bilinear"):
+            v = m["metrics"][k]
+            rows.append(f"| {label[k]} | {v['psnr_db']:.2f} | {v['ssim']:.4f} | {v['sam_deg']:.3f} |")
+        return f"{m['samples']} held-out patches of {m['patch'][0]}x{m['patch'][1]}.\n\n" + "\n".join(rows) + "\n\n" + m["notes"]
+    rows = ["| set | init | pairs | EPE net / init (px) | bad-1 net / init (%) | bad-2 net / init (%) | bad-3 net / init (%) |",
+            "|---|---|---|---|---|---|---|"]
+    for g, per in m["metrics"].items():
+        for mode, v in per.items():
+            a, b = v["net"], v["init"]
+            rows.append(
+                f"| {g} | {mode} | {v['pairs']} | {a['epe_px']:.2f} / {b['epe_px']:.2f} | {a['bad1_pct']:.1f} / {b['bad1_pct']:.1f} "
+                f"| {a['bad2_pct']:.1f} / {b['bad2_pct']:.1f} | {a['bad3_pct']:.1f} / {b['bad3_pct']:.1f} |"
+            )
+    return "\n".join(rows) + "\n\n" + m["notes"]
+
+
+LIMITS = {
+    "demosaic": """- **Not the paper's weights**: trained here from scratch, briefly, on a 2-core CPU.
+- Trained and validated only on simulator data (hil-sim's spectral scenes and sensor
+  model); **not validated on real camera data**. Real mosaics have crosstalk, vignetting,
+  dead pixels and noise statistics the simulator may not match.
+- Input must be finite: saturated or dead samples (NaN from radiometry) must be filled
+  before (e.g. by the `wb` method), or the output around them is undefined.
+- The network also denoises (its target is the noise-free cube); at other noise levels or
+  white levels than the simulator's it may smooth or leave noise.""",
+    "stereonet": """- Not from the paper (the paper uses RAFT, see raft_gray); trained here from scratch,
+  briefly, on a 2-core CPU.
+- Trained only on simulator pairs and procedural synthetic pairs; **not validated on real
+  camera data** nor on real Middlebury photos (the Middlebury-like set is synthetic).
+- The search covers +-64 input pixels around `disp_init` per call: a cold start needs a
+  constant init within that range of the scene (e.g. the mean disparity of the working
+  distance), or iterate by feeding `disparity_low` back.
+- No occlusion or confidence output: occluded pixels get an interpolated disparity.
+- H and W must be multiples of 8 (pad, e.g. by edge replication, and crop the output).""",
+    "raft_gray": """- **Not the paper's weights** (the paper trains on FlyingThings3D / Sintel); trained here from
+  scratch for a few minutes on a 2-core CPU on simulator and synthetic pairs only, far from
+  RAFT's usual schedule (100k+ steps on a GPU): treat it as a contract/plumbing model and a
+  baseline, compare with stereonet's metrics before using it.
+- **Not validated on real camera data.**
+- 2D flow although the pairs are rectified (as in the paper); flow_y is learned to stay near 0.
+- The all-pairs correlation grows with (H*W)^2: 303 MB and most of the run time at 544x1024.
+- H and W must be multiples of 8.""",
+}
+
+
+def write_card(name: str, out_dir: str, metrics: dict) -> None:
+    def load(p):
+        p = os.path.join(out_dir, p)
+        return json.load(open(p)) if os.path.exists(p) else None
+
+    tr = load("train.json")
+    ex = load("export.json")
+    params = nets.n_params(nets.make(name))
+    title = {
+        "demosaic_vis16": "demosaic_vis16: CNN demosaicing of the VIS 4x4 mosaic (16 bands)",
+        "demosaic_nir25": "demosaic_nir25: CNN demosaicing of the NIR 5x5 mosaic (25 bands)",
+        "stereonet": "stereonet: compact rectified stereo network with a warm start",
+        "raft_gray": "raft_gray: RAFT-small for grey images, 2 iterations from an initial flow",
+    }[name]
+    lines = [f"# {title}", "", f"File: `{name}.onnx`. Licence: Apache-2.0 (same as the project).", ""]
+    lines += ["## I/O contract", "", CONTRACT[name], ""]
+    if ex:
+        lines += [
+            "## Format",
+            "",
+            f"ONNX opset {ex['opset']}, IR version <= 10, exported with {ex['exporter']} from torch "
+            f"{ex['torch']}; checked with onnx.checker and loaded by onnxruntime {ex['onnxruntime']}. "
+            f"Golden tensors in `golden/` (inputs {', '.join(f'`{k}` {v}' for k, v in ex['shapes'].items())}): "
+            f"the exported model's onnxruntime output; |onnxruntime - torch| max {ex['golden_max_abs_diff']:.2g}.",
+            "",
+            f"onnxruntime CPU time at {ex['ort_ms']['size']} (2 intra-op threads, {MACHINE}): median "
+            f"{ex['ort_ms']['median']:.0f} ms, min {ex['ort_ms']['min']:.0f} ms (other jobs shared the machine; "
+            f"the minimum is the better estimate).",
+            "",
+        ]
+    lines += ["## Architecture", "", arch_text(name, params), ""]
+    lines += ["## Training data", "", data_text(name, tr), ""]
+    lines += ["## Metrics (held-out data, the exported model in onnxruntime)", "", metrics_text(name, metrics), ""]
+    lines += ["## Limitations", "", LIMITS["demosaic" if name.startswith("demosaic") else name], ""]
+    lines += [
+        "## Retrain",
+        "",
+        f"`cargo xtask train {name}` (creates `.cache/train-venv` from `models/tools/requirements.txt`, "
+        "the datasets in `.cache/datasets/`, then runs train.py, export.py and evaluate.py). torch is "
+        "developer-only; CI never installs it.",
+        "",
+    ]
+    with open(os.path.join(out_dir, "card.md"), "w") as f:
+        f.write("\n".join(lines))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("model", choices=sorted(nets.MODELS))
+    ap.add_argument("--data", nargs="*", default=[])
+    ap.add_argument("--out", default=None, help="model folder (default models/<model>)")
+    ap.add_argument("--onnx", default=None)
+    ap.add_argument("--synth", type=int, default=24, help="synthetic stereo pairs")
+    ap.add_argument("--mb", type=int, default=8, help="Middlebury-like synthetic pairs")
+    ap.add_argument("--no-card", action="store_true")
+    a = ap.parse_args()
+    torch.set_num_threads(2)
+    here = os.path.dirname(os.path.abspath(__file__))
+    out = a.out or os.path.join(here, "..", a.model)
+    onnx_path = a.onnx or os.path.join(out, f"{a.model}.onnx")
+    if a.model.startswith("demosaic"):
+        m = eval_demosaic(a.model, onnx_path, a.data)
+    else:
+        m = eval_stereo(a.model, onnx_path, a.data, a.synth, a.mb)
+    m["model"] = a.model
+    m["data"] = a.data
+    m["machine"] = MACHINE
+    trp = os.path.join(out, "train.json")
+    if os.path.exists(trp):
+        tr = json.load(open(trp))
+        m["training"] = {k: tr[k] for k in ("seed", "wall_s", "steps", "batch", "machine", "minutes_budget")}
+        m["training"]["data"] = [d["dir"] for d in tr["data"]]
+    exp = os.path.join(out, "export.json")
+    if os.path.exists(exp):
+        m["onnxruntime_ms"] = json.load(open(exp))["ort_ms"]
+    with open(os.path.join(out, "metrics.json"), "w") as f:
+        json.dump(m, f, indent=1)
+    print(json.dumps(m["metrics"], indent=1))
+    if not a.no_card:
+        write_card(a.model, out, m)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,328 @@
+"""Train one of specfuse's networks on CPU within a wall-time budget.
+
+    python models/tools/train.py <model> --data DIR [DIR...] --out models/<model> \
+        --minutes M --seed S [--ckpt /tmp/ckpt/<model>.pt]
+
+Seeded (torch.manual_seed, numpy Generator, deterministic data order); the last 10 % of
+each dataset folder is held out for validation. Logs the training loss about every 30 s,
+validates about every 60 s and keeps the best checkpoint (by validation loss) in --ckpt,
+outside the repository. Writes OUT/train.json (arguments, data, wall time, steps, best
+validation loss, machine). The step count depends on the machine's speed (the budget is
+wall time); --max-steps makes a run reproducible step for step.
+
+torch is developer-only: CI never runs this.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")  # numpy on one thread; torch uses set_num_threads(2)
+
+import argparse
+import json
+import math
+import platform
+import sys
+import time
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import data as D  # noqa: E402
+import nets  # noqa: E402
+
+
+def machine() -> str:
+    return f"{os.cpu_count()}-core {platform.machine()} CPU, torch {torch.__version__.split('+')[0]} CPU"
+
+
+def small_meta(meta: dict) -> dict:
+    """The dataset's meta.json without its long per-scene lists."""
+    return {k: v for k, v in meta.items() if len(json.dumps(v)) < 2000}
+
+
+def charbonnier(x: torch.Tensor, eps: float = 1e-3) -> torch.Tensor:
+    return torch.sqrt(x * x + eps * eps) - eps
+
+
+def lr_at(frac: float, base: float) -> float:
+    """Linear warm-up over the first 3 %, cosine decay to 5 % at the end (by wall time)."""
+    if frac < 0.03:
+        return base * (0.1 + 0.9 * frac / 0.03)
+    f = min(1.0, (frac - 0.03) / 0.97)
+    return base * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * f)))
+
+
+# --------------------------------------------------------------------------------------
+# Demosaic
+
+
+def demosaic_task(a, model):
+    n = nets.MODELS[a.model]["n"]
+    if a.data:
+        ds = D.DemosaicData(a.data)
+        b = ds.cube[0].shape[1]
+        assert b == n * n, f"{a.data}: {b} bands, the model wants {n * n}"
+        p = ds.mosaic[0].shape[-1]
+        assert p % n == 0 and ds.mosaic[0].shape[-2] % n == 0, "patch size must be a multiple of the pattern"
+    else:
+        print("train: no --data: synthetic development data")
+        m, c = D.synthetic_demosaic(n, 400, 16 * n, a.seed)
+
+        class _Syn(D.DemosaicData):
+            def __init__(self):
+                self.mosaic, self.cube = [m], [c]
+                tr, va = D.split(len(m))
+                self.train = [(0, i) for i in tr]
+                self.val = [(0, i) for i in va]
+
+        ds = _Syn()
+    rng = np.random.default_rng(a.seed)
+    order: list = []
+
+    def next_batch():
+        nonlocal order
+        if len(order) < a.batch:
+            order = order + [ds.train[j] for j in rng.permutation(len(ds.train))]
+        items, order = order[: a.batch], order[a.batch :]
+        return ds.batch(items)
+
+    def step_loss(batch):
+        mos, cube = batch
+        return charbonnier(model(mos) - cube).mean()
+
+    def validate():
+        model.eval()
+        tot, psnr, cnt = 0.0, 0.0, 0
+        with torch.no_grad():
+            for i in range(0, len(ds.val), 32):
+                mos, cube = ds.batch(ds.val[i : i + 32])
+                out = model(mos)
+                tot += float((out - cube).abs().mean(dim=(1, 2, 3)).sum())
+                mse = ((out - cube) ** 2).mean(dim=(1, 2, 3)).clamp_min(1e-12)
+                psnr += float((-10 * torch.log10(mse)).sum())
+                cnt += mos.shape[0]
+        model.train()
+        return tot / cnt, {"val_l1": tot / cnt, "val_psnr_db": psnr / cnt}
+
+    return next_batch, step_loss, validate, {"train": len(ds.train), "val": len(ds.val)}
+
+
+# --------------------------------------------------------------------------------------
+# Stereo (stereonet, raft_gray)
+
+
+def stereo_val_set(sdata, r: int, seed: int, n_synth: int, h: int, w: int) -> list[dict]:
+    """Fixed validation samples: every held-out hil-sim pair (full size, cropped to
+    multiples of 8) and n_synth synthetic pairs; inits drawn with a fixed seed, cycling
+    warm / offset / const."""
+    rng = np.random.default_rng(seed + 999)
+    out = []
+    modes = ["warm", "offset", "const"]
+    j = 0
+    if sdata is not None:
+        for k, s in enumerate(sdata.sets):
+            for i in s["val"]:
+                smp = sdata.get(k, i)
+                hh, ww = smp["left"].shape
+                hh, ww = hh // 8 * 8, ww // 8 * 8
+                smp = {q: v[:hh, :ww] for q, v in smp.items()}
+                smp["init"] = D.make_init(smp["disp"], r, rng, modes[j % 3])
+                smp["set"] = s["name"]
+                j += 1
+                out.append(smp)
+    for i in range(n_synth):
+        smp = D.synthetic_stereo(seed + 5000, i, h, w)
+        smp["init"] = D.make_init(smp["disp"], r, rng, modes[j % 3])
+        smp["set"] = "synthetic"
+        j += 1
+        out.append(smp)
+    return out
+
+
+def stereo_forward(a, model, left, right, init):
+    """All predictions (input-pixel disparity, full resolution and low) for the loss."""
+    if a.model == "stereonet":
+        up, low, pre = model.forward_train(left, right, init)
+        return [(up, 1.0)], [(low, 0.5), (pre, 0.3)]
+    flow_init = torch.cat([-init, torch.zeros_like(init)], dim=1)
+    preds = model.forward_all(left, right, flow_init)
+    n = len(preds)
+    full, low = [], []
+    for i, p in enumerate(preds):
+        g = 0.8 ** (n - 1 - i)
+        full.append((F.interpolate(p, scale_factor=8, mode="bilinear", align_corners=False), g))
+    return full, low
+
+
+def stereo_task(a, model):
+    r = nets.MODELS[a.model]["down"]
+    h, w = (int(v) for v in a.crop.split("x"))
+    sdata = D.StereoData(a.data) if a.data else None
+    if sdata is None:
+        print("train: no --data: synthetic pairs only")
+    batcher = D.StereoBatcher(sdata, h, w, r, a.seed, a.synth_frac)
+    val = stereo_val_set(sdata, r, a.seed, a.val_synth, h, w)
+
+    def loss_on(pred, disp, valid):
+        """pred is disparity [B,1,h,w] (stereonet) or flow [B,2,h,w] (raft: -disp, 0)."""
+        if pred.shape[1] == 2:
+            gt = torch.cat([-disp, torch.zeros_like(disp)], dim=1)
+            v = valid.expand_as(pred)
+        else:
+            gt, v = disp, valid
+        e = F.smooth_l1_loss(pred, torch.nan_to_num(gt), reduction="none")
+        return (e * v).sum() / v.sum().clamp_min(1)
+
+    def step_loss(batch):
+        full, low = stereo_forward(a, model, batch["left"], batch["right"], batch["init"])
+        disp, valid = batch["disp"], batch["valid"].float()
+        loss = sum(g * loss_on(p, disp, valid) for p, g in full)
+        if low:
+            dl = F.avg_pool2d(torch.nan_to_num(disp) * valid, r) / F.avg_pool2d(valid, r).clamp_min(1e-6)
+            vl = (F.avg_pool2d(valid, r) > 0.999).float()
+            loss = loss + sum(g * loss_on(p, dl, vl) for p, g in low)
+        return loss
+
+    def validate():
+        model.eval()
+        epe, cnt = [], 0
+        with torch.no_grad():
+            for s in val:
+                bt = D.collate([s])
+                if a.model == "stereonet":
+                    d = model(bt["left"], bt["right"], bt["init"])[0]
+                else:
+                    fi = torch.cat([-bt["init"], torch.zeros_like(bt["init"])], 1)
+                    d = -model(bt["left"], bt["right"], fi)[0][:, :1]
+                v = bt["valid"]
+                if v.sum() > 0:
+                    epe.append(float((d - torch.nan_to_num(bt["disp"])).abs()[v].mean()))
+        model.train()
+        m = float(np.mean(epe))
+        return m, {"val_epe_px": m}
+
+    return (lambda: batcher.batch(a.batch)), step_loss, validate, {
+        "val_samples": len(val),
+        "train_real": len(batcher.pool),
+        "synth_frac": batcher.synth_frac,
+        "crop": a.crop,
+    }
+
+
+# --------------------------------------------------------------------------------------
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("model", choices=sorted(nets.MODELS))
+    ap.add_argument("--data", nargs="*", default=[])
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--minutes", type=float, required=True)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--ckpt", default=None, help="default /tmp/ckpt/<model>.pt")
+    ap.add_argument("--batch", type=int, default=None)
+    ap.add_argument("--lr", type=float, default=None)
+    ap.add_argument("--crop", default="128x256", help="stereo training crop HxW")
+    ap.add_argument("--synth-frac", type=float, default=0.5, help="share of synthetic stereo pairs")
+    ap.add_argument("--val-synth", type=int, default=24, help="synthetic validation pairs")
+    ap.add_argument("--max-steps", type=int, default=None)
+    ap.add_argument("--init-ckpt", default=None, help="start from these weights")
+    ap.add_argument("--log-s", type=float, default=30.0)
+    ap.add_argument("--val-s", type=float, default=60.0)
+    a = ap.parse_args()
+    torch.set_num_threads(2)
+    torch.manual_seed(a.seed)
+    np.random.seed(a.seed)
+    demosaic = a.model.startswith("demosaic")
+    a.batch = a.batch or (16 if demosaic else 4)
+    lr = a.lr or (1e-3 if demosaic else 4e-4)
+    ckpt = a.ckpt or f"/tmp/ckpt/{a.model}.pt"
+    os.makedirs(os.path.dirname(ckpt), exist_ok=True)
+    os.makedirs(a.out, exist_ok=True)
+
+    model = nets.make(a.model)
+    if a.init_ckpt:
+        model.load_state_dict(torch.load(a.init_ckpt, map_location="cpu", weights_only=False)["model"])
+    model.train()
+    print(f"train {a.model}: {nets.n_params(model)} parameters, {machine()}, seed {a.seed}, budget {a.minutes} min")
+    next_batch, step_loss, validate, info = (demosaic_task if demosaic else stereo_task)(a, model)
+    print(f"train {a.model}: data {a.data or 'synthetic'} {info}")
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
+
+    budget = a.minutes * 60.0
+    t0 = time.time()
+    t_log = t_val = t0
+    step = 0
+    run_loss, run_n = 0.0, 0
+    best = float("inf")
+    best_info: dict = {}
+    log = []
+
+    def do_val(final=False):
+        nonlocal best, best_info
+        tv = time.time()
+        v, vi = validate()
+        el = time.time() - t0
+        rec = {"step": step, "elapsed_s": round(el, 1), **{k: round(x, 5) for k, x in vi.items()}}
+        log.append(rec)
+        if v < best:
+            best = v
+            best_info = rec
+            torch.save({"model": model.state_dict(), "step": step, "val": vi, "seed": a.seed, "model_name": a.model}, ckpt)
+        print(f"  val step {step} {el:.0f}s: {vi} (best {best:.4f}; {time.time() - tv:.1f}s)", flush=True)
+
+    while True:
+        el = time.time() - t0
+        if el >= budget or (a.max_steps is not None and step >= a.max_steps):
+            break
+        frac = el / budget if a.max_steps is None else step / a.max_steps
+        for g in opt.param_groups:
+            g["lr"] = lr_at(frac, lr)
+        batch = next_batch()
+        loss = step_loss(batch)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+        opt.step()
+        step += 1
+        run_loss += float(loss.detach())
+        run_n += 1
+        now = time.time()
+        if now - t_log >= a.log_s:
+            print(f"step {step} {now - t0:.0f}s lr {opt.param_groups[0]['lr']:.2e} loss {run_loss / run_n:.5f}", flush=True)
+            log.append({"step": step, "elapsed_s": round(now - t0, 1), "train_loss": round(run_loss / run_n, 6)})
+            run_loss, run_n = 0.0, 0
+            t_log = now
+        if now - t_val >= a.val_s:
+            do_val()
+            t_val = time.time()
+    do_val(final=True)
+    wall = time.time() - t0
+    rec = {
+        "model": a.model,
+        "parameters": nets.n_params(model),
+        "seed": a.seed,
+        "data": [{"dir": d, "meta": small_meta(D.load_meta(d))} for d in a.data],
+        "data_info": info,
+        "minutes_budget": a.minutes,
+        "wall_s": round(wall, 1),
+        "steps": step,
+        "batch": a.batch,
+        "lr": lr,
+        "best": best_info,
+        "machine": machine(),
+        "ckpt": ckpt,
+        "log": log,
+    }
+    with open(os.path.join(a.out, "train.json"), "w") as f:
+        json.dump(rec, f, indent=1)
+    print(f"train {a.model}: {step} steps in {wall:.0f}s, best {best_info}; checkpoint {ckpt}")
+
+
+if __name__ == "__main__":
+    main()
