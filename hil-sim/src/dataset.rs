@@ -34,6 +34,14 @@
 //! = VIS, `x_right = x_left - disp`. Each grey crop is normalised to `[0, 1]` by its own
 //! 1st / 99th percentiles (clamped); with tone curves each view of each crop then goes
 //! through its own random [`ToneCurve`].
+//!
+//! Both crops cover the same window of the two rectified views by default, so `disp` is
+//! the pipeline's disparity (at this scale) and spans the rig's whole range (the views
+//! converge at 30 cm: about +-85 px at scale 8 over 0.24-0.38 m), and many matches fall
+//! outside a narrow right crop. [`RightOffset::Min`] / [`RightOffset::Median`] cut the
+//! right crop shifted by an integer `right_offset` per sample instead (in `meta.json`;
+//! the convention holds for the written crops, and the pipeline's disparity is
+//! `disp + right_offset`).
 
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -90,7 +98,8 @@ pub const MIN_VALID_FRACTION: f64 = 0.7;
 /// The pair convention of the stereo files, as written into `meta.json`.
 pub const STEREO_CONVENTION: &str = "Middlebury: both views and all maps flipped horizontally from the rig's \
     rectified grid (x' = W-1-x); left = NIR grey (the reference view), right = VIS grey; x_right = x_left - disp \
-    (disp in pixels of this scale, NaN where valid = 0); before the flip the pipeline's x_vis_rect = x_nir_rect + disp";
+    (disp in pixels of this scale, NaN where valid = 0); before the flip the pipeline's x_vis_rect = x_nir_rect + disp + right_offset \
+    (right_offset per sample: where the right crop starts relative to the left one, 0 unless --right-offset)";
 
 /// One drawn scene: the built-in kind and what was varied.
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -477,6 +486,21 @@ pub struct StereoOptions {
     pub tone_curves: bool,
     /// Crops cut from each rendered pair (default: from the area ratio).
     pub crops_per_render: Option<usize>,
+    pub right_offset: RightOffset,
+}
+
+/// Where the right (VIS) crop is cut relative to the left (NIR) one.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum RightOffset {
+    /// The same window in both rectified views: `disp` is the pipeline's disparity.
+    #[default]
+    None,
+    /// Shifted so that the crop's smallest disparity becomes a random 0 to W/8 pixels:
+    /// every `disp` is at least 0, as most stereo networks expect.
+    Min,
+    /// Shifted by the crop's median disparity: `disp` centred on 0.
+    Median,
 }
 
 impl StereoOptions {
@@ -489,6 +513,7 @@ impl StereoOptions {
             seed,
             tone_curves: false,
             crops_per_render: None,
+            right_offset: RightOffset::None,
         }
     }
 }
@@ -501,6 +526,9 @@ pub struct StereoSample {
     /// Crop origin on the (unflipped) rectified grid at this scale.
     pub crop_x: usize,
     pub crop_y: usize,
+    /// The right crop starts this many pixels right of `crop_x` on the VIS rectified grid
+    /// (0 unless `--right-offset`): the pipeline's disparity is `disp + right_offset`.
+    pub right_offset: i64,
     pub left_curve: Option<String>,
     pub right_curve: Option<String>,
     /// 1st and 99th percentiles of the grey crop before normalisation.
@@ -523,6 +551,7 @@ pub struct StereoSet {
     pub scale: usize,
     pub seed: u64,
     pub tone_curves: bool,
+    pub right_offset: RightOffset,
     pub left: Vec<f32>,
     pub right: Vec<f32>,
     pub disp: Vec<f32>,
@@ -570,15 +599,18 @@ impl StereoGeometry {
         same(&self.vis_cam, &sim.vis_cam) && same(&self.nir_cam, &sim.nir_cam)
     }
 
-    /// The VIS camera's view of the scene point seen by rectified NIR pixel `(u, v)`:
-    /// `Some((x_vis_rect, y_vis_rect))` where the NIR sensor sees a surface there and the
-    /// VIS camera sees the same point (inside its image, not occluded).
-    pub fn vis_rect_of_nir_rect(&self, sim: &Simulator, u: f64, v: f64, frame: u64) -> Option<(f64, f64)> {
-        let [rx, ry] = self.nir_remap[v as usize * self.rect.width + u as usize];
+    /// The VIS camera's view of the scene point seen by rectified NIR pixel `(u, v)` at
+    /// `frame`: `Some((x_vis_rect, y_vis_rect))` where the NIR sensor sees a surface there
+    /// (its raw position, from the remap table, inside the image) and the VIS camera sees
+    /// the same point (inside its image, not occluded: the test of
+    /// [`Simulator::ground_truth`]). The rays are exact: no distortion round trip.
+    pub fn vis_rect_of_nir_rect(&self, sim: &Simulator, u: usize, v: usize, frame: u64) -> Option<(f64, f64)> {
+        let [rx, ry] = self.nir_remap[v * self.rect.width + u];
         if !self.nir_cam.model.contains(rx as f64, ry as f64, 0.0) {
             return None;
         }
         let r = &self.rect;
+        let (u, v) = (u as f64, v as f64);
         let dir_cam = r.rect_from_nir.transpose() * Vector3::new((u - r.cx_nir) / r.f, (v - r.cy) / r.f, 1.0);
         let dir = (self.nir_cam.rig_from_camera * dir_cam).normalize();
         let hit = sim.model.intersect(self.nir_cam.centre, dir, frame)?;
@@ -650,7 +682,7 @@ pub fn rectified_disparity(geo: &StereoGeometry, sim: &Simulator, frame: u64) ->
     let mut d = vec![f32::NAN; w * h];
     par_rows(&mut d, w, |v, row| {
         for (u, o) in row.iter_mut().enumerate() {
-            if let Some((xv, _)) = geo.vis_rect_of_nir_rect(sim, u as f64, v as f64, frame) {
+            if let Some((xv, _)) = geo.vis_rect_of_nir_rect(sim, u, v, frame) {
                 *o = (xv - u as f64) as f32;
             }
         }
@@ -771,6 +803,12 @@ pub fn stereo_set(data: &Path, opts: &StereoOptions, progress: &(dyn Fn(&str) + 
         bail!("--count and --size must be positive");
     }
     let (ch, cw) = (opts.height, opts.width);
+    // The rectified grid is the NIR image's size (extended to a multiple of the scale).
+    let nir = crate::render::paper_rig().1.model;
+    let (gw, gh) = (nir.width.div_ceil(k), nir.height.div_ceil(k));
+    if cw > gw || ch > gh {
+        bail!("--size {ch}x{cw} does not fit the rectified grid at scale {k} ({gh}x{gw}, HxW)");
+    }
     let mut geo: Option<StereoGeometry> = None;
     let mut out = StereoSet {
         count: opts.count,
@@ -779,6 +817,7 @@ pub fn stereo_set(data: &Path, opts: &StereoOptions, progress: &(dyn Fn(&str) + 
         scale: k,
         seed: opts.seed,
         tone_curves: opts.tone_curves,
+        right_offset: opts.right_offset,
         left: Vec::with_capacity(opts.count * ch * cw),
         right: Vec::with_capacity(opts.count * ch * cw),
         disp: Vec::with_capacity(opts.count * ch * cw),
@@ -790,7 +829,7 @@ pub fn stereo_set(data: &Path, opts: &StereoOptions, progress: &(dyn Fn(&str) + 
     let mut barren = 0;
     let mut r = 0u64;
     while out.samples.len() < opts.count {
-        let mut rng = Rng::new(&[opts.seed, 0x57E2_E0, r]);
+        let mut rng = Rng::new(&[opts.seed, 0x0057_E2E0, r]);
         let draw = SceneDraw::random(&mut rng);
         let t = std::time::Instant::now();
         let sim = Simulator::new(&draw.scene(), data)?;
@@ -804,9 +843,7 @@ pub fn stereo_set(data: &Path, opts: &StereoOptions, progress: &(dyn Fn(&str) + 
         let rp = render_pair(g, &sim, &draw, k);
         let (w, h) = (rp.w, rp.h);
         out.grid = (w, h);
-        if cw > w || ch > h {
-            bail!("--size {ch}x{cw} does not fit the rectified grid at scale {k} ({h}x{w}, HxW)",);
-        }
+        assert!(cw <= w && ch <= h, "the grid is the NIR image's size");
         let per = opts.crops_per_render.unwrap_or_else(|| {
             let ratio = (w * h) as f64 / (cw * ch) as f64;
             (ratio.floor() as usize).max(1)
@@ -824,25 +861,50 @@ pub fn stereo_set(data: &Path, opts: &StereoOptions, progress: &(dyn Fn(&str) + 
                 continue;
             }
             let mut left = vec![0f32; ch * cw];
-            let mut right = vec![0f32; ch * cw];
             let mut disp = vec![f32::NAN; ch * cw];
             let mut finite = true;
-            let mut nvalid = 0usize;
             for y in 0..ch {
                 for x in 0..cw {
                     let src = (y0 + y) * w + x0 + x;
                     let dst = y * cw + (cw - 1 - x);
                     left[dst] = rp.left[src];
-                    right[dst] = rp.right[src];
                     disp[dst] = rp.disp[src];
-                    finite &= rp.left[src].is_finite() && rp.right[src].is_finite();
-                    nvalid += rp.disp[src].is_finite() as usize;
+                    finite &= rp.left[src].is_finite();
                 }
             }
+            let nvalid = disp.iter().filter(|d| d.is_finite()).count();
             let valid_fraction = nvalid as f64 / (ch * cw) as f64;
             if !finite || valid_fraction < MIN_VALID_FRACTION {
                 continue;
             }
+            // Where the right crop starts on the VIS rectified grid, relative to the left's.
+            let offset: i64 = match opts.right_offset {
+                RightOffset::None => 0,
+                RightOffset::Min => {
+                    let lo = disp
+                        .iter()
+                        .copied()
+                        .filter(|d| d.is_finite())
+                        .fold(f32::INFINITY, f32::min);
+                    lo.floor() as i64 - below(&mut rng, cw / 8 + 1) as i64
+                }
+                RightOffset::Median => quantile(&disp, 0.5).round() as i64,
+            };
+            let xr0 = x0 as i64 + offset;
+            if xr0 < 0 || xr0 as usize + cw > w {
+                continue;
+            }
+            let xr0 = xr0 as usize;
+            let mut right = vec![0f32; ch * cw];
+            for y in 0..ch {
+                for x in 0..cw {
+                    right[y * cw + (cw - 1 - x)] = rp.right[(y0 + y) * w + xr0 + x];
+                }
+            }
+            if !right.iter().all(|v| v.is_finite()) {
+                continue;
+            }
+            disp.iter_mut().for_each(|d| *d -= offset as f32);
             used.push((x0, y0));
             let left_range = normalise(&mut left);
             let right_range = normalise(&mut right);
@@ -864,6 +926,7 @@ pub fn stereo_set(data: &Path, opts: &StereoOptions, progress: &(dyn Fn(&str) + 
                 render: render_index,
                 crop_x: x0,
                 crop_y: y0,
+                right_offset: offset,
                 left_curve: lc,
                 right_curve: rc,
                 left_range,
@@ -943,6 +1006,7 @@ pub fn write_stereo(set: &StereoSet, out: &Path) -> Result<Vec<String>> {
         "count": set.count,
         "seed": set.seed,
         "tone_curves": set.tone_curves,
+        "right_offset": set.right_offset,
         "convention": STEREO_CONVENTION,
         "grey": "pipeline grey (reflectance, PPID demosaic, mean of mean-normalised bands), rectified, box-filtered by scale, each crop normalised to [0,1] by its own 1st/99th percentiles, then the tone curve if any",
         "rectified_grid": [set.grid.1, set.grid.0],
@@ -1059,9 +1123,9 @@ mod tests {
         sab / (saa * sbb).sqrt().max(1e-12)
     }
 
-    /// ZNCC between `left` and `right` sampled at `x - sign * disp` over valid pixels whose
-    /// match lies inside the crop.
-    fn warp_zncc(set: &StereoSet, k: usize, sign: f32, mask_from: &[f32]) -> f64 {
+    /// ZNCC between `left` and `right` sampled at `x - (sign * disp + dx)` over valid pixels
+    /// whose match lies inside the crop.
+    fn warp_zncc(set: &StereoSet, k: usize, sign: f32, dx: f64, mask_from: &[f32]) -> f64 {
         let (h, w) = (set.height, set.width);
         let off = k * h * w;
         let (l, r, d) = (
@@ -1076,7 +1140,7 @@ mod tests {
                 if !d[i].is_finite() {
                     continue;
                 }
-                let xr = x as f64 - (sign * set.disp[off + i]) as f64;
+                let xr = x as f64 - (sign * set.disp[off + i]) as f64 - dx;
                 if let Some(v) = specfuse_core::image::sample_bilinear(r, w, h, xr, y as f64) {
                     a.push(l[i]);
                     b.push(v);
@@ -1087,9 +1151,10 @@ mod tests {
         zncc(&a, &b)
     }
 
-    /// One small stereo set shared by the stereo tests (one full-size render pair).
+    /// A small stereo set: one full-size render pair (seed 23 draws a tissue scene near
+    /// the convergence distance, so most matches stay inside 64-pixel crops at scale 8).
     fn small_stereo(tone: bool) -> StereoSet {
-        let mut opts = StereoOptions::new(4, 48, 64, 8, 11);
+        let mut opts = StereoOptions::new(4, 48, 64, 8, 23);
         opts.tone_curves = tone;
         stereo_set(&data(), &opts, &quiet).unwrap()
     }
@@ -1097,36 +1162,143 @@ mod tests {
     #[test]
     fn stereo_pairs_warp_onto_each_other_and_follow_the_convention() {
         let set = small_stereo(false);
+        assert_eq!(set.renders.len(), 1);
+        assert_eq!(set.grid, (256, 136));
         assert_eq!(set.left.len(), 4 * 48 * 64);
         assert_eq!(set.valid.len(), set.disp.len());
         for (v, d) in set.valid.iter().zip(&set.disp) {
             assert_eq!(*v == 1, d.is_finite());
         }
         assert!(set.left.iter().chain(&set.right).all(|v| (0.0..=1.0).contains(v)));
+        let zero: Vec<f32> = set.disp.iter().map(|d| d * 0.0).collect();
         for k in 0..set.count {
             let s = &set.samples[k];
-            assert!(s.valid_fraction >= MIN_VALID_FRACTION);
-            // A point-wise disparity shift with the documented sign beats no shift and
-            // the opposite sign.
-            let with = warp_zncc(&set, k, 1.0, &set.disp);
-            let zero: Vec<f32> = set.disp.iter().map(|d| d * 0.0).collect();
-            let none = {
-                let mut s0 = set.clone();
-                s0.disp = zero.clone();
-                warp_zncc(&s0, k, 1.0, &set.disp)
-            };
-            let opposite = warp_zncc(&set, k, -1.0, &set.disp);
+            assert!(s.valid_fraction >= MIN_VALID_FRACTION && s.left_curve.is_none());
+            // Warping right by disp with the documented sign (x_right = x_left - disp)
+            // beats no warp and the opposite sign, and a sub-pixel offset does not help.
+            let with = warp_zncc(&set, k, 1.0, 0.0, &set.disp);
+            let mut s0 = set.clone();
+            s0.disp = zero.clone();
+            let none = warp_zncc(&s0, k, 1.0, 0.0, &set.disp);
+            let opposite = warp_zncc(&set, k, -1.0, 0.0, &set.disp);
+            let shifted = [-1.0, -0.5, 0.5, 1.0].map(|dx| warp_zncc(&set, k, 1.0, dx, &set.disp));
             eprintln!(
-                "crop {k}: zncc warped {with:.3}, unwarped {none:.3}, opposite sign {opposite:.3}; disp {:.1}..{:.1}",
+                "crop {k}: ZNCC warped {with:.3}, unwarped {none:.3}, opposite {opposite:.3}, +-0.5/1 px {shifted:.3?}; disp {:.1}..{:.1}",
                 s.disp_min, s.disp_max
             );
-            assert!(with > 0.5, "crop {k}: warped ZNCC {with}");
-            if s.disp_max.abs().max(s.disp_min.abs()) > 2.0 {
-                assert!(
-                    with > none + 0.1 && with > opposite + 0.1,
-                    "crop {k}: {with} vs {none} / {opposite}"
-                );
+            assert!(
+                s.disp_max - s.disp_min > 0.5 || s.disp_min.abs() > 2.0,
+                "a flat zero disparity tests nothing"
+            );
+            assert!(with > 0.7, "crop {k}: warped ZNCC {with}");
+            assert!(
+                with > none + 0.1 && with > opposite + 0.1,
+                "crop {k}: {with} vs {none} / {opposite}"
+            );
+            assert!(
+                shifted.iter().all(|&z| z < with + 0.01),
+                "crop {k}: a shifted warp fits better: {shifted:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn stereo_sets_are_deterministic_and_tone_curved_pairs_still_correlate() {
+        let a = small_stereo(true);
+        let dir = std::env::temp_dir().join(format!("hil-sim-dataset-st-{}", std::process::id()));
+        let lines = write_stereo(&a, &dir.join("a")).unwrap();
+        assert_eq!(lines.len(), 5);
+        write_stereo(&small_stereo(true), &dir.join("b")).unwrap();
+        for f in ["left.npy", "right.npy", "disp.npy", "valid.npy", "meta.json"] {
+            assert!(
+                std::fs::read(dir.join("a").join(f)).unwrap() == std::fs::read(dir.join("b").join(f)).unwrap(),
+                "{f} differs between two runs with one seed"
+            );
+        }
+        let left = specfuse_proto::files::read_npy(&dir.join("a/left.npy")).unwrap();
+        assert_eq!(left.shape, vec![4, 1, 48, 64]);
+        let valid = specfuse_proto::files::read_npy(&dir.join("a/valid.npy")).unwrap();
+        assert_eq!(valid.as_u8().unwrap(), &a.valid[..]);
+        let meta: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("a/meta.json")).unwrap()).unwrap();
+        assert_eq!(meta["kind"], "stereo");
+        assert_eq!(meta["size"], json!([48, 64]));
+        assert_eq!(meta["samples"].as_array().unwrap().len(), 4);
+        assert!(meta["disparity"]["min"].as_f64().unwrap() <= meta["disparity"]["max"].as_f64().unwrap());
+        std::fs::remove_dir_all(&dir).ok();
+        let mut curves = std::collections::HashSet::new();
+        for k in 0..a.count {
+            let s = &a.samples[k];
+            curves.insert(s.left_curve.clone().unwrap());
+            curves.insert(s.right_curve.clone().unwrap());
+            let with = warp_zncc(&a, k, 1.0, 0.0, &a.disp);
+            let mut s0 = a.clone();
+            s0.disp.iter_mut().for_each(|d| *d *= 0.0);
+            let none = warp_zncc(&s0, k, 1.0, 0.0, &a.disp);
+            eprintln!(
+                "crop {k} ({:?} / {:?}): ZNCC warped {with:.3}, unwarped {none:.3}",
+                s.left_curve, s.right_curve
+            );
+            assert!(with > 0.5 && with > none + 0.1, "crop {k}: {with} vs {none}");
+        }
+        assert!(curves.len() >= 3, "tone curves are drawn per view and crop: {curves:?}");
+    }
+
+    #[test]
+    fn shifted_right_crops_keep_the_convention_with_non_negative_disparity() {
+        let mut opts = StereoOptions::new(3, 48, 64, 8, 23);
+        opts.right_offset = RightOffset::Min;
+        let set = stereo_set(&data(), &opts, &quiet).unwrap();
+        let (lo, hi, _) = disparity_stats(&set.disp);
+        assert!(lo >= 0.0 && hi <= 64.0, "{lo}..{hi}");
+        for k in 0..set.count {
+            let s = &set.samples[k];
+            assert!(s.disp_min >= 0.0 && s.disp_min < (64 / 8 + 1) as f32, "{s:?}");
+            let with = warp_zncc(&set, k, 1.0, 0.0, &set.disp);
+            let opposite = warp_zncc(&set, k, -1.0, 0.0, &set.disp);
+            eprintln!(
+                "crop {k}: offset {}, ZNCC warped {with:.3}, opposite {opposite:.3}",
+                s.right_offset
+            );
+            assert!(with > 0.7 && with > opposite + 0.1, "crop {k}: {with} vs {opposite}");
+        }
+    }
+
+    /// The truth against the rectification's own formulas: matches lie on the same
+    /// rectified row, and `d = f B / z_rect + (cx_vis - cx_nir)`.
+    #[test]
+    fn disparity_truth_matches_the_rectified_geometry() {
+        let mut rng = Rng::new(&[5]);
+        let mut draw = SceneDraw::random(&mut rng);
+        draw.scene = "colorchecker".into();
+        let sim = Simulator::new(&draw.scene(), &data()).unwrap();
+        let geo = StereoGeometry::new(&sim, 4);
+        assert_eq!((geo.rect.width, geo.rect.height), (2048, 1088));
+        let r = &geo.rect;
+        let mut checked = 0;
+        for v in (0..r.height).step_by(97) {
+            for u in (0..r.width).step_by(89) {
+                let Some((xv, yv)) = geo.vis_rect_of_nir_rect(&sim, u, v, draw.frame) else {
+                    continue;
+                };
+                assert!((yv - v as f64).abs() < 1e-3, "({u}, {v}): VIS row {yv}");
+                let dir_cam = r.rect_from_nir.transpose()
+                    * Vector3::new((u as f64 - r.cx_nir) / r.f, (v as f64 - r.cy) / r.f, 1.0);
+                let dir = (geo.nir_cam.rig_from_camera * dir_cam).normalize();
+                let hit = sim.model.intersect(geo.nir_cam.centre, dir, draw.frame).unwrap();
+                let z_rect = (r.rect_from_nir * geo.nir_cam.camera_from_rig(hit.point)).z;
+                let d = xv - u as f64;
+                assert!((d - r.disparity_at_depth(z_rect)).abs() < 1e-3, "({u}, {v}): {d}");
+                // The VIS raw pixel the pipeline would sample is the point's projection.
+                let q = r.vis_raw_from_vis_rect(&geo.vis_cam.model, xv, yv).unwrap();
+                let p = geo
+                    .vis_cam
+                    .model
+                    .project(geo.vis_cam.camera_from_rig(hit.point))
+                    .unwrap();
+                assert!((q - p).norm() < 1e-3, "({u}, {v}): {q} vs {p}");
+                checked += 1;
             }
         }
+        assert!(checked > 100, "{checked}");
     }
 }

@@ -122,6 +122,10 @@ enum Cmd {
         /// Stereo: crops per rendered pair (default: from the crop and grid areas).
         #[arg(long)]
         crops_per_render: Option<usize>,
+        /// Stereo: cut the right (VIS) crop shifted by the crop's min (disp >= 0) or median
+        /// disparity; the shift is in meta.json (default none: the same window).
+        #[arg(long, value_enum, default_value_t = RightOffsetArg::None)]
+        right_offset: RightOffsetArg,
         #[arg(long, default_value_t = 1)]
         seed: u64,
         #[arg(long)]
@@ -130,6 +134,13 @@ enum Cmd {
         #[arg(long)]
         data: Option<PathBuf>,
     },
+}
+
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+enum RightOffsetArg {
+    None,
+    Min,
+    Median,
 }
 
 #[derive(Clone, Copy, Debug, clap::ValueEnum)]
@@ -263,6 +274,7 @@ fn main() -> Result<()> {
             scale,
             tone_curves,
             crops_per_render,
+            right_offset,
             seed,
             out,
             data,
@@ -294,6 +306,11 @@ fn main() -> Result<()> {
                     let mut opts = dataset::StereoOptions::new(count, h, w, scale, seed);
                     opts.tone_curves = tone_curves;
                     opts.crops_per_render = crops_per_render;
+                    opts.right_offset = match right_offset {
+                        RightOffsetArg::None => dataset::RightOffset::None,
+                        RightOffsetArg::Min => dataset::RightOffset::Min,
+                        RightOffsetArg::Median => dataset::RightOffset::Median,
+                    };
                     let set = dataset::stereo_set(&data, &opts, &progress)?;
                     let (lo, hi, mean) = dataset::disparity_stats(&set.disp);
                     eprintln!(

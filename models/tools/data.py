@@ -354,6 +354,8 @@ class StereoData:
         v = np.isfinite(d)
         if s["valid"] is not None:
             v &= np.asarray(s["valid"][i, 0]) > 0
+        xr = np.arange(d.shape[1])[None, :] - np.nan_to_num(d)
+        v &= (xr >= 0) & (xr <= d.shape[1] - 1)  # the match lies inside the right crop
         return {
             "left": np.asarray(s["left"][i, 0], np.float32),
             "right": np.asarray(s["right"][i, 0], np.float32),

@@ -206,6 +206,8 @@ def eval_stereo(name: str, onnx_path: str, dirs: list[str], n_synth: int, n_mb: 
                 gt = np.nan_to_num(s["disp"])
                 acc["net"].append(disp_metrics(pred, gt, v))
                 acc["init"].append(disp_metrics(up, gt, v))
+            if not acc["net"]:
+                continue
             out_m = {}
             for k, v in acc.items():
                 a = np.array(v)
@@ -226,6 +228,150 @@ def eval_stereo(name: str, onnx_path: str, dirs: list[str], n_synth: int, n_mb: 
         "offset + smooth noise (previous frame); offset = ground truth + uniform +-48 px constant + up to 8 px smooth "
         "noise; const = the mean ground-truth disparity +-8 px (cold start).",
         "eval_s": round(time.time() - t0, 1),
+    }
+
+
+# --------------------------------------------------------------------------------------
+# Middlebury 2001/2003 pairs (shared/data/stereo/middlebury), grey + tone curves
+
+MIDDLEBURY = [
+    ("tsukuba", "im3.png", "im4.png", "disp3.pgm", 16.0),
+    ("venus", "im2.png", "im6.png", "disp2.pgm", 8.0),
+    ("teddy", "im2.png", "im6.png", "disp2.png", 4.0),
+    ("cones", "im2.png", "im6.png", "disp2.png", 4.0),
+]
+
+
+def read_png(path: str) -> np.ndarray:
+    """Minimal PNG reader (8-bit grey/RGB/RGBA/grey+alpha, non-interlaced) -> [H,W,C] u8."""
+    import struct
+    import zlib
+
+    buf = open(path, "rb").read()
+    assert buf[:8] == b"\x89PNG\r\n\x1a\n", path
+    pos, idat, hdr = 8, b"", None
+    while pos < len(buf):
+        (ln,) = struct.unpack(">I", buf[pos : pos + 4])
+        typ = buf[pos + 4 : pos + 8]
+        dat = buf[pos + 8 : pos + 8 + ln]
+        pos += 12 + ln
+        if typ == b"IHDR":
+            hdr = struct.unpack(">IIBBBBB", dat)
+        elif typ == b"IDAT":
+            idat += dat
+        elif typ == b"IEND":
+            break
+    w, h, depth, ctype, _, _, interlace = hdr
+    assert depth == 8 and interlace == 0 and ctype in (0, 2, 4, 6), (path, hdr)
+    ch = {0: 1, 2: 3, 4: 2, 6: 4}[ctype]
+    raw = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(h, 1 + w * ch)
+    out = np.zeros((h, w * ch), np.int32)
+    prev = np.zeros(w * ch, np.int32)
+    for y in range(h):
+        f, line = raw[y, 0], raw[y, 1:].astype(np.int32)
+        if f == 0:
+            cur = line
+        elif f == 2:
+            cur = (line + prev) & 255
+        else:
+            cur = np.zeros_like(line)
+            for x in range(w * ch):
+                a = cur[x - ch] if x >= ch else 0
+                b = prev[x]
+                c = prev[x - ch] if x >= ch else 0
+                if f == 1:
+                    pr = a
+                elif f == 3:
+                    pr = (a + b) // 2
+                else:
+                    pa, pb, pc = abs(b - c), abs(a - c), abs(a + b - 2 * c)
+                    pr = a if (pa <= pb and pa <= pc) else (b if pb <= pc else c)
+                cur[x] = (line[x] + pr) & 255
+        out[y] = cur
+        prev = cur
+    return out.reshape(h, w, ch).astype(np.uint8)
+
+
+def read_pgm(path: str) -> np.ndarray:
+    buf = open(path, "rb").read()
+    parts, pos = [], 0
+    while len(parts) < 4:
+        while buf[pos : pos + 1].isspace():
+            pos += 1
+        if buf[pos : pos + 1] == b"#":
+            while buf[pos : pos + 1] not in (b"\n", b""):
+                pos += 1
+            continue
+        st = pos
+        while not buf[pos : pos + 1].isspace():
+            pos += 1
+        parts.append(buf[st:pos])
+    assert parts[0] == b"P5" and int(parts[3]) < 256, path
+    w, h = int(parts[1]), int(parts[2])
+    return np.frombuffer(buf[pos + 1 : pos + 1 + w * h], np.uint8).reshape(h, w, 1)
+
+
+def read_image(path: str) -> np.ndarray:
+    return read_pgm(path) if path.endswith(".pgm") else read_png(path)
+
+
+def middlebury_pairs(root: str, seed: int) -> list[dict]:
+    """Grey views (mean of the colour channels) with an independent random tone curve per
+    view (seeded); ground truth in pixels (0 = unknown)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for name, li, ri, di, scale in MIDDLEBURY:
+        d = os.path.join(root, name)
+        if not os.path.isdir(d):
+            continue
+        views = []
+        for f in (li, ri):
+            im = read_image(os.path.join(d, f)).astype(np.float32) / 255.0
+            views.append(D.tone(im[..., :3].mean(axis=2), rng))
+        gt = read_image(os.path.join(d, di))[..., 0].astype(np.float32)
+        disp = np.where(gt > 0, gt / scale, np.nan).astype(np.float32)
+        out.append({"name": name, "left": views[0], "right": views[1], "disp": disp, "valid": gt > 0})
+    return out
+
+
+def run_stereo(name: str, sess, left: np.ndarray, right: np.ndarray, init: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Disparity (full, low) in input pixels, any size: edge-padded to multiples of 8 and
+    cropped; init at the padded low-res size."""
+    h, w = left.shape
+    H, W = -(-h // 8) * 8, -(-w // 8) * 8
+    pad = lambda a: np.pad(a, ((0, H - h), (0, W - w)), mode="edge")[None, None].astype(np.float32)  # noqa: E731
+    if name == "stereonet":
+        full, low = sess.run(["disparity", "disparity_low"], {"left": pad(left), "right": pad(right), "disp_init": init[None, None]})
+        return full[0, 0, :h, :w], low[0, 0]
+    fi = np.stack([-init, np.zeros_like(init)])[None].astype(np.float32)
+    full, low = sess.run(["flow", "flow_low"], {"left": pad(left), "right": pad(right), "flow_init": fi})
+    return -full[0, 0, :h, :w], -low[0, 0]
+
+
+def eval_middlebury(name: str, onnx_path: str, root: str, seed: int = 11) -> dict:
+    r = nets.MODELS[name]["down"]
+    sess = ort_session(onnx_path)
+    res = {}
+    for s in middlebury_pairs(root, seed):
+        h, w = s["left"].shape
+        H, W = -(-h // 8) * 8, -(-w // 8) * 8
+        v = s["valid"]
+        gt = np.nan_to_num(s["disp"])
+        row = {}
+        init = np.full((H // r, W // r), 32.0, np.float32)
+        full, low = run_stereo(name, sess, s["left"], s["right"], init)
+        row["const32"] = disp_metrics(full, gt, v)[:4]
+        full2, _ = run_stereo(name, sess, s["left"], s["right"], low)
+        row["const32_then_feedback"] = disp_metrics(full2, gt, v)[:4]
+        row["init_only_const32"] = disp_metrics(np.full_like(gt, 32.0), gt, v)[:4]
+        res[s["name"]] = {k: dict(zip(("epe_px", "bad1_pct", "bad2_pct", "bad3_pct"), (round(x, 3) for x in vv))) for k, vv in row.items()}
+    return {
+        "data": root,
+        "metrics": res,
+        "notes": "Middlebury 2001/2003 (tsukuba, venus, teddy, cones), grey = mean of RGB, an independent random "
+        "tone curve per view (seed 11); all pixels with ground truth (occluded ones included). const32: one call "
+        "with disp_init = 32 px everywhere (cold start); const32_then_feedback: a second call with the first "
+        "call's low-res output as init (as over consecutive frames).",
     }
 
 
@@ -326,8 +472,35 @@ in-graph per image (mean/std). {params:,} parameters. The all-pairs correlation 
 O((HW/64)^2): 303 MB at 544x1024."""
 
 
+def dataset_command(meta: dict, out: str) -> str | None:
+    """The `hil-sim dataset` command line that wrote a folder, from its meta.json."""
+    if not meta or "kind" not in meta or "seed" not in meta:
+        return None
+    if meta["kind"] == "demosaic":
+        return (
+            f"hil-sim dataset --kind demosaic --sensor {meta['sensor']} --count {meta['count']} "
+            f"--patch {meta['patch']} --seed {meta['seed']} --out D/{out}"
+        )
+    c = (
+        f"hil-sim dataset --kind stereo --count {meta['count']} --size {meta['size'][0]}x{meta['size'][1]} "
+        f"--scale {meta['scale']} --seed {meta['seed']}"
+    )
+    if meta.get("tone_curves"):
+        c += " --tone-curves"
+    if meta.get("right_offset") not in (None, "none"):
+        c += f" --right-offset {meta['right_offset']}"
+    return c + f" --out D/{out}"
+
+
 def data_text(name: str, tr: dict | None) -> str:
-    if name == "demosaic_vis16":
+    cmds = []
+    for d in (tr or {}).get("data", []):
+        c = dataset_command(d.get("meta", {}), os.path.basename(os.path.normpath(d["dir"])))
+        if c:
+            cmds.append(c)
+    if cmds:
+        cmd = "\n".join(cmds)
+    elif name == "demosaic_vis16":
         cmd = "hil-sim dataset --kind demosaic --sensor vis --count 2000 --patch 64 --seed 1 --out D/demosaic_vis"
     elif name == "demosaic_nir25":
         cmd = "hil-sim dataset --kind demosaic --sensor nir --count 2000 --patch 65 --seed 2 --out D/demosaic_nir"
@@ -360,12 +533,24 @@ def data_text(name: str, tr: dict | None) -> str:
         else:
             s += "Loss: smooth L1 on valid pixels of the upsampled flow of both iterations (weights 0.8, 1), flow = (-disparity, 0)."
     if tr:
+        cpu = tr.get("cpu_s")
+        clock = tr.get("clock", "wall")
         s += (
             f"\n\nSeed {tr['seed']}; {tr['steps']} steps of batch {tr['batch']} in {tr['wall_s'] / 60:.1f} min "
-            f"wall time on a {tr['machine']} (AdamW, lr {tr['lr']}, warm-up then cosine decay over the "
-            f"wall-time budget; the best validation checkpoint was at step {tr['best'].get('step')}). The step "
-            f"count depends on the machine's speed and load: the budget is wall time."
+            f"wall time" + (f" ({cpu / 60:.1f} CPU-minutes)" if cpu else "") + f" on a {tr['machine']} (AdamW, lr "
+            f"{tr['lr']}, warm-up then cosine decay over the budget; the best validation checkpoint was at step "
+            f"{tr['best'].get('step')}). "
         )
+        if clock == "cpu":
+            s += (
+                f"The budget of {tr['minutes_budget']:g} min was counted in CPU time / 2 (the wall time of an idle "
+                "2-core machine) because other jobs shared the machine during training."
+            )
+        else:
+            s += (
+                f"The budget of {tr['minutes_budget']:g} min was wall time; other jobs shared the machine, so the "
+                "step count is lower than an idle machine gives."
+            )
     return s
 
 
@@ -386,7 +571,19 @@ def metrics_text(name: str, m: dict) -> str:
                 f"| {g} | {mode} | {v['pairs']} | {a['epe_px']:.2f} / {b['epe_px']:.2f} | {a['bad1_pct']:.1f} / {b['bad1_pct']:.1f} "
                 f"| {a['bad2_pct']:.1f} / {b['bad2_pct']:.1f} | {a['bad3_pct']:.1f} / {b['bad3_pct']:.1f} |"
             )
-    return "\n".join(rows) + "\n\n" + m["notes"]
+    s = "\n".join(rows) + "\n\n" + m["notes"]
+    if "middlebury" in m:
+        mb = m["middlebury"]
+        rows = ["| pair | one call, init 32 px: EPE / bad-1 / bad-3 | + one feedback call: EPE / bad-1 / bad-3 | init only: EPE / bad-3 |",
+                "|---|---|---|---|"]
+        for pair, v in mb["metrics"].items():
+            a, b, c = v["const32"], v["const32_then_feedback"], v["init_only_const32"]
+            rows.append(
+                f"| {pair} | {a['epe_px']:.2f} / {a['bad1_pct']:.1f} % / {a['bad3_pct']:.1f} % "
+                f"| {b['epe_px']:.2f} / {b['bad1_pct']:.1f} % / {b['bad3_pct']:.1f} % | {c['epe_px']:.2f} / {c['bad3_pct']:.1f} % |"
+            )
+        s += "\n\nReal photographs (never seen in training):\n\n" + "\n".join(rows) + "\n\n" + mb["notes"]
+    return s
 
 
 LIMITS = {
@@ -472,6 +669,7 @@ def main() -> None:
     ap.add_argument("--onnx", default=None)
     ap.add_argument("--synth", type=int, default=24, help="synthetic stereo pairs")
     ap.add_argument("--mb", type=int, default=8, help="Middlebury-like synthetic pairs")
+    ap.add_argument("--middlebury", default=None, help="Middlebury folder (default shared/data/stereo/middlebury)")
     ap.add_argument("--no-card", action="store_true")
     a = ap.parse_args()
     torch.set_num_threads(2)
@@ -482,13 +680,16 @@ def main() -> None:
         m = eval_demosaic(a.model, onnx_path, a.data)
     else:
         m = eval_stereo(a.model, onnx_path, a.data, a.synth, a.mb)
+        mb = a.middlebury or os.path.join(here, "..", "..", "..", "shared", "data", "stereo", "middlebury")
+        if os.path.isdir(mb):
+            m["middlebury"] = eval_middlebury(a.model, onnx_path, os.path.normpath(mb))
     m["model"] = a.model
     m["data"] = a.data
     m["machine"] = MACHINE
     trp = os.path.join(out, "train.json")
     if os.path.exists(trp):
         tr = json.load(open(trp))
-        m["training"] = {k: tr[k] for k in ("seed", "wall_s", "steps", "batch", "machine", "minutes_budget")}
+        m["training"] = {k: tr.get(k) for k in ("seed", "wall_s", "cpu_s", "clock", "steps", "batch", "machine", "minutes_budget")}
         m["training"]["data"] = [d["dir"] for d in tr["data"]]
     exp = os.path.join(out, "export.json")
     if os.path.exists(exp):
@@ -496,6 +697,8 @@ def main() -> None:
     with open(os.path.join(out, "metrics.json"), "w") as f:
         json.dump(m, f, indent=1)
     print(json.dumps(m["metrics"], indent=1))
+    if "middlebury" in m:
+        print(json.dumps(m["middlebury"]["metrics"], indent=1))
     if not a.no_card:
         write_card(a.model, out, m)
 

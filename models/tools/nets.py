@@ -199,6 +199,30 @@ class Demosaic(nn.Module):
         return base + deconv3_as_conv(u, self.up2)
 
 
+class DemosaicLight(Demosaic):
+    """:class:`Demosaic` sized for full sensor frames on a small CPU (a VIS+NIR pair in
+    well under a second): C channels at H/n x W/n, the first transposed convolution goes
+    straight to the n*n bands (ConvTranspose2d(C, n*n, k=n, s=n)) and the second is per
+    band (depthwise ConvTranspose2d(n*n, n*n, 3, p=1, groups=n*n)), so no dense
+    convolution runs at full resolution. Still a residual over the fixed weighted
+    bilinear interpolation."""
+
+    def __init__(self, n: int, c: int = 32, blocks: int = 4):
+        super().__init__(n, c=c, blocks=blocks, up=n * n)
+        b = n * n
+        self.up2 = nn.ConvTranspose2d(b, b, 3, stride=1, padding=1, groups=b)
+        nn.init.zeros_(self.up2.weight)
+        nn.init.zeros_(self.up2.bias)
+
+    def forward(self, mosaic: torch.Tensor) -> torch.Tensor:
+        base = self.wb(mosaic)
+        f = self.m2c(mosaic) + self.res(F.relu(self.head(F.pixel_unshuffle(mosaic, self.n))))
+        u = deconv_as_conv_shuffle(F.relu(f), self.up1, self.n)
+        # A depthwise transposed 3x3 convolution is the convolution with the flipped kernel.
+        w = self.up2.weight.flip(2, 3)
+        return base + F.conv2d(u, w, self.up2.bias, padding=1, groups=self.n * self.n)
+
+
 # --------------------------------------------------------------------------------------
 # Rectified stereo with warm start
 

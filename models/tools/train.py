@@ -1,14 +1,16 @@
-"""Train one of specfuse's networks on CPU within a wall-time budget.
+"""Train one of specfuse's networks on CPU within a time budget.
 
     python models/tools/train.py <model> --data DIR [DIR...] --out models/<model> \
         --minutes M --seed S [--ckpt /tmp/ckpt/<model>.pt]
 
 Seeded (torch.manual_seed, numpy Generator, deterministic data order); the last 10 % of
-each dataset folder is held out for validation. Logs the training loss about every 30 s,
-validates about every 60 s and keeps the best checkpoint (by validation loss) in --ckpt,
-outside the repository. Writes OUT/train.json (arguments, data, wall time, steps, best
-validation loss, machine). The step count depends on the machine's speed (the budget is
-wall time); --max-steps makes a run reproducible step for step.
+each dataset folder is held out for validation. The budget counts this process's CPU
+time / 2 by default (--clock cpu: the wall time of an idle 2-core machine, so other jobs
+on the machine do not shorten training); --clock wall counts wall time. Logs the
+training loss about every 30 s, validates about every 60 s and keeps the best checkpoint
+(by validation loss) in --ckpt, outside the repository. Writes OUT/train.json (arguments,
+data, wall and CPU time, steps, best validation loss, machine). The step count depends
+on the machine's speed; --max-steps makes a run reproducible step for step.
 
 torch is developer-only: CI never runs this.
 """
@@ -116,17 +118,21 @@ def demosaic_task(a, model):
 # Stereo (stereonet, raft_gray)
 
 
-def stereo_val_set(sdata, r: int, seed: int, n_synth: int, h: int, w: int) -> list[dict]:
-    """Fixed validation samples: every held-out hil-sim pair (full size, cropped to
-    multiples of 8) and n_synth synthetic pairs; inits drawn with a fixed seed, cycling
-    warm / offset / const."""
+def stereo_val_set(sdata, r: int, seed: int, n_synth: int, h: int, w: int, n_real: int) -> list[dict]:
+    """Fixed validation samples: n_real held-out hil-sim pairs per folder (evenly spread
+    over its validation split; full size, cropped to multiples of 8) and n_synth synthetic
+    pairs; inits drawn with a fixed seed, cycling warm / offset / const. (evaluate.py
+    scores the whole validation split.)"""
     rng = np.random.default_rng(seed + 999)
     out = []
     modes = ["warm", "offset", "const"]
     j = 0
     if sdata is not None:
         for k, s in enumerate(sdata.sets):
-            for i in s["val"]:
+            idx = s["val"]
+            if len(idx) > n_real:
+                idx = [idx[j] for j in np.linspace(0, len(idx) - 1, n_real).round().astype(int)]
+            for i in idx:
                 smp = sdata.get(k, i)
                 hh, ww = smp["left"].shape
                 hh, ww = hh // 8 * 8, ww // 8 * 8
@@ -166,7 +172,7 @@ def stereo_task(a, model):
     if sdata is None:
         print("train: no --data: synthetic pairs only")
     batcher = D.StereoBatcher(sdata, h, w, r, a.seed, a.synth_frac)
-    val = stereo_val_set(sdata, r, a.seed, a.val_synth, h, w)
+    val = stereo_val_set(sdata, r, a.seed, a.val_synth, h, w, a.val_real)
 
     def loss_on(pred, disp, valid):
         """pred is disparity [B,1,h,w] (stereonet) or flow [B,2,h,w] (raft: -disp, 0)."""
@@ -229,18 +235,28 @@ def main() -> None:
     ap.add_argument("--lr", type=float, default=None)
     ap.add_argument("--crop", default="128x256", help="stereo training crop HxW")
     ap.add_argument("--synth-frac", type=float, default=0.5, help="share of synthetic stereo pairs")
-    ap.add_argument("--val-synth", type=int, default=24, help="synthetic validation pairs")
+    ap.add_argument("--val-synth", type=int, default=8, help="synthetic validation pairs (stereo)")
+    ap.add_argument("--val-real", type=int, default=10, help="validation pairs per stereo folder")
     ap.add_argument("--max-steps", type=int, default=None)
+    ap.add_argument(
+        "--clock",
+        choices=["wall", "cpu"],
+        default="cpu",
+        help="budget in this process's CPU time / 2 (default), or in wall time. CPU time / 2 is the wall time of an otherwise idle "
+        "2-core machine: fair when other jobs share the machine",
+    )
+    ap.add_argument("--max-wall-minutes", type=float, default=None, help="with --clock cpu: stop at this wall time")
     ap.add_argument("--init-ckpt", default=None, help="start from these weights")
     ap.add_argument("--log-s", type=float, default=30.0)
-    ap.add_argument("--val-s", type=float, default=60.0)
+    ap.add_argument("--val-s", type=float, default=None, help="validation interval (default 60 s, stereo 150 s)")
     a = ap.parse_args()
     torch.set_num_threads(2)
     torch.manual_seed(a.seed)
     np.random.seed(a.seed)
     demosaic = a.model.startswith("demosaic")
     a.batch = a.batch or (16 if demosaic else 4)
-    lr = a.lr or (1e-3 if demosaic else 4e-4)
+    a.val_s = a.val_s or (60.0 if demosaic else 150.0)
+    lr = a.lr or {"stereonet": 8e-4, "raft_gray": 4e-4}.get(a.model, 1e-3)
     ckpt = a.ckpt or f"/tmp/ckpt/{a.model}.pt"
     os.makedirs(os.path.dirname(ckpt), exist_ok=True)
     os.makedirs(a.out, exist_ok=True)
@@ -276,11 +292,22 @@ def main() -> None:
             torch.save({"model": model.state_dict(), "step": step, "val": vi, "seed": a.seed, "model_name": a.model}, ckpt)
         print(f"  val step {step} {el:.0f}s: {vi} (best {best:.4f}; {time.time() - tv:.1f}s)", flush=True)
 
+    c0 = time.process_time()
+
+    def spent() -> float:
+        if a.clock == "cpu":
+            return (time.process_time() - c0) / 2.0
+        return time.time() - t0
+
     while True:
-        el = time.time() - t0
+        el = spent()
         if el >= budget or (a.max_steps is not None and step >= a.max_steps):
             break
+        if a.max_wall_minutes is not None and time.time() - t0 >= a.max_wall_minutes * 60:
+            break
         frac = el / budget if a.max_steps is None else step / a.max_steps
+        if a.max_wall_minutes is not None:  # the schedule ends by whichever limit comes first
+            frac = max(frac, (time.time() - t0) / (a.max_wall_minutes * 60))
         for g in opt.param_groups:
             g["lr"] = lr_at(frac, lr)
         batch = next_batch()
@@ -310,7 +337,9 @@ def main() -> None:
         "data": [{"dir": d, "meta": small_meta(D.load_meta(d))} for d in a.data],
         "data_info": info,
         "minutes_budget": a.minutes,
+        "clock": a.clock,
         "wall_s": round(wall, 1),
+        "cpu_s": round(time.process_time() - c0, 1),
         "steps": step,
         "batch": a.batch,
         "lr": lr,
@@ -321,7 +350,7 @@ def main() -> None:
     }
     with open(os.path.join(a.out, "train.json"), "w") as f:
         json.dump(rec, f, indent=1)
-    print(f"train {a.model}: {step} steps in {wall:.0f}s, best {best_info}; checkpoint {ckpt}")
+    print(f"train {a.model}: {step} steps in {wall:.0f}s wall ({time.process_time() - c0:.0f} CPU s), best {best_info}; checkpoint {ckpt}")
 
 
 if __name__ == "__main__":

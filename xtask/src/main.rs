@@ -11,6 +11,9 @@
 //! - `bench-nn`: the networks next to the classic methods and OpenCV SGBM, in one run
 //!   (held-out simulated scenes and pairs, Middlebury with tone curves), then the
 //!   pipeline with each disparity method.
+//! - `train <model> [--minutes M]`: retrain one network (developer-only: torch in
+//!   `.cache/train-venv`, datasets from `hil-sim dataset` in `.cache/datasets`), export it
+//!   to ONNX with golden tensors, evaluate it and write its card in `models/<model>/`.
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -306,6 +309,117 @@ fn bench_nn() -> Result<()> {
     Ok(())
 }
 
+/// The developer-only training venv with torch, onnx and onnxruntime:
+/// `.cache/train-venv` from `models/tools/requirements.txt` (CI never installs it).
+fn train_venv() -> Result<PathBuf> {
+    let venv = root().join(".cache/train-venv");
+    let py = venv.join("bin/python");
+    let ok = |py: &Path| {
+        Command::new(py)
+            .args(["-c", "import torch, onnx, onnxruntime, numpy"])
+            .stderr(Stdio::null())
+            .status()
+            .map(|s| s.success())
+            .unwrap_or(false)
+    };
+    if py.exists() && ok(&py) {
+        return Ok(py);
+    }
+    let mut c = Command::new("python3");
+    c.args(["-m", "venv"]).arg(&venv);
+    run(c, "creating .cache/train-venv")?;
+    let mut c = Command::new(&py);
+    c.args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check", "-r"])
+        .arg(root().join("models/tools/requirements.txt"));
+    run(
+        c,
+        "installing torch, onnx, onnxruntime and numpy into .cache/train-venv",
+    )?;
+    if !ok(&py) {
+        bail!("{} cannot import torch, onnx, onnxruntime and numpy", py.display());
+    }
+    Ok(py)
+}
+
+/// The `hil-sim dataset` arguments of each training set (the model cards state them).
+const DATASETS: &[(&str, &str)] = &[
+    ("demosaic_vis", "--kind demosaic --sensor vis --count 2000 --patch 64 --seed 1"),
+    ("demosaic_nir", "--kind demosaic --sensor nir --count 2000 --patch 65 --seed 1"),
+    ("stereo_s2", "--kind stereo --count 400 --size 256x320 --scale 2 --seed 1 --tone-curves"),
+    (
+        "stereo_s2_min",
+        "--kind stereo --count 400 --size 256x320 --scale 2 --seed 1 --tone-curves --right-offset min",
+    ),
+    ("stereo_s8", "--kind stereo --count 200 --size 128x256 --scale 8 --seed 1 --tone-curves"),
+];
+
+/// `cargo xtask train <model> [--minutes M]`: the training venv, the model's datasets
+/// (`hil-sim dataset` into `.cache/datasets/`, when missing), then train.py, export.py and
+/// evaluate.py (models/tools) into `models/<model>/`. The checkpoint stays outside the
+/// repository (the system temp folder).
+fn train(args: &[String]) -> Result<()> {
+    let usage = "usage: cargo xtask train <demosaic_vis16|demosaic_nir25|stereonet|raft_gray> [--minutes M]";
+    let Some(model) = args.first() else { bail!(usage) };
+    // (datasets, minutes, seed) per model, as the model cards state.
+    let (sets, minutes, seed): (&[&str], f64, u32) = match model.as_str() {
+        "demosaic_vis16" => (&["demosaic_vis"], 7.0, 1),
+        "demosaic_nir25" => (&["demosaic_nir"], 7.0, 2),
+        "stereonet" => (&["stereo_s2_min", "stereo_s2"], 15.0, 3),
+        "raft_gray" => (&["stereo_s2", "stereo_s8"], 6.0, 4),
+        _ => bail!(usage),
+    };
+    let minutes = match args.get(1).map(String::as_str) {
+        None => minutes,
+        Some("--minutes") => args.get(2).context(usage)?.parse().context("--minutes M")?,
+        Some(_) => bail!(usage),
+    };
+    let py = train_venv()?;
+    let dsdir = root().join(".cache/datasets");
+    let mut data = Vec::new();
+    for set in sets {
+        let dir = dsdir.join(set);
+        if !dir.join("meta.json").exists() {
+            let (_, a) = DATASETS.iter().find(|(n, _)| n == set).expect("dataset arguments");
+            let a: Vec<&str> = a.split_whitespace().collect();
+            let mut c = cargo();
+            c.args(["run", "--release", "-p", "hil-sim", "--", "dataset"])
+                .args(&a)
+                .arg("--out")
+                .arg(&dir);
+            run(c, &format!("hil-sim dataset {}", a.join(" ")))?;
+        }
+        data.push(dir);
+    }
+    let tools = root().join("models/tools");
+    let out = root().join("models").join(model);
+    let ckpt = std::env::temp_dir().join("specfuse-ckpt").join(format!("{model}.pt"));
+    let mut c = Command::new(&py);
+    c.arg(tools.join("train.py")).arg(model).arg("--data").args(&data);
+    c.arg("--out")
+        .arg(&out)
+        .args(["--minutes", &minutes.to_string(), "--seed", &seed.to_string()]);
+    c.arg("--ckpt").arg(&ckpt);
+    run(c, &format!("train.py {model} ({minutes} min)"))?;
+    let mut c = Command::new(&py);
+    c.arg(tools.join("export.py"))
+        .arg(model)
+        .arg("--ckpt")
+        .arg(&ckpt)
+        .arg("--out")
+        .arg(&out);
+    run(c, &format!("export.py {model}"))?;
+    let mut c = Command::new(&py);
+    c.arg(tools.join("evaluate.py"))
+        .arg(model)
+        .arg("--data")
+        .args(&data)
+        .arg("--out")
+        .arg(&out);
+    run(c, &format!("evaluate.py {model}"))?;
+    println!("xtask train: {} (card.md, metrics.json, golden/)", out.display());
+    Ok(())
+}
+
 fn main() -> Result<()> {
     let task = std::env::args().nth(1).unwrap_or_default();
     match task.as_str() {
@@ -314,6 +428,7 @@ fn main() -> Result<()> {
         "ci" => ci(),
         "bench" => bench(),
         "bench-nn" => bench_nn(),
+        "train" => train(&std::env::args().skip(2).collect::<Vec<_>>()),
         _ => bail!("usage: cargo xtask <setup|demo|ci|bench|bench-nn|train MODEL>"),
     }
 }

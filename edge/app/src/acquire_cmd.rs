@@ -1,18 +1,21 @@
 //! `specfuse-edge cameras list` and `specfuse-edge acquire`: USB3 Vision acquisition from the two
 //! cameras through the `specfuse_u3v` transport seam.
 //!
-//! Sources: `usbip://HOST:PORT` (a USB/IP server such as `hil-sim serve`). The rusb backend for
-//! cameras on this machine's USB bus is not built yet.
+//! Sources: `usbip://HOST:PORT` (a USB/IP server such as `hil-sim serve`; [`UsbipTransport`]) and
+//! `usb` / `usb:SERIAL[,SERIAL]` (the cameras on this machine's USB bus, through libusb;
+//! [`RusbTransport`]). Both backends go through the same code from here on, as a boxed
+//! [`Transport`]; only opening and re-finding a camera differ per source.
 //!
-//! Per camera: import the device, read the ABRM identity and the SBRM limits through
+//! Per camera: open the device, read the ABRM identity and the SBRM limits through
 //! [`ControlClient`], fetch the GenICam XML from the manifest and look the SFNC features up by name
 //! (`Width`, `Height`, `PixelFormat`, `PayloadSize`, `AcquisitionStart`, `AcquisitionStop`), set the
 //! pixel format, size the payload transfers ([`StreamTransfers::compute`]) into the SIRM, enable the
 //! stream and start the acquisition. A thread per camera keeps `queue` bulk transfers in flight on a
 //! fixed pool of buffers, assembles leader / payload / trailer into frames ([`Assembler`]) and sends
-//! finished frames to the writer without ever blocking (a full channel drops the frame, counted).
-//! The writer pairs VIS and NIR by (epoch, block id) (block `k + 1` is frame `k`) and writes
-//! `OUT/frame_NNNNNN/{vis,nir}_raw.pgm` (16-bit, maxval 1023) and `OUT/stats.json`.
+//! finished frames to the pairing without ever blocking (a full channel drops the frame, counted).
+//! [`acquire_pairs`] pairs VIS and NIR by (epoch, block id) (block `k + 1` is frame `k`) and hands
+//! each pair to a sink: `acquire` writes `OUT/frame_NNNNNN/{vis,nir}_raw.pgm` (16-bit, maxval 1023)
+//! and `OUT/stats.json`; `run` (`crate::live`) hands them to the pipeline.
 //!
 //! Recovery, per camera (counters in [`StreamCounters`] and [`ControlStats`]): the assembler resyncs on
 //! missing / duplicate leaders, short payloads and bad trailers; a stall is counted once and cleared
@@ -27,7 +30,7 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicI64, AtomicU32, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU32, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
@@ -36,6 +39,7 @@ use serde::Serialize;
 use specfuse_u3v::manifest::{self, FileType};
 use specfuse_u3v::pfnc::{self, PixelFormat};
 use specfuse_u3v::registers::{abrm, decode_string, sbrm, sirm, Register};
+use specfuse_u3v::rusb_transport::{self, RusbDeviceInfo, RusbTransport};
 use specfuse_u3v::stream::{self, Leader, Trailer, TransferKind};
 use specfuse_u3v::transfer::{alignment_from_si_info, StreamTransfers};
 use specfuse_u3v::transport::{
@@ -48,6 +52,9 @@ use specfuse_u3v::usbip_client::{list_devices, u3v_devices, UsbipTransport};
 pub enum Source {
     /// A USB/IP server, `HOST:PORT`.
     Usbip(String),
+    /// The U3V cameras on this machine's USB bus (libusb), all of them or only these serial numbers
+    /// (comma-separated; the ABRM Serial_Number or the USB serial number string).
+    Usb(Option<String>),
 }
 
 impl Source {
@@ -58,12 +65,28 @@ impl Source {
             }
             return Ok(Self::Usbip(a.trim_end_matches('/').to_string()));
         }
+        if s == "usb" {
+            return Ok(Self::Usb(None));
+        }
+        if let Some(serials) = s.strip_prefix("usb:") {
+            if serials.split(',').all(|x| x.trim().is_empty()) {
+                bail!("--source {s:?}: usb: needs a serial number (or use plain `usb` for every camera)");
+            }
+            return Ok(Self::Usb(Some(serials.to_string())));
+        }
         bail!(
-            "--source {s:?}: only usbip://HOST:PORT is supported in this build. Cameras on this machine's USB bus \
-             need the rusb backend, which is not built yet (it would open them through `rusb::Context::new()` and \
-             libusb's asynchronous bulk transfers; note this machine has no /dev/bus/usb). Serve emulated cameras \
-             with `hil-sim serve --listen 127.0.0.1:3240 --scene tissue` and use --source usbip://127.0.0.1:3240."
+            "--source {s:?}: expected usb (the USB3 Vision cameras on this machine's USB bus), usb:SERIAL[,SERIAL] \
+             (only those serial numbers) or usbip://HOST:PORT (a USB/IP server: emulated cameras from \
+             `hil-sim serve --listen 127.0.0.1:3240 --scene tissue`, then --source usbip://127.0.0.1:3240)"
         )
+    }
+
+    /// The serial numbers `usb:SERIAL[,SERIAL]` asks for (`None`: every camera).
+    fn serials(&self) -> Option<Vec<&str>> {
+        match self {
+            Self::Usb(Some(s)) => Some(s.split(',').map(str::trim).filter(|x| !x.is_empty()).collect()),
+            _ => None,
+        }
     }
 }
 
@@ -221,6 +244,9 @@ pub struct Rig {
     epoch: AtomicU32,
     finished: Vec<AtomicI64>,
     busids: Vec<String>,
+    /// Set to end every camera's stream (the sink said stop, it failed, or a camera failed): each
+    /// stops its acquisition at its next turn.
+    stop: AtomicBool,
 }
 
 impl Rig {
@@ -230,6 +256,7 @@ impl Rig {
             epoch: AtomicU32::new(0),
             finished: busids.iter().map(|_| AtomicI64::new(-1)).collect(),
             busids,
+            stop: AtomicBool::new(false),
         }
     }
 }
@@ -469,11 +496,14 @@ impl Assembler {
     }
 }
 
+/// Any backend: the acquisition below is the same for all of them.
+type BoxedTransport = Box<dyn Transport + Send>;
+
 /// An opened camera.
 pub struct CameraHandle {
     pub identity: Identity,
     pub features: Features,
-    ctl: ControlClient<UsbipTransport>,
+    ctl: ControlClient<BoxedTransport>,
     sirm_address: u64,
 }
 
@@ -481,7 +511,7 @@ const CONTROL_TIMEOUT: Duration = Duration::from_secs(2);
 /// A GenCP command answered BUSY is sent again up to this many times.
 const BUSY_RETRIES: u32 = 32;
 
-fn read_string(ctl: &mut ControlClient<UsbipTransport>, r: Register) -> Result<String> {
+fn read_string(ctl: &mut ControlClient<BoxedTransport>, r: Register) -> Result<String> {
     let mut b = vec![0u8; r.len as usize];
     ctl.read_mem(r.offset, &mut b)
         .with_context(|| format!("reading {}", r.name))?;
@@ -489,9 +519,21 @@ fn read_string(ctl: &mut ControlClient<UsbipTransport>, r: Register) -> Result<S
 }
 
 impl CameraHandle {
-    /// Imports `busid` from `addr`, reads identity, limits and the GenICam XML.
+    /// Imports `busid` from the USB/IP server `addr`, reads identity, limits and the GenICam XML.
     pub fn open(addr: &str, busid: &str) -> Result<Self> {
         let t = UsbipTransport::import(addr, busid).with_context(|| format!("importing {busid} from {addr}"))?;
+        Self::with_transport(busid, Box::new(t))
+    }
+
+    /// Opens the camera on this machine's USB bus that enumeration found as `d`.
+    pub fn open_usb(d: &RusbDeviceInfo) -> Result<Self> {
+        let busid = d.busid();
+        let t = RusbTransport::open(d.bus, d.address).with_context(|| format!("opening USB device {busid}"))?;
+        Self::with_transport(&busid, Box::new(t))
+    }
+
+    /// Reads identity, limits and the GenICam XML through an opened transport.
+    fn with_transport(busid: &str, t: BoxedTransport) -> Result<Self> {
         let mut ctl = ControlClient::new(t, CONTROL_TIMEOUT);
         ctl.set_busy_retries(BUSY_RETRIES);
         let sbrm_address = ctl
@@ -611,14 +653,50 @@ impl CameraHandle {
     }
 }
 
+/// The U3V cameras on this machine's USB bus: libusb's enumeration (which fails with a pointer to the
+/// simulator where USB is not available).
+fn usb_devices() -> Result<Vec<RusbDeviceInfo>> {
+    rusb_transport::list_devices().context("listing the USB3 Vision cameras on this machine's USB bus")
+}
+
 /// The U3V devices a source exports, opened for identity.
 pub fn discover(source: &Source) -> Result<Vec<CameraHandle>> {
-    let Source::Usbip(addr) = source;
-    let list = list_devices(addr.as_str()).with_context(|| format!("listing USB/IP devices at {addr}"))?;
-    u3v_devices(&list)
-        .into_iter()
-        .map(|d| CameraHandle::open(addr, &d.device.busid))
-        .collect()
+    match source {
+        Source::Usbip(addr) => {
+            let list = list_devices(addr.as_str()).with_context(|| format!("listing USB/IP devices at {addr}"))?;
+            u3v_devices(&list)
+                .into_iter()
+                .map(|d| CameraHandle::open(addr, &d.device.busid))
+                .collect()
+        }
+        Source::Usb(_) => {
+            let wanted = source.serials();
+            let (mut cams, mut failed) = (Vec::new(), Vec::new());
+            for d in usb_devices()? {
+                match CameraHandle::open_usb(&d) {
+                    Ok(c) => {
+                        let usb_serial = d.serial.as_deref().map(str::trim);
+                        let keep = wanted.as_ref().is_none_or(|w| {
+                            w.contains(&c.identity.serial.as_str()) || usb_serial.is_some_and(|s| w.contains(&s))
+                        });
+                        if keep {
+                            cams.push(c);
+                        }
+                    }
+                    Err(e) => failed.push(e),
+                }
+            }
+            // A camera that cannot be opened (no permission, claimed by another program) fails the
+            // discovery only when no camera could be opened at all.
+            if cams.is_empty() && !failed.is_empty() {
+                return Err(failed.swap_remove(0));
+            }
+            for e in failed {
+                eprintln!("specfuse-edge: skipping a USB device: {e:#}");
+            }
+            Ok(cams)
+        }
+    }
 }
 
 /// `specfuse-edge cameras list`.
@@ -646,7 +724,8 @@ pub fn cameras_list(source: &str) -> Result<()> {
 pub enum CamerasCmd {
     /// List the USB3 Vision cameras of a source (bus id, role, vendor, model, serial).
     List {
-        /// `usbip://HOST:PORT` (e.g. a `hil-sim serve`).
+        /// `usb` / `usb:SERIAL[,SERIAL]` (cameras on this machine's USB bus) or `usbip://HOST:PORT`
+        /// (e.g. a `hil-sim serve`).
         #[arg(long)]
         source: String,
     },
@@ -660,20 +739,9 @@ impl CamerasCmd {
     }
 }
 
-/// `specfuse-edge acquire`: N frame pairs from the VIS and NIR cameras to `hil-sim render`'s layout.
-#[derive(Debug, clap::Args)]
-pub struct AcquireArgs {
-    /// `usbip://HOST:PORT` (e.g. a `hil-sim serve`).
-    #[arg(long)]
-    pub source: String,
-    #[arg(long, default_value_t = 2)]
-    pub frames: u64,
-    #[arg(long)]
-    pub out: PathBuf,
-    /// Folder whose top-level files (sensor XMLs, calibration.toml, references) are copied into OUT,
-    /// e.g. the output of `hil-sim render --frames 0` with the same scene and seed.
-    #[arg(long)]
-    pub run_files: Option<PathBuf>,
+/// Camera stream settings shared by `acquire` and `run` (flattened into both commands).
+#[derive(Debug, Clone, clap::Args)]
+pub struct StreamArgs {
     /// Mono16 or Mono10p.
     #[arg(long, default_value = "Mono10p")]
     pub pixel_format: String,
@@ -688,18 +756,46 @@ pub struct AcquireArgs {
     pub timeout_s: f64,
 }
 
-impl AcquireArgs {
-    pub fn run(&self) -> Result<()> {
-        let s = acquire(&AcquireOptions {
-            source: self.source.clone(),
-            frames: self.frames,
-            out: self.out.clone(),
-            run_files: self.run_files.clone(),
+impl StreamArgs {
+    /// The options of [`acquire_pairs`] for `source` and `frames` pairs (`None`: until stopped).
+    pub fn options(&self, source: &str, frames: Option<u64>) -> AcquireOptions {
+        AcquireOptions {
+            source: source.to_string(),
+            frames,
             pixel_format: self.pixel_format.clone(),
             max_transfer: self.max_transfer,
             queue: self.queue,
             timeout: Duration::from_secs_f64(self.timeout_s.max(0.1)),
-        })?;
+        }
+    }
+}
+
+/// `specfuse-edge acquire`: N frame pairs from the VIS and NIR cameras to `hil-sim render`'s layout.
+#[derive(Debug, clap::Args)]
+pub struct AcquireArgs {
+    /// `usb` / `usb:SERIAL[,SERIAL]` (cameras on this machine's USB bus) or `usbip://HOST:PORT`
+    /// (e.g. a `hil-sim serve`).
+    #[arg(long)]
+    pub source: String,
+    #[arg(long, default_value_t = 2)]
+    pub frames: u64,
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Folder whose top-level files (sensor XMLs, calibration.toml, references) are copied into OUT,
+    /// e.g. the output of `hil-sim render --frames 0` with the same scene and seed.
+    #[arg(long)]
+    pub run_files: Option<PathBuf>,
+    #[command(flatten)]
+    pub stream: StreamArgs,
+}
+
+impl AcquireArgs {
+    pub fn run(&self) -> Result<()> {
+        let s = acquire(
+            &self.stream.options(&self.source, Some(self.frames)),
+            &self.out,
+            self.run_files.as_deref(),
+        )?;
         say!(
             "specfuse-edge: {} pair(s) in {} ({:.1} s); VIS completed {} incomplete {} dropped {}; NIR completed {} incomplete {} dropped {}",
             s.pairs.len(),
@@ -716,13 +812,12 @@ impl AcquireArgs {
     }
 }
 
-/// Options of `specfuse-edge acquire`.
+/// Options of the camera acquisition ([`acquire_pairs`]).
 #[derive(Debug, Clone)]
 pub struct AcquireOptions {
     pub source: String,
-    pub frames: u64,
-    pub out: PathBuf,
-    pub run_files: Option<PathBuf>,
+    /// Frame pairs per acquisition (block ids 1..=N); `None`: until the sink says stop (or an error).
+    pub frames: Option<u64>,
     /// GenICam PixelFormat entry: Mono16 or Mono10p.
     pub pixel_format: String,
     /// Largest bulk transfer, bytes.
@@ -771,11 +866,30 @@ pub struct AcquireStats {
     pub seconds: f64,
 }
 
-/// Re-opens the camera with `serial` after an unplug: its old bus id first, then every U3V device of
-/// the source but the rig's other cameras (`skip`, never opened from here), until `deadline`.
-fn reconnect(addr: &str, old: &Identity, skip: &[String], deadline: Instant) -> Result<CameraHandle> {
+/// Re-opens the camera with `serial` after an unplug, until `deadline`: USB/IP, its old bus id first,
+/// then every U3V device of the source but the rig's other cameras (`skip`, never opened from here);
+/// USB, a fresh enumeration (the address changes on every plug), devices whose USB serial string
+/// matches first, the rig's other cameras skipped (a camera already open elsewhere refuses the claim).
+fn reconnect(
+    source: &Source,
+    old: &Identity,
+    skip: &[String],
+    deadline: Instant,
+    stop: &AtomicBool,
+) -> Result<CameraHandle> {
+    let addr = match source {
+        Source::Usbip(addr) => addr.as_str(),
+        Source::Usb(_) => return reconnect_usb(old, skip, deadline, stop),
+    };
     loop {
         std::thread::sleep(Duration::from_millis(100));
+        if stop.load(Ordering::SeqCst) {
+            bail!(
+                "{}: stopped while waiting for serial {} to come back",
+                old.model,
+                old.serial
+            );
+        }
         if let Ok(c) = CameraHandle::open(addr, &old.busid) {
             if c.identity.serial == old.serial {
                 return Ok(c);
@@ -799,7 +913,41 @@ fn reconnect(addr: &str, old: &Identity, skip: &[String], deadline: Instant) -> 
     }
 }
 
-/// Streams one camera until block `last_block` has ended or `timeout` passes without progress.
+fn reconnect_usb(old: &Identity, skip: &[String], deadline: Instant, stop: &AtomicBool) -> Result<CameraHandle> {
+    loop {
+        std::thread::sleep(Duration::from_millis(100));
+        if stop.load(Ordering::SeqCst) {
+            bail!(
+                "{}: stopped while waiting for serial {} to come back",
+                old.model,
+                old.serial
+            );
+        }
+        if let Ok(mut list) = rusb_transport::list_devices() {
+            list.sort_by_key(|d| d.serial.as_deref().map(str::trim) != Some(old.serial.as_str()));
+            for d in list {
+                if skip.contains(&d.busid()) {
+                    continue;
+                }
+                if let Ok(c) = CameraHandle::open_usb(&d) {
+                    if c.identity.serial == old.serial {
+                        return Ok(c);
+                    }
+                }
+            }
+        }
+        if Instant::now() > deadline {
+            bail!(
+                "{}: serial {} did not come back on this machine's USB bus",
+                old.model,
+                old.serial
+            );
+        }
+    }
+}
+
+/// Streams one camera until block `last_block` has ended (in the rig's epoch, on every camera), the rig
+/// is told to stop ([`Rig::stop`]), or `timeout` passes without progress.
 ///
 /// Recovery: a stall is counted once and cleared with CLEAR_FEATURE(ENDPOINT_HALT) (the transfers
 /// queued before the clear complete with stalls too: `stale_stalls`); an unplug (`Disconnected`)
@@ -814,7 +962,7 @@ fn stream_camera(
     rig: &Rig,
     me: usize,
 ) -> Result<CameraStats> {
-    let Source::Usbip(addr) = Source::parse(&opts.source)?;
+    let source = Source::parse(&opts.source)?;
     let others: Vec<String> = rig
         .busids
         .iter()
@@ -846,7 +994,13 @@ fn stream_camera(
             let r: Result<()> = loop {
                 match how {
                     Resume::Reconnect => {
-                        match reconnect(&addr, &cam.identity, &others, Instant::now() + opts.timeout) {
+                        match reconnect(
+                            &source,
+                            &cam.identity,
+                            &others,
+                            Instant::now() + opts.timeout,
+                            &rig.stop,
+                        ) {
                             Ok(fresh) => {
                                 control.add(cam.ctl.counters);
                                 cam = fresh;
@@ -867,6 +1021,9 @@ fn stream_camera(
                     Err(e) => break Err(e.context("restarting the acquisition")),
                 }
             };
+            if rig.stop.load(Ordering::SeqCst) {
+                break Ok(());
+            }
             if let Err(e) = r {
                 break Err(e);
             }
@@ -884,6 +1041,9 @@ fn stream_camera(
             (submitted, reaped, stale_until) = (queue as u64, 0, 0);
             last_progress = Instant::now();
             continue;
+        }
+        if rig.stop.load(Ordering::SeqCst) {
+            break Ok(());
         }
         if last_progress.elapsed() > opts.timeout {
             break Err(anyhow::anyhow!(
@@ -985,6 +1145,7 @@ fn stream_camera(
                 }
                 if rig.finished.iter().all(|f| f.load(Ordering::SeqCst) == i64::from(r))
                     || waited.elapsed() > opts.timeout
+                    || rig.stop.load(Ordering::SeqCst)
                 {
                     break false;
                 }
@@ -1027,15 +1188,54 @@ fn copy_run_files(from: &Path, out: &Path) -> Result<usize> {
     Ok(n)
 }
 
-/// `specfuse-edge acquire`.
-pub fn acquire(opts: &AcquireOptions) -> Result<AcquireStats> {
+/// One VIS/NIR pair handed to an [`acquire_pairs`] sink: the same (epoch, block id) from both cameras.
+#[derive(Debug)]
+pub struct PairedFrame {
+    /// Pairs handed to the sink before this one (0, 1, 2, ...; a frame acquired again after a
+    /// reconnect is a new pair).
+    pub seq: u64,
+    /// Frame index within the acquisition (`block_id - 1`), epoch, block id and both timestamps.
+    pub pair: Pair,
+    pub vis: Frame,
+    pub nir: Frame,
+}
+
+/// What the sink wants after a pair.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Flow {
+    Continue,
+    /// End the stream: AcquisitionStop on both cameras, transfers cancelled.
+    Stop,
+}
+
+/// What [`acquire_pairs`] saw.
+#[derive(Debug, Clone)]
+pub struct PairStats {
+    pub vis: CameraStats,
+    pub nir: CameraStats,
+    /// Pairs handed to the sink.
+    pub delivered: u64,
+    /// Block ids that arrived from only one camera, or only in different epochs (never merged), in
+    /// arrival order.
+    pub unpaired_vis: Vec<u64>,
+    pub unpaired_nir: Vec<u64>,
+    pub seconds: f64,
+}
+
+/// Streams both cameras of `opts.source` and hands every VIS/NIR pair, matched by (epoch, block id),
+/// to `sink` on the calling thread, until `opts.frames` pairs per acquisition (block ids 1..=N) are
+/// through, the sink returns [`Flow::Stop`] or an error, or a camera fails. Then both cameras stop
+/// (AcquisitionStop, stream disabled, transfers cancelled).
+///
+/// The camera threads never wait for the sink: a frame that finds the pairing channel full is dropped
+/// and counted (`dropped_by_consumer`). The sink borrows the pair; its pixel buffers go back to the
+/// cameras' pools when it returns (a sink that keeps a frame copies it). A frame whose partner can no
+/// longer come (the other camera is past its (epoch, block id)) is released at once and listed as
+/// unpaired.
+pub fn acquire_pairs(opts: &AcquireOptions, mut sink: impl FnMut(&PairedFrame) -> Result<Flow>) -> Result<PairStats> {
     let source = Source::parse(&opts.source)?;
-    if opts.frames == 0 {
+    if opts.frames == Some(0) {
         bail!("--frames must be at least 1");
-    }
-    std::fs::create_dir_all(&opts.out).with_context(|| format!("creating {}", opts.out.display()))?;
-    if let Some(r) = &opts.run_files {
-        copy_run_files(r, &opts.out)?;
     }
     let t0 = Instant::now();
     let mut vis = None;
@@ -1057,89 +1257,143 @@ pub fn acquire(opts: &AcquireOptions) -> Result<AcquireStats> {
     let (ntx, nrx) = bounded::<Frame>(8);
     let (vrec_tx, vrec_rx) = bounded::<Vec<u16>>(8);
     let (nrec_tx, nrec_rx) = bounded::<Vec<u16>>(8);
-    let last = opts.frames;
+    let last = opts.frames.unwrap_or(u64::MAX);
     let rig = Rig::new(vec![vis.identity.busid.clone(), nir.identity.busid.clone()]);
     let rig = &rig;
-    let (vis_stats, nir_stats, pairs, unpaired_vis, unpaired_nir) = std::thread::scope(|s| -> Result<_> {
-        let vh = s.spawn(move || stream_camera(vis, opts, last, vtx, vrec_rx, rig, 0));
-        let nh = s.spawn(move || stream_camera(nir, opts, last, ntx, nrec_rx, rig, 1));
+    // A camera that fails stops the other one too (it could never pair again).
+    let camera = |cam, tx, recycle, me| {
+        let r = stream_camera(cam, opts, last, tx, recycle, rig, me);
+        if r.is_err() {
+            rig.stop.store(true, Ordering::SeqCst);
+        }
+        r
+    };
+    std::thread::scope(|s| -> Result<PairStats> {
+        let vh = s.spawn(move || camera(vis, vtx, vrec_rx, 0));
+        let nh = s.spawn(move || camera(nir, ntx, nrec_rx, 1));
+        let recycle = [&vrec_tx, &nrec_tx];
         // Keyed by (epoch, block id): a frame pairs only with the other camera's frame of the same
-        // connection epoch and block id, never across a reconnect.
+        // connection epoch and block id, never across a reconnect. Each camera's keys only grow.
         let mut pending: [BTreeMap<(u32, u64), Frame>; 2] = [BTreeMap::new(), BTreeMap::new()];
-        // By frame: a frame acquired again after a reconnect is written again (same bytes), listed once.
-        let mut pairs = BTreeMap::new();
-        let (mut vopen, mut nopen) = (true, true);
-        let mut write_err = None;
-        while vopen || nopen {
-            crossbeam_channel::select! {
-                recv(vrx) -> m => match m { Ok(f) => { pending[0].insert((f.epoch, f.block_id), f); } Err(_) => vopen = false },
-                recv(nrx) -> m => match m { Ok(f) => { pending[1].insert((f.epoch, f.block_id), f); } Err(_) => nopen = false },
+        let mut unpaired: [Vec<u64>; 2] = [Vec::new(), Vec::new()];
+        let (mut open, mut delivered, mut stopped) = ([true, true], 0u64, false);
+        let mut sink_err = None;
+        while open[0] || open[1] {
+            let (me, m) = crossbeam_channel::select! {
+                recv(vrx) -> m => (0, m),
+                recv(nrx) -> m => (1, m),
+            };
+            let Ok(f) = m else {
+                open[me] = false;
+                continue;
+            };
+            let key = (f.epoch, f.block_id);
+            // The other camera's frames before this key can no longer pair.
+            let other = 1 - me;
+            while let Some(e) = pending[other].first_entry() {
+                if *e.key() >= key {
+                    break;
+                }
+                let old = e.remove();
+                unpaired[other].push(old.block_id);
+                let _ = recycle[other].try_send(old.pixels);
             }
-            let common: Vec<(u32, u64)> = pending[0]
-                .keys()
-                .filter(|k| pending[1].contains_key(k))
-                .copied()
-                .collect();
-            for key in common {
-                let id = key.1;
-                let v = pending[0].remove(&key).expect("key listed");
-                let n = pending[1].remove(&key).expect("key listed");
-                if (1..=last).contains(&id) && write_err.is_none() {
-                    let frame = id - 1;
-                    let dir = hil_sim::output::frame_dir(&opts.out, frame);
-                    let r = std::fs::create_dir_all(&dir)
-                        .map_err(anyhow::Error::from)
-                        .and_then(|()| write_raw(&dir.join("vis_raw.pgm"), &v))
-                        .and_then(|()| write_raw(&dir.join("nir_raw.pgm"), &n));
-                    match r {
-                        Ok(()) => {
-                            pairs.insert(
-                                frame,
-                                Pair {
-                                    frame,
-                                    epoch: key.0,
-                                    block_id: id,
-                                    vis_timestamp: v.timestamp,
-                                    nir_timestamp: n.timestamp,
-                                },
-                            );
-                        }
-                        Err(e) => write_err = Some(e),
+            let Some(partner) = pending[other].remove(&key) else {
+                pending[me].insert(key, f);
+                continue;
+            };
+            let (v, n) = if me == 0 { (f, partner) } else { (partner, f) };
+            let id = key.1;
+            if (1..=last).contains(&id) && !stopped {
+                let p = PairedFrame {
+                    seq: delivered,
+                    pair: Pair {
+                        frame: id - 1,
+                        epoch: key.0,
+                        block_id: id,
+                        vis_timestamp: v.timestamp,
+                        nir_timestamp: n.timestamp,
+                    },
+                    vis: v,
+                    nir: n,
+                };
+                delivered += 1;
+                match sink(&p) {
+                    Ok(Flow::Continue) => {}
+                    Ok(Flow::Stop) => stopped = true,
+                    Err(e) => {
+                        sink_err = Some(e);
+                        stopped = true;
                     }
                 }
+                if stopped {
+                    rig.stop.store(true, Ordering::SeqCst);
+                }
+                let _ = vrec_tx.try_send(p.vis.pixels);
+                let _ = nrec_tx.try_send(p.nir.pixels);
+            } else {
                 let _ = vrec_tx.try_send(v.pixels);
                 let _ = nrec_tx.try_send(n.pixels);
             }
         }
         let vs = vh
             .join()
-            .map_err(|_| anyhow::anyhow!("VIS acquisition thread panicked"))??;
+            .map_err(|_| anyhow::anyhow!("VIS acquisition thread panicked"))?;
         let ns = nh
             .join()
-            .map_err(|_| anyhow::anyhow!("NIR acquisition thread panicked"))??;
-        if let Some(e) = write_err {
+            .map_err(|_| anyhow::anyhow!("NIR acquisition thread panicked"))?;
+        if let Some(e) = sink_err {
             return Err(e);
         }
-        Ok((
-            vs,
-            ns,
-            pairs.into_values().collect(),
-            pending[0].keys().map(|k| k.1).collect(),
-            pending[1].keys().map(|k| k.1).collect(),
-        ))
+        let (vs, ns) = (vs?, ns?);
+        for (u, p) in unpaired.iter_mut().zip(&pending) {
+            u.extend(p.keys().map(|k| k.1));
+        }
+        let [unpaired_vis, unpaired_nir] = unpaired;
+        Ok(PairStats {
+            vis: vs,
+            nir: ns,
+            delivered,
+            unpaired_vis,
+            unpaired_nir,
+            seconds: t0.elapsed().as_secs_f64(),
+        })
+    })
+}
+
+/// `specfuse-edge acquire`: `opts.frames` pairs into `out/frame_NNNNNN/{vis,nir}_raw.pgm` and
+/// `out/stats.json` (a sink of [`acquire_pairs`]), with the run files of `run_files` copied beside them.
+pub fn acquire(opts: &AcquireOptions, out: &Path, run_files: Option<&Path>) -> Result<AcquireStats> {
+    Source::parse(&opts.source)?;
+    let Some(frames) = opts.frames.filter(|&n| n > 0) else {
+        bail!("--frames must be at least 1");
+    };
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    if let Some(r) = run_files {
+        copy_run_files(r, out)?;
+    }
+    // By frame: a frame acquired again after a reconnect is written again (same bytes), listed once.
+    let mut pairs = BTreeMap::new();
+    let s = acquire_pairs(opts, |p| {
+        let dir = hil_sim::output::frame_dir(out, p.pair.frame);
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        write_raw(&dir.join("vis_raw.pgm"), &p.vis)?;
+        write_raw(&dir.join("nir_raw.pgm"), &p.nir)?;
+        pairs.insert(p.pair.frame, p.pair.clone());
+        Ok(Flow::Continue)
     })?;
     let stats = AcquireStats {
         source: opts.source.clone(),
-        frames_requested: opts.frames,
-        vis: vis_stats,
-        nir: nir_stats,
-        pairs,
-        unpaired_vis,
-        unpaired_nir,
-        seconds: t0.elapsed().as_secs_f64(),
+        frames_requested: frames,
+        vis: s.vis,
+        nir: s.nir,
+        pairs: pairs.into_values().collect(),
+        unpaired_vis: s.unpaired_vis,
+        unpaired_nir: s.unpaired_nir,
+        seconds: s.seconds,
     };
     let json = serde_json::to_string_pretty(&stats)?;
-    specfuse_proto::files::write_atomic(&opts.out.join("stats.json"), json.as_bytes())?;
+    specfuse_proto::files::write_atomic(&out.join("stats.json"), json.as_bytes())?;
     Ok(stats)
 }
 
@@ -1153,13 +1407,32 @@ mod tests {
     use super::*;
 
     #[test]
-    fn non_usbip_source_is_a_clear_error() {
-        let e = Source::parse("usb").unwrap_err().to_string();
-        assert!(e.contains("rusb::Context::new()") && e.contains("/dev/bus/usb"), "{e}");
+    fn sources_parse() {
         assert_eq!(
             Source::parse("usbip://127.0.0.1:1").unwrap(),
             Source::Usbip("127.0.0.1:1".into())
         );
+        assert_eq!(Source::parse("usb").unwrap(), Source::Usb(None));
+        let two = Source::parse("usb:XIV-1, XIN-2").unwrap();
+        assert_eq!(two, Source::Usb(Some("XIV-1, XIN-2".into())));
+        assert_eq!(two.serials(), Some(vec!["XIV-1", "XIN-2"]));
+        assert!(Source::parse("usb:").is_err());
+        let e = Source::parse("gige").unwrap_err().to_string();
+        assert!(e.contains("usbip://") && e.contains("usb:SERIAL"), "{e}");
+    }
+
+    #[test]
+    fn usb_source_without_usb_fails_cleanly() {
+        // This machine has no /dev/bus/usb: discovery must fail with a pointer to the simulator, not
+        // panic (rusb's global context would). Where USB exists, it lists the cameras (here: none).
+        let source = Source::parse("usb").unwrap();
+        match discover(&source) {
+            Err(e) => {
+                let e = format!("{e:#}");
+                assert!(e.contains("usbip://") && e.contains("hil-sim serve"), "{e}");
+            }
+            Ok(cams) => eprintln!("USB is available here: {} camera(s)", cams.len()),
+        }
     }
 
     #[test]

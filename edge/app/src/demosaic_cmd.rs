@@ -154,8 +154,12 @@ pub fn eval_demosaic(
     sensor: &Path,
     methods: &[DemosaicChoice],
     allow_partial: bool,
+    noise_scale: f64,
     nn: &NnArgs,
 ) -> Result<()> {
+    if !(noise_scale >= 0.0 && noise_scale.is_finite()) {
+        bail!("--noise-scale {noise_scale} must be a non-negative number");
+    }
     let cal = read_sensor(sensor)?;
     let cube = read_cube(cube_path)?;
     let bi = integrator(&cal, sensor, &cube, cube_path, allow_partial)?;
@@ -168,6 +172,14 @@ pub fn eval_demosaic(
     }
     let mut mosaic = vec![0f32; w * h];
     bi.mosaic(&cube.data, w, h, &mut mosaic);
+    if noise_scale > 0.0 {
+        // The sensor noise of the networks' training sets (hil_sim::dataset): shot + read
+        // noise in white-referenced units, seeded, on the mosaic only.
+        let mut rng = hil_sim::rng::Rng::new(&[0x6e6f_6973, w as u64, h as u64]);
+        for v in &mut mosaic {
+            *v = (*v as f64 + hil_sim::dataset::noise_sigma(*v, noise_scale) * rng.normal()) as f32;
+        }
+    }
     let mut reference = Cube::new(w, h, bi.bands);
     bi.reference(&cube.data, w, h, &mut reference.data);
     let peak = metrics::peak(&reference);
@@ -210,7 +222,7 @@ pub fn eval_demosaic(
         .find(|r| r.method == DemosaicChoice::Classic(DemosaicMethod::Bilinear))
         .map(|r| r.psnr);
     println!(
-        "specfuse-edge eval demosaic: {} ({w}x{h}, {} bands {:.0}-{:.0} nm) on sensor {} ({pw}x{ph}, responses need {:.0}-{:.0} nm); \
+        "specfuse-edge eval demosaic: {} ({w}x{h}, {} bands {:.0}-{:.0} nm) on sensor {} ({pw}x{ph}, responses need {:.0}-{:.0} nm); {}\
          reference = band-integrated cube, PSNR peak {peak:.4}, SSIM Gaussian 11x11 sigma 1.5 (mean over bands); classic methods on one thread, cnn with ONNX Runtime's threads",
         cube_path.display(),
         cube.wavelengths.len(),
@@ -218,7 +230,12 @@ pub fn eval_demosaic(
         cube.wavelengths.iter().copied().fold(f64::NEG_INFINITY, f64::max),
         cal.sensor_id,
         bi.required_nm.0,
-        bi.required_nm.1
+        bi.required_nm.1,
+        if noise_scale > 0.0 {
+            format!("mosaic with sensor noise x{noise_scale} (shot + read, hil_sim::dataset::noise_sigma); ")
+        } else {
+            "noise-free mosaic; ".to_string()
+        }
     );
     println!("| method | PSNR dB | vs bilinear dB | SSIM | SAM deg | Mpixel/s | ms per {fw}x{fh} frame |");
     println!("|---|---:|---:|---:|---:|---:|---:|");
@@ -279,6 +296,10 @@ pub enum EvalCmd {
         /// Accept a cube that does not cover the responses (spectrum held at its ends).
         #[arg(long)]
         allow_partial_coverage: bool,
+        /// Add the sensor noise of the networks' training sets to the mosaic, times this
+        /// (0: the noise-free protocol of the MSFA literature).
+        #[arg(long, default_value_t = 0.0)]
+        noise_scale: f64,
         #[command(flatten)]
         nn: NnArgs,
     },
@@ -314,12 +335,14 @@ impl EvalCmd {
                 sensor,
                 methods,
                 allow_partial_coverage,
+                noise_scale,
                 nn,
             } => eval_demosaic(
                 &cube,
                 &sensor,
                 &parse_choices(methods.as_deref())?,
                 allow_partial_coverage,
+                noise_scale,
                 &nn,
             ),
             EvalCmd::Disparity(a) => crate::disparity_eval::run(&a),

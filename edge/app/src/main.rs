@@ -23,7 +23,7 @@ use std::path::PathBuf;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use specfuse_core::pipeline::{Pipeline, PipelineConfig};
+use specfuse_core::pipeline::Pipeline;
 
 /// The specfuse edge: fuses two multispectral snapshot cameras into 3D hyperspectral video.
 #[derive(Parser)]
@@ -45,19 +45,26 @@ enum Cmd {
         #[arg(long)]
         calibration: Option<PathBuf>,
         #[command(flatten)]
-        disparity: nn_cmd::DisparityArgs,
+        methods: nn_cmd::PipelineArgs,
     },
     /// Live mode: acquire from the cameras, fuse, and stream to a host.
     Run {
         /// Address to serve the stream on (port 0 picks a free port; the address is printed).
         #[arg(long, default_value = "127.0.0.1:7878")]
         listen: String,
-        /// Camera source: `sim:SCENE` for the in-process simulated cameras (SCENE a
-        /// built-in name or a scene TOML file).
+        /// Camera source: `sim:SCENE` (the in-process simulated cameras; SCENE a built-in
+        /// name or a scene TOML file), `usbip://HOST:PORT` (USB3 Vision cameras on a USB/IP
+        /// server, e.g. `hil-sim serve`) or `usb[:SERIAL[,SERIAL]]` (the USB3 Vision cameras
+        /// on this machine's USB bus); the cameras need --rig.
         #[arg(long, default_value = "sim:tissue")]
         source: String,
-        /// Frame pairs to acquire before ending the stream (default: until the host leaves).
+        /// For `usbip://` and `usb` sources: the rig's run files (vis_sensor.xml,
+        /// nir_sensor.xml, calibration.toml, {vis,nir}_{dark,white}.pgm with their .toml
+        /// sidecars), e.g. from `hil-sim render --frames 0`.
         #[arg(long)]
+        rig: Option<PathBuf>,
+        /// Frame pairs to acquire before ending the stream (default: until the host leaves).
+        #[arg(long, value_parser = clap::value_parser!(u64).range(1..))]
         frames: Option<u64>,
         /// Pace the simulated cameras at this rate (default: as fast as they render).
         #[arg(long)]
@@ -66,9 +73,11 @@ enum Cmd {
         #[arg(long)]
         data: Option<PathBuf>,
         #[command(flatten)]
-        disparity: nn_cmd::DisparityArgs,
+        stream: acquire_cmd::StreamArgs,
+        #[command(flatten)]
+        methods: nn_cmd::PipelineArgs,
     },
-    /// USB3 Vision cameras (`cameras list --source usbip://HOST:PORT`).
+    /// USB3 Vision cameras (`cameras list --source usbip://HOST:PORT` or `--source usb`).
     Cameras {
         #[command(subcommand)]
         what: acquire_cmd::CamerasCmd,
@@ -86,7 +95,7 @@ enum Cmd {
         #[arg(long)]
         data: Option<PathBuf>,
         #[command(flatten)]
-        disparity: nn_cmd::DisparityArgs,
+        methods: nn_cmd::PipelineArgs,
     },
     /// Demosaic one raw mosaic (PGM) into an ENVI cube, bands sorted by wavelength.
     Demosaic {
@@ -128,36 +137,40 @@ fn main() -> Result<()> {
             input,
             out,
             calibration,
-            disparity,
-        } => process(&input, &out, calibration.as_deref(), &disparity),
+            methods,
+        } => process(&input, &out, calibration.as_deref(), &methods),
         Cmd::Run {
             listen,
             source,
+            rig,
             frames,
             fps,
             data,
-            disparity,
+            stream,
+            methods,
         } => {
-            let Some(scene) = source.strip_prefix("sim:") else {
-                anyhow::bail!(
-                    "--source {source:?}: only the in-process simulator (sim:SCENE) is available in this build; \
-                     USB3 Vision cameras come with the camera I/O layer"
-                );
+            let live_source = match source.strip_prefix("sim:") {
+                Some(scene) => {
+                    if rig.is_some() {
+                        anyhow::bail!("--rig is for camera sources; sim:SCENE renders its own run files");
+                    }
+                    let data = hil_sim::data::locate(data.as_deref())?;
+                    let scene = hil_sim::scene::Scene::resolve(scene)?;
+                    live::LiveSource::Sim(Box::new(hil_sim::render::Simulator::new(&scene, &data)?))
+                }
+                None => camera_source(&source, rig, fps, &stream)?,
             };
-            let data = hil_sim::data::locate(data.as_deref())?;
-            let scene = hil_sim::scene::Scene::resolve(scene)?;
-            let sim = hil_sim::render::Simulator::new(&scene, &data)?;
             live::run(
-                sim,
+                live_source,
                 &live::RunOptions {
                     listen,
                     frames,
                     fps,
-                    disparity,
+                    methods,
                 },
             )
         }
-        Cmd::Bench { frames, data, disparity } => bench(frames, data.as_deref(), &disparity),
+        Cmd::Bench { frames, data, methods } => bench(frames, data.as_deref(), &methods),
         Cmd::Calibrate(a) => calibrate_cmd::run(&a),
         Cmd::Cameras { what } => what.run(),
         Cmd::Acquire(a) => a.run(),
@@ -185,17 +198,47 @@ fn main() -> Result<()> {
     }
 }
 
+/// What a `--rig` folder must hold, and how to make one.
+const RIG_HELP: &str = "a camera source needs --rig DIR, a folder with the rig's run files: vis_sensor.xml and \
+     nir_sensor.xml (the cameras' XIMEA calibration files), calibration.toml (the stereo calibration, e.g. from \
+     `specfuse-edge calibrate`), and the references vis_dark.pgm, vis_white.pgm, nir_dark.pgm, nir_white.pgm with \
+     their .toml sidecars. For `hil-sim serve --scene S --seed N`, `hil-sim render --frames 0 --scene S --seed N \
+     --out DIR` writes one; a recording folder (hil-sim render, specfuse-edge acquire --run-files) is one too";
+
+/// `run --source usbip://... | usb[:SERIALS] --rig DIR`.
+fn camera_source(
+    source: &str,
+    rig: Option<PathBuf>,
+    fps: Option<f64>,
+    stream: &acquire_cmd::StreamArgs,
+) -> Result<live::LiveSource> {
+    acquire_cmd::Source::parse(source).map_err(|e| e.context("expected sim:SCENE or a camera source"))?;
+    if fps.is_some() {
+        anyhow::bail!("--fps paces the simulated cameras (sim:SCENE); cameras set their own frame rate");
+    }
+    let Some(rig_dir) = rig else {
+        anyhow::bail!("--source {source}: {RIG_HELP}");
+    };
+    let files = recording::RunFiles::read(&rig_dir)
+        .with_context(|| format!("reading the rig folder {} ({RIG_HELP})", rig_dir.display()))?;
+    Ok(live::LiveSource::Cameras {
+        acquire: stream.options(source, None),
+        rig: Box::new(files),
+        rig_dir,
+    })
+}
+
 /// Median of a list of milliseconds.
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(f64::total_cmp);
     v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
 }
 
-fn bench(frames: u64, data: Option<&std::path::Path>, disparity: &nn_cmd::DisparityArgs) -> Result<()> {
+fn bench(frames: u64, data: Option<&std::path::Path>, methods: &nn_cmd::PipelineArgs) -> Result<()> {
     use specfuse_core::pipeline::Camera;
     let data = hil_sim::data::locate(data)?;
     let threads = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
-    println!("specfuse-edge bench: full sensor size (VIS 2048x1088 4x4, NIR 2045x1085 5x5), {frames} frame pair(s) per scene, {threads} hardware thread(s), disparity {}; median per stage", disparity.disparity.name());
+    println!("specfuse-edge bench: full sensor size (VIS 2048x1088 4x4, NIR 2045x1085 5x5), {frames} frame pair(s) per scene, {threads} hardware thread(s), demosaic {}, disparity {}; median per stage", methods.demosaic, methods.disparity.name());
     /// Per scene: median ms per stage, median total ms.
     type Row = (String, Vec<(&'static str, f64)>, f64);
     let mut rows: Vec<Row> = Vec::new();
@@ -207,11 +250,10 @@ fn bench(frames: u64, data: Option<&std::path::Path>, disparity: &nn_cmd::Dispar
             sim.nir.cal.clone(),
             sim.calibration(),
             refs,
-            PipelineConfig::default(),
+            methods.config(),
         )?
         .with_join(par::threads);
-        let (forward, reverse) = disparity.methods()?;
-        let mut p = p.with_disparity(forward, reverse);
+        let mut p = methods.apply(p, &sim.vis.cal, &sim.nir.cal)?;
         let pairs: Vec<_> = (0..frames)
             .map(|k| (sim.raw_frame(Camera::Vis, k).data, sim.raw_frame(Camera::Nir, k).data))
             .collect();
@@ -259,7 +301,7 @@ fn process(
     input: &std::path::Path,
     out: &std::path::Path,
     calibration: Option<&std::path::Path>,
-    disparity: &nn_cmd::DisparityArgs,
+    methods: &nn_cmd::PipelineArgs,
 ) -> Result<()> {
     let mut run = recording::RunFiles::read(input)?;
     if let Some(c) = calibration {
@@ -273,11 +315,10 @@ fn process(
     let (vis, nir) = (run.vis.clone(), run.nir.clone());
     let ref_meta = run.meta.clone();
     let mut warned = std::collections::HashSet::new();
-    let (forward, reverse) = disparity.methods()?;
-    let mut pipeline = Pipeline::new(run.vis, run.nir, run.rig, run.refs, PipelineConfig::default())
+    let pipeline = Pipeline::new(run.vis, run.nir, run.rig, run.refs, methods.config())
         .with_context(|| format!("setting up the pipeline for {}", input.display()))?
-        .with_join(par::threads)
-        .with_disparity(forward, reverse);
+        .with_join(par::threads);
+    let mut pipeline = methods.apply(pipeline, &vis, &nir)?;
     for (k, dir) in frames {
         for w in recording::stale_warnings(&ref_meta, &dir)? {
             if warned.insert(w.clone()) {

@@ -161,9 +161,12 @@ impl DisparityChoice {
     }
 }
 
-/// Disparity options of `process` and `run`.
+/// Method options of `process`, `run` and `bench`.
 #[derive(clap::Args, Clone, Debug)]
-pub struct DisparityArgs {
+pub struct PipelineArgs {
+    /// Demosaicing of both views: bilinear, wb, ppid, ppi-ratio or cnn.
+    #[arg(long, default_value = "ppid")]
+    pub demosaic: DemosaicChoice,
     /// Disparity method: classic, stereonet or raft.
     #[arg(long, value_enum, default_value = "classic")]
     pub disparity: DisparityChoice,
@@ -177,9 +180,48 @@ pub struct DisparityArgs {
     pub nn: NnArgs,
 }
 
-impl DisparityArgs {
+impl PipelineArgs {
+    /// The pipeline settings of these options (the classic demosaicing method).
+    pub fn config(&self) -> specfuse_core::pipeline::PipelineConfig {
+        let mut c = specfuse_core::pipeline::PipelineConfig::default();
+        if let DemosaicChoice::Classic(m) = self.demosaic {
+            c.demosaic = m;
+        }
+        c
+    }
+
+    /// Installs the networks these options ask for (CNN demosaicing, a disparity
+    /// network) into a pipeline built with [`Self::config`].
+    pub fn apply(
+        &self,
+        p: specfuse_core::pipeline::Pipeline,
+        vis: &SensorCalibration,
+        nir: &SensorCalibration,
+    ) -> Result<specfuse_core::pipeline::Pipeline> {
+        let (forward, reverse) = self.disparity_methods()?;
+        let mut p = p.with_disparity(forward, reverse);
+        if self.demosaic == DemosaicChoice::Cnn {
+            let rt = self.nn.start()?;
+            // The two views run side by side: split the cores between their sessions.
+            let rt = if self.nn.nn_threads == 0 {
+                rt.with_intra_threads((rt.intra_threads() / 2).max(1))
+            } else {
+                rt
+            };
+            let v = CnnDemosaicer::for_sensor(&rt, vis)?;
+            let n = CnnDemosaicer::for_sensor(&rt, nir)?;
+            eprintln!(
+                "specfuse-edge: demosaicing CNNs {} and {}",
+                v.model().path().display(),
+                n.model().path().display()
+            );
+            p = p.with_demosaic(Box::new(v), Box::new(n));
+        }
+        Ok(p)
+    }
+
     /// The forward and reverse methods for [`specfuse_core::pipeline::Pipeline::with_disparity`].
-    pub fn methods(&self) -> Result<(Box<dyn DisparityMethod>, Box<dyn DisparityMethod>)> {
+    pub fn disparity_methods(&self) -> Result<(Box<dyn DisparityMethod>, Box<dyn DisparityMethod>)> {
         let Some(kind) = self.disparity.net() else {
             return Ok((Box::new(ClassicDisparity), Box::new(ClassicDisparity)));
         };

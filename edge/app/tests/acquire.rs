@@ -97,14 +97,25 @@ fn cameras_list_finds_vis_and_nir() {
 }
 
 #[test]
-fn non_usbip_source_fails_clearly() {
+fn usb_source_without_usb_fails_clearly() {
+    // The rusb path: where libusb cannot start (no /dev/bus/usb, as on CI containers) the edge fails with
+    // a pointer to the simulator and does not panic; where USB exists it lists what it finds.
     let out = Command::new(env!("CARGO_BIN_EXE_specfuse-edge"))
         .args(["cameras", "list", "--source", "usb"])
         .output()
         .unwrap();
+    let e = String::from_utf8_lossy(&out.stderr);
+    assert!(!e.contains("panicked"), "{e}");
+    if !out.status.success() {
+        assert!(e.contains("usbip://") && e.contains("hil-sim serve"), "{e}");
+    }
+    let out = Command::new(env!("CARGO_BIN_EXE_specfuse-edge"))
+        .args(["cameras", "list", "--source", "gige"])
+        .output()
+        .unwrap();
     assert!(!out.status.success());
     let e = String::from_utf8_lossy(&out.stderr);
-    assert!(e.contains("rusb") && e.contains("/dev/bus/usb"), "{e}");
+    assert!(e.contains("usbip://") && e.contains("usb:SERIAL"), "{e}");
 }
 
 /// What the host must have counted for the faults the server injected into one camera's blocks: a

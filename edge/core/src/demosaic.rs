@@ -25,9 +25,9 @@
 //! remaining neighbours.
 //!
 //! The paper's CNN is not here: it runs through ONNX Runtime (a session, model weights,
-//! a dynamically loaded library), which this pure crate must not hold. It comes in its own
-//! issue as a method of the edge application that wraps this enum; until then
-//! `"cnn".parse::<DemosaicMethod>()` fails with [`MethodError::Unavailable`].
+//! a dynamically loaded library), which this pure crate must not hold. The edge's
+//! `specfuse-nn` implements it behind [`MosaicDemosaic`]; `"cnn".parse::<DemosaicMethod>()`
+//! fails with [`MethodError::Unavailable`], which points there.
 
 use std::ops::Range;
 
@@ -69,13 +69,22 @@ impl std::fmt::Display for DemosaicMethod {
     }
 }
 
+/// A demosaicing method outside this crate (the CNN through ONNX Runtime in the edge's
+/// `specfuse-nn`), for [`crate::pipeline::Pipeline::with_demosaic`]: same contract as the
+/// classic methods (reflectance mosaic in, one band per pattern position out, into the
+/// caller's cube); an `Err` names what failed.
+pub trait MosaicDemosaic: Send {
+    fn name(&self) -> &str;
+    fn demosaic(&mut self, src: &[f32], width: usize, height: usize, dst: &mut Cube) -> Result<(), String>;
+}
+
 /// A method name that does not parse.
 #[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
 #[non_exhaustive]
 pub enum MethodError {
     #[error("unknown demosaicing method {0:?} (known: bilinear, wb, ppid, ppi-ratio)")]
     Unknown(String),
-    #[error("demosaicing method {0:?} is not available in this build: the CNN runs through ONNX Runtime (its own issue); classic methods: bilinear, wb, ppid, ppi-ratio")]
+    #[error("demosaicing method {0:?} is not a classic method: the CNN runs through ONNX Runtime in the edge application (specfuse-nn, `--method cnn`); classic methods: bilinear, wb, ppid, ppi-ratio")]
     Unavailable(String),
 }
 

@@ -32,6 +32,8 @@ pub enum PipelineError {
     Config(String),
     #[error("disparity method {method}: {message}")]
     Disparity { method: String, message: String },
+    #[error("{0}")]
+    Demosaic(String),
 }
 
 /// Which camera a fused band comes from.
@@ -191,6 +193,8 @@ struct View {
     timings: StageTimings,
     demosaicer: crate::demosaic::Demosaicer,
     method: crate::demosaic::DemosaicMethod,
+    /// Replaces `method` when set (`Pipeline::with_demosaic`).
+    external: Option<Box<dyn crate::demosaic::MosaicDemosaic>>,
 }
 
 impl View {
@@ -218,12 +222,13 @@ impl View {
             timings: StageTimings::default(),
             demosaicer: Default::default(),
             method,
+            external: None,
         }
     }
 
     /// Reflectance (exposure-scaled; saturated, underflowing or unreferenced pixels
     /// flagged and NaN), demosaicing, grey image and its rectification for one raw frame.
-    fn prepare(&mut self, raw: &[u16], exposure_us: Option<f64>) {
+    fn prepare(&mut self, raw: &[u16], exposure_us: Option<f64>) -> Result<(), String> {
         let (w, h) = (self.sensor.filter_area.width, self.sensor.filter_area.height);
         let mut timings = StageTimings::default();
         let mut t = Instant::now();
@@ -246,13 +251,20 @@ impl View {
         );
         timings.lap("reflectance", &mut t);
         let (pw, ph) = (self.sensor.pattern_width, self.sensor.pattern_height);
-        self.demosaicer
-            .run(self.method, &self.refl, w, h, pw, ph, &mut self.cube);
+        match &mut self.external {
+            Some(d) => d
+                .demosaic(&self.refl, w, h, &mut self.cube)
+                .map_err(|e| format!("demosaicing {} with {}: {e}", self.sensor.sensor_id, d.name()))?,
+            None => self
+                .demosaicer
+                .run(self.method, &self.refl, w, h, pw, ph, &mut self.cube),
+        }
         timings.lap("demosaic", &mut t);
         grey_from_cube(&self.cube, &mut self.grey);
         remap_bilinear(&self.grey.data, w, h, &self.remap, &mut self.rect.data);
         timings.lap("grey+rectify", &mut t);
         self.timings = timings;
+        Ok(())
     }
 }
 
@@ -418,6 +430,17 @@ impl Pipeline {
         self
     }
 
+    /// Replaces the configured classic demosaicing of the two views (e.g. by the CNN).
+    pub fn with_demosaic(
+        mut self,
+        vis: Box<dyn crate::demosaic::MosaicDemosaic>,
+        nir: Box<dyn crate::demosaic::MosaicDemosaic>,
+    ) -> Self {
+        self.vis.external = Some(vis);
+        self.nir.external = Some(nir);
+        self
+    }
+
     /// The disparity method's name.
     pub fn disparity_method(&self) -> &str {
         self.forward.name()
@@ -480,9 +503,11 @@ impl Pipeline {
         let t0 = Instant::now();
         {
             let (vis, nir) = (&mut self.vis, &mut self.nir);
-            (self.join)(&mut || vis.prepare(vis_raw, exposure.vis_us), &mut || {
-                nir.prepare(nir_raw, exposure.nir_us)
+            let (mut rv, mut rn) = (Ok(()), Ok(()));
+            (self.join)(&mut || rv = vis.prepare(vis_raw, exposure.vis_us), &mut || {
+                rn = nir.prepare(nir_raw, exposure.nir_us)
             });
+            rv.and(rn).map_err(PipelineError::Demosaic)?;
         }
         // The two views run side by side: report the slower view's time per stage.
         let mut timings = StageTimings::default();

@@ -81,7 +81,7 @@ impl CnnDemosaicer {
             input: Vec::new(),
             output: Vec::new(),
         };
-        let probe = vec![0.5f32; 4 * n * n * 4];
+        let probe = vec![0.5f32; 4 * n * n];
         let mut cube = Cube::new(2 * n, 2 * n, n * n);
         d.run(&probe, 2 * n, 2 * n, &mut cube).map_err(|e| NnError::Contract {
             path: path.to_path_buf(),
@@ -200,6 +200,16 @@ impl CnnDemosaicer {
             }
         }
         Ok(())
+    }
+}
+
+impl specfuse_core::demosaic::MosaicDemosaic for CnnDemosaicer {
+    fn name(&self) -> &str {
+        "cnn"
+    }
+
+    fn demosaic(&mut self, src: &[f32], width: usize, height: usize, dst: &mut Cube) -> Result<(), String> {
+        self.run(src, width, height, dst).map_err(|e| e.to_string())
     }
 }
 

@@ -13,6 +13,8 @@ pub mod gencp;
 pub mod manifest;
 pub mod pfnc;
 pub mod registers;
+#[cfg(feature = "rusb")]
+pub mod rusb_transport;
 pub mod stream;
 pub mod transfer;
 pub mod transport;

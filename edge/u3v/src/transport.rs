@@ -5,9 +5,12 @@
 //! transfers stay queued so the device never waits for the host. Buffers are owned by the caller and
 //! handed back on completion, so a stream runs on a fixed pool without allocating per frame.
 //!
-//! Backends: the in-process [`EmulatedDevice`](crate::emulator::EmulatedDevice) and the USB/IP client
-//! [`UsbipTransport`](crate::usbip_client::UsbipTransport) here; rusb is to follow (issue 4).
+//! Backends: the in-process [`EmulatedDevice`](crate::emulator::EmulatedDevice), the USB/IP client
+//! `usbip_client::UsbipTransport` and, for cameras on this machine's USB bus, `rusb_transport::RusbTransport`
+//! (libusb through rusb; feature `rusb`, on by default).
 
+use alloc::boxed::Box;
+use alloc::string::String;
 use alloc::vec;
 use alloc::vec::Vec;
 use core::time::Duration;
@@ -49,6 +52,10 @@ pub enum TransportError {
     /// {endpoint:?}: nothing is queued to complete
     #[error("{endpoint:?}: no transfer is queued, so none can complete")]
     NothingQueued { endpoint: Endpoint },
+    /// Any other failure of the USB stack, with its message (e.g. a libusb error with no errno, or USB
+    /// not being available on this machine).
+    #[error("{message}")]
+    Other { message: String },
 }
 
 /// A finished stream transfer: the buffer comes back with the number of bytes received.
@@ -81,6 +88,33 @@ pub trait Transport {
 
     /// Clears a halt (stall) on `endpoint` (USB CLEAR_FEATURE(ENDPOINT_HALT)).
     fn clear_halt(&mut self, endpoint: Endpoint) -> Result<(), TransportError>;
+}
+
+/// A boxed backend is a backend, so the host code can pick one at run time (`Box<dyn Transport + Send>`).
+impl<T: Transport + ?Sized> Transport for Box<T> {
+    fn control_out(&mut self, data: &[u8], timeout: Duration) -> Result<(), TransportError> {
+        (**self).control_out(data, timeout)
+    }
+
+    fn control_in(&mut self, buf: &mut [u8], timeout: Duration) -> Result<usize, TransportError> {
+        (**self).control_in(buf, timeout)
+    }
+
+    fn stream_submit(&mut self, buffer: Vec<u8>) -> Result<(), TransportError> {
+        (**self).stream_submit(buffer)
+    }
+
+    fn stream_reap(&mut self, timeout: Duration) -> Result<Completion, TransportError> {
+        (**self).stream_reap(timeout)
+    }
+
+    fn stream_cancel_all(&mut self) -> Vec<Vec<u8>> {
+        (**self).stream_cancel_all()
+    }
+
+    fn clear_halt(&mut self, endpoint: Endpoint) -> Result<(), TransportError> {
+        (**self).clear_halt(endpoint)
+    }
 }
 
 /// Why a register access through [`ControlClient`] failed.
