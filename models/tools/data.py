@@ -18,7 +18,6 @@ import os
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 VAL_FRAC = 0.1
 

@@ -1,6 +1,6 @@
 """Evaluate an exported model on held-out data and write its metrics and model card.
 
-    python models/tools/evaluate.py <model> --data DIR [DIR...] [--onnx models/<model>/<model>.onnx]
+    python models/tools/evaluate.py <model> --data DIR [DIR...] [--onnx models/<model>/model.onnx]
 
 Runs the exported ONNX file in onnxruntime (2 intra-op threads) on the validation split
 (the last 10 % of each folder, the same split as train.py) and writes
@@ -421,21 +421,20 @@ Convention: `x_right = x_left + flow_x`, `y_right = y_left + flow_y`; on a recti
 pixels 8i..8i+7 x 8j..8j+7. N, H and W are dynamic axes.""",
 }
 
-ARCH = {
-    "demosaic_vis16": "demosaic",
-    "demosaic_nir25": "demosaic",
-}
-
 
 def arch_text(name: str, params: int) -> str:
     if name.startswith("demosaic"):
         n = nets.MODELS[name]["n"]
-        return f"""After Wisotzky et al. (the demosaicking network the paper cites): two parallel feature
-branches at H/{n} x W/{n}, a mosaic-to-cube converter (Conv2d(1, 64, k={n}, stride {n})) and a
-ResNet branch (pixel_unshuffle({n}) -> Conv 3x3 -> 3 residual blocks of 64 channels), feature
-add, then two transposed convolutions up to full resolution (ConvTranspose2d(64, 32, k={n},
-stride {n}) and ConvTranspose2d(32, {n*n}, 3, padding 1)). In the exported graph they appear as
-their exact equivalents (1x1 Conv + DepthToSpace, and a Conv with the flipped kernel),
+        m = nets.make(name)
+        c, blocks = m.m2c.out_channels, len(m.res)
+        return f"""After Wisotzky et al. (the demosaicking network the paper cites), sized for full sensor
+frames on a small CPU (`DemosaicLight` in tools/nets.py): two parallel feature branches at
+H/{n} x W/{n}, a mosaic-to-cube converter (Conv2d(1, {c}, k={n}, stride {n})) and a ResNet branch
+(pixel_unshuffle({n}) -> Conv 3x3 -> {blocks} residual blocks of {c} channels), feature add, then
+two transposed convolutions up to full resolution: ConvTranspose2d({c}, {n*n}, k={n}, stride {n})
+straight to the bands, and a per-band (depthwise) ConvTranspose2d({n*n}, {n*n}, 3, padding 1),
+so no dense convolution runs at full resolution. In the exported graph they appear as their
+exact equivalents (1x1 Conv + DepthToSpace, and a depthwise Conv with the flipped kernel),
 which onnxruntime runs several times faster than ConvTranspose. The paper's 3D spectral
 refinement CNN is not reproduced.
 
@@ -479,7 +478,9 @@ def dataset_command(meta: dict, out: str) -> str | None:
     if meta["kind"] == "demosaic":
         return (
             f"hil-sim dataset --kind demosaic --sensor {meta['sensor']} --count {meta['count']} "
-            f"--patch {meta['patch']} --seed {meta['seed']} --out D/{out}"
+            f"--patch {meta['patch']} --seed {meta['seed']}"
+            + (f" --noise-scale {meta['noise']['scale']}" if meta.get("noise", {}).get("scale", 1.0) != 1.0 else "")
+            + f" --out D/{out}"
         )
     c = (
         f"hil-sim dataset --kind stereo --count {meta['count']} --size {meta['size'][0]}x{meta['size'][1]} "
@@ -518,15 +519,18 @@ def data_text(name: str, tr: dict | None) -> str:
             "folder."
         )
     else:
+        crop = ((tr or {}).get("data_info") or {}).get("crop", "128x256")
         s += (
-            "Training mixes the hil-sim pairs (random 128x256 crops, per-view tone curves from the paper's set "
+            f"Training mixes the hil-sim pairs (random {crop} crops, per-view tone curves from the paper's set "
             "y=x, sqrt(x), 1-sqrt(1-x), x^2, x^4, 1-(1-x)^2, 1-(1-x)^4, log2(x+1), 1-log2(2-x) applied "
             "independently to each view, noise, vertical flips of both views) with about 50 % procedural "
             "synthetic pairs (models/tools/data.py: textured layers - value noise, stripes, blobs, nearly flat "
             "walls - at piecewise planar disparities with occlusions, each view with its own spectral mix, tone "
             "curve, gain and noise; disparities 0..96). Initialisations are drawn from the ground truth: 30 % "
             "warm (+-3 px plus smooth noise), 45 % offset (+-48 px constant plus up to 8 px smooth noise), 25 % "
-            "constant mean disparity (cold start). "
+            "constant mean disparity (cold start). `stereo_s2_min` is `stereo_s2` with the right crop shifted "
+            "(`--right-offset min`) so that most matches lie inside the crop; `stereo_s8` (a coarser grid) is used "
+            "for evaluation only. "
         )
         if name == "stereonet":
             s += "Loss: smooth L1 on valid pixels of `disparity` + 0.5 x `disparity_low` + 0.3 x the pre-refinement low-res disparity."
@@ -598,7 +602,11 @@ LIMITS = {
     "stereonet": """- Not from the paper (the paper uses RAFT, see raft_gray); trained here from scratch,
   briefly, on a 2-core CPU.
 - Trained only on simulator pairs and procedural synthetic pairs; **not validated on real
-  camera data** nor on real Middlebury photos (the Middlebury-like set is synthetic).
+  camera data**. The Middlebury photographs above (grey, tone-curved) are its only real
+  images, for evaluation, never for training.
+- Given an already accurate initialisation (the "warm" rows: ground truth + a few px) it
+  can lose accuracy at sharp depth edges (it smooths at 1/4 resolution): on the synthetic
+  sets its EPE is above the init's. In use the warm init is its own previous output.
 - The search covers +-64 input pixels around `disp_init` per call: a cold start needs a
   constant init within that range of the scene (e.g. the mean disparity of the working
   distance), or iterate by feeding `disparity_low` back.
@@ -611,7 +619,8 @@ LIMITS = {
 - **Not validated on real camera data.**
 - 2D flow although the pairs are rectified (as in the paper); flow_y is learned to stay near 0.
 - The all-pairs correlation grows with (H*W)^2: 303 MB and most of the run time at 544x1024.
-- H and W must be multiples of 8.""",
+- H and W must be multiples of 8; below 128 the coarsest correlation level (H/64) is a
+  single cell (finite, but uninformative).""",
 }
 
 
@@ -629,7 +638,7 @@ def write_card(name: str, out_dir: str, metrics: dict) -> None:
         "stereonet": "stereonet: compact rectified stereo network with a warm start",
         "raft_gray": "raft_gray: RAFT-small for grey images, 2 iterations from an initial flow",
     }[name]
-    lines = [f"# {title}", "", f"File: `{name}.onnx`. Licence: Apache-2.0 (same as the project).", ""]
+    lines = [f"# {title}", "", f"File: `model.onnx`. Licence: Apache-2.0 (same as the project).", ""]
     lines += ["## I/O contract", "", CONTRACT[name], ""]
     if ex:
         lines += [
@@ -637,7 +646,7 @@ def write_card(name: str, out_dir: str, metrics: dict) -> None:
             "",
             f"ONNX opset {ex['opset']}, IR version <= 10, exported with {ex['exporter']} from torch "
             f"{ex['torch']}; checked with onnx.checker and loaded by onnxruntime {ex['onnxruntime']}. "
-            f"Golden tensors in `golden/` (inputs {', '.join(f'`{k}` {v}' for k, v in ex['shapes'].items())}): "
+            f"Golden tensors in `golden/` ({', '.join(f'`{k}` {v}' for k, v in ex['shapes'].items())}): "
             f"the exported model's onnxruntime output; |onnxruntime - torch| max {ex['golden_max_abs_diff']:.2g}.",
             "",
             f"onnxruntime CPU time at {ex['ort_ms']['size']} (2 intra-op threads, {MACHINE}): median "
@@ -671,11 +680,15 @@ def main() -> None:
     ap.add_argument("--mb", type=int, default=8, help="Middlebury-like synthetic pairs")
     ap.add_argument("--middlebury", default=None, help="Middlebury folder (default shared/data/stereo/middlebury)")
     ap.add_argument("--no-card", action="store_true")
+    ap.add_argument("--card-only", action="store_true", help="rewrite card.md from the existing metrics.json")
     a = ap.parse_args()
     torch.set_num_threads(2)
     here = os.path.dirname(os.path.abspath(__file__))
     out = a.out or os.path.join(here, "..", a.model)
-    onnx_path = a.onnx or os.path.join(out, f"{a.model}.onnx")
+    onnx_path = a.onnx or os.path.join(out, "model.onnx")
+    if a.card_only:
+        write_card(a.model, out, json.load(open(os.path.join(out, "metrics.json"))))
+        return
     if a.model.startswith("demosaic"):
         m = eval_demosaic(a.model, onnx_path, a.data)
     else:

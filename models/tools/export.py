@@ -2,7 +2,7 @@
 
     python models/tools/export.py <model> --ckpt /tmp/ckpt/<model>.pt --out models/<model>
 
-Writes OUT/<model>.onnx (TorchScript exporter, opset 17, dynamic batch/H/W, ir_version
+Writes OUT/model.onnx (TorchScript exporter, opset 17, dynamic batch/H/W, ir_version
 <= 10, checked with onnx.checker and loaded by onnxruntime) and OUT/golden/input_<name>.npy,
 output_<name>.npy (float32; a small fixed seeded input run through the exported model in
 onnxruntime, compared with torch: max abs diff < 1e-4). Without --ckpt the untrained
@@ -138,7 +138,7 @@ def main() -> None:
     spec = nets.MODELS[name]
     model = load(name, a.ckpt)
     os.makedirs(os.path.join(a.out, "golden"), exist_ok=True)
-    path = os.path.join(a.out, f"{name}.onnx")
+    path = os.path.join(a.out, "model.onnx")
     export(name, model, path)
 
     # Golden tensors: onnxruntime output of the exported file, compared with torch.
@@ -156,9 +156,9 @@ def main() -> None:
     print(f"{name}: golden max |onnxruntime - torch| = {diff:.3g}")
     assert diff < 1e-4, diff
     for k, v in ex.items():
-        np.save(os.path.join(a.out, "golden", f"input_{k}.npy"), v.astype(np.float32))
+        np.save(os.path.join(a.out, "golden", f"input_{k}.npy"), np.ascontiguousarray(v, dtype=np.float32))
     for k, v in zip(spec["outputs"], outs):
-        np.save(os.path.join(a.out, "golden", f"output_{k}.npy"), v.astype(np.float32))
+        np.save(os.path.join(a.out, "golden", f"output_{k}.npy"), np.ascontiguousarray(v, dtype=np.float32))
 
     info = {"golden_max_abs_diff": diff, "opset": OPSET, "exporter": "torch.onnx.export (TorchScript, dynamo=False)"}
     info["torch"] = torch.__version__.split("+")[0]

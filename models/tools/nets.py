@@ -492,8 +492,9 @@ class RaftSmallGray(nn.Module):
             x = cx * s + self.win_dx
             y = cy * s + self.win_dy
             # align_corners=True semantics of RAFT's bilinear_sampler: -1..1 spans 0..size-1
-            gx = 2.0 * x / (wl - 1.0) - 1.0
-            gy = 2.0 * y / (hl - 1.0) - 1.0
+            # (a level one cell high or wide, below 64 input pixels, keeps a finite scale)
+            gx = 2.0 * x / torch.clamp(wl - 1.0, min=1.0) - 1.0
+            gy = 2.0 * y / torch.clamp(hl - 1.0, min=1.0) - 1.0
             grid = torch.stack([gx, gy], dim=-1)  # [BHW,1,K,2]
             v = F.grid_sample(corr, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
             outs.append(v.reshape(b, h, w, -1))
@@ -533,13 +534,13 @@ class RaftSmallGray(nn.Module):
 
 MODELS = {
     "demosaic_vis16": dict(
-        make=lambda: Demosaic(4, c=64, blocks=3),
+        make=lambda: DemosaicLight(4, c=32, blocks=4),
         inputs=["mosaic"],
         outputs=["cube"],
         n=4,
     ),
     "demosaic_nir25": dict(
-        make=lambda: Demosaic(5, c=64, blocks=3),
+        make=lambda: DemosaicLight(5, c=32, blocks=4),
         inputs=["mosaic"],
         outputs=["cube"],
         n=5,

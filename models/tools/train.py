@@ -233,7 +233,7 @@ def main() -> None:
     ap.add_argument("--ckpt", default=None, help="default /tmp/ckpt/<model>.pt")
     ap.add_argument("--batch", type=int, default=None)
     ap.add_argument("--lr", type=float, default=None)
-    ap.add_argument("--crop", default="128x256", help="stereo training crop HxW")
+    ap.add_argument("--crop", default=None, help="stereo training crop HxW (stereonet 128x256, raft_gray 96x192)")
     ap.add_argument("--synth-frac", type=float, default=0.5, help="share of synthetic stereo pairs")
     ap.add_argument("--val-synth", type=int, default=8, help="synthetic validation pairs (stereo)")
     ap.add_argument("--val-real", type=int, default=10, help="validation pairs per stereo folder")
@@ -254,7 +254,8 @@ def main() -> None:
     torch.manual_seed(a.seed)
     np.random.seed(a.seed)
     demosaic = a.model.startswith("demosaic")
-    a.batch = a.batch or (16 if demosaic else 4)
+    a.batch = a.batch or {"stereonet": 4, "raft_gray": 2}.get(a.model, 16)
+    a.crop = a.crop or {"raft_gray": "96x192"}.get(a.model, "128x256")
     a.val_s = a.val_s or (60.0 if demosaic else 150.0)
     lr = a.lr or {"stereonet": 8e-4, "raft_gray": 4e-4}.get(a.model, 1e-3)
     ckpt = a.ckpt or f"/tmp/ckpt/{a.model}.pt"

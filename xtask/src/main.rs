@@ -165,6 +165,8 @@ fn demo() -> Result<()> {
 }
 
 fn ci() -> Result<()> {
+    // ONNX Runtime (the onnxruntime wheel) first: the parity and network tests load it.
+    let py = setup()?;
     let mut c = cargo();
     c.args(["fmt", "--all", "--", "--check"]);
     run(c, "cargo fmt --check")?;
@@ -186,7 +188,6 @@ fn ci() -> Result<()> {
     c.args(["test", "--workspace", "--locked"]);
     run(c, "cargo test (unit, end-to-end)")?;
     // Independent checks of the e2e outputs with the shared Python tools.
-    let py = setup()?;
     let e2e = root().join("target/debug/e2e");
     let work = root().join("target/debug/e2e-score");
     std::fs::create_dir_all(&work)?;
@@ -255,7 +256,8 @@ fn bench_nn() -> Result<()> {
     let sim = bin("hil-sim", true);
     let edge = bin("specfuse-edge", true);
     let mut c = Command::new(&sim);
-    c.args(["render", "--scene", "tissue", "--frames", "0", "--out"]).arg(w.join("sim"));
+    c.args(["render", "--scene", "tissue", "--frames", "0", "--out"])
+        .arg(w.join("sim"));
     run(c, "hil-sim render (sensor files)")?;
     for scene in ["tissue", "colorchecker"] {
         let cube = w.join(scene).join("ref.hdr");
@@ -264,32 +266,75 @@ fn bench_nn() -> Result<()> {
             c.args(["cube", "--scene", scene, "--out"]).arg(&cube);
             run(c, &format!("hil-sim cube --scene {scene}"))?;
         }
-        for sensor in ["vis", "nir"] {
-            let mut c = Command::new(&edge);
-            c.args(["eval", "demosaic", "--methods", "bilinear,wb,ppid,cnn", "--cube"])
+        // Noise-free (the MSFA literature's protocol) and with the sensor noise of the
+        // simulator's units (0.3 x the training sets' strongest noise).
+        for noise in ["0", "0.3"] {
+            for sensor in ["vis", "nir"] {
+                let mut c = Command::new(&edge);
+                c.args([
+                    "eval",
+                    "demosaic",
+                    "--methods",
+                    "bilinear,wb,ppid,cnn",
+                    "--noise-scale",
+                    noise,
+                    "--cube",
+                ])
                 .arg(&cube)
                 .arg("--sensor")
                 .arg(w.join("sim").join(format!("{sensor}_sensor.xml")));
-            run(c, &format!("eval demosaic {scene} {sensor}"))?;
+                run(c, &format!("eval demosaic {scene} {sensor} noise x{noise}"))?;
+            }
         }
     }
     let heldout = w.join("stereo_heldout");
     if !heldout.join("disp.npy").exists() {
         let mut c = Command::new(&sim);
         c.args([
-            "dataset", "--kind", "stereo", "--count", "24", "--size", "256x320", "--scale", "2", "--seed", "77",
-            "--tone-curves", "--out",
+            "dataset",
+            "--kind",
+            "stereo",
+            "--count",
+            "24",
+            "--size",
+            "256x320",
+            "--scale",
+            "2",
+            "--seed",
+            "77",
+            "--tone-curves",
+            "--out",
         ])
         .arg(&heldout);
         run(c, "hil-sim dataset (held-out stereo pairs)")?;
     }
     let middlebury = root().join("../shared/data/stereo/middlebury");
     for (label, data_args, save) in [
-        ("simulated", vec!["--dataset".to_string(), heldout.display().to_string(), "--dataset-pairs".into(), "24".into()], w.join("pairs_sim")),
-        ("middlebury", vec!["--middlebury".to_string(), middlebury.display().to_string(), "--tone-curves".into()], w.join("pairs_mb")),
+        (
+            "simulated",
+            vec![
+                "--dataset".to_string(),
+                heldout.display().to_string(),
+                "--dataset-pairs".into(),
+                "24".into(),
+            ],
+            w.join("pairs_sim"),
+        ),
+        (
+            "middlebury",
+            vec![
+                "--middlebury".to_string(),
+                middlebury.display().to_string(),
+                "--tone-curves".into(),
+            ],
+            w.join("pairs_mb"),
+        ),
     ] {
         let mut c = Command::new(&edge);
-        c.args(["eval", "disparity", "--methods", ""]).args(&data_args).arg("--save").arg(&save);
+        c.args(["eval", "disparity", "--methods", ""])
+            .args(&data_args)
+            .arg("--save")
+            .arg(&save);
         run(c, &format!("saving the {label} pairs"))?;
         let mut c = Command::new(&sgbm_py);
         c.arg(root().join("models/tools/sgbm.py")).arg(&save);
@@ -343,14 +388,34 @@ fn train_venv() -> Result<PathBuf> {
 
 /// The `hil-sim dataset` arguments of each training set (the model cards state them).
 const DATASETS: &[(&str, &str)] = &[
-    ("demosaic_vis", "--kind demosaic --sensor vis --count 2000 --patch 64 --seed 1"),
-    ("demosaic_nir", "--kind demosaic --sensor nir --count 2000 --patch 65 --seed 1"),
-    ("stereo_s2", "--kind stereo --count 400 --size 256x320 --scale 2 --seed 1 --tone-curves"),
+    (
+        "demosaic_vis",
+        "--kind demosaic --sensor vis --count 2000 --patch 64 --seed 1",
+    ),
+    (
+        "demosaic_nir",
+        "--kind demosaic --sensor nir --count 2000 --patch 65 --seed 1",
+    ),
+    (
+        "demosaic_vis_n03",
+        "--kind demosaic --sensor vis --count 1500 --patch 64 --seed 11 --noise-scale 0.3",
+    ),
+    (
+        "demosaic_nir_n03",
+        "--kind demosaic --sensor nir --count 1500 --patch 65 --seed 12 --noise-scale 0.3",
+    ),
+    (
+        "stereo_s2",
+        "--kind stereo --count 400 --size 256x320 --scale 2 --seed 1 --tone-curves",
+    ),
     (
         "stereo_s2_min",
         "--kind stereo --count 400 --size 256x320 --scale 2 --seed 1 --tone-curves --right-offset min",
     ),
-    ("stereo_s8", "--kind stereo --count 200 --size 128x256 --scale 8 --seed 1 --tone-curves"),
+    (
+        "stereo_s8",
+        "--kind stereo --count 200 --size 128x256 --scale 8 --seed 1 --tone-curves",
+    ),
 ];
 
 /// `cargo xtask train <model> [--minutes M]`: the training venv, the model's datasets
@@ -360,12 +425,14 @@ const DATASETS: &[(&str, &str)] = &[
 fn train(args: &[String]) -> Result<()> {
     let usage = "usage: cargo xtask train <demosaic_vis16|demosaic_nir25|stereonet|raft_gray> [--minutes M]";
     let Some(model) = args.first() else { bail!(usage) };
-    // (datasets, minutes, seed) per model, as the model cards state.
-    let (sets, minutes, seed): (&[&str], f64, u32) = match model.as_str() {
-        "demosaic_vis16" => (&["demosaic_vis"], 7.0, 1),
-        "demosaic_nir25" => (&["demosaic_nir"], 7.0, 2),
-        "stereonet" => (&["stereo_s2_min", "stereo_s2"], 15.0, 3),
-        "raft_gray" => (&["stereo_s2", "stereo_s8"], 6.0, 4),
+    // (training datasets, extra evaluation datasets, minutes, seed) per model, as the
+    // model cards state.
+    let stereo: &[&str] = &["stereo_s2_min", "stereo_s2"];
+    let (sets, eval_only, minutes, seed): (&[&str], &[&str], f64, u32) = match model.as_str() {
+        "demosaic_vis16" => (&["demosaic_vis", "demosaic_vis_n03"], &[], 8.0, 1),
+        "demosaic_nir25" => (&["demosaic_nir", "demosaic_nir_n03"], &[], 8.0, 2),
+        "stereonet" => (stereo, &["stereo_s8"], 15.0, 3),
+        "raft_gray" => (stereo, &["stereo_s8"], 6.0, 4),
         _ => bail!(usage),
     };
     let minutes = match args.get(1).map(String::as_str) {
@@ -376,7 +443,7 @@ fn train(args: &[String]) -> Result<()> {
     let py = train_venv()?;
     let dsdir = root().join(".cache/datasets");
     let mut data = Vec::new();
-    for set in sets {
+    for set in sets.iter().chain(eval_only) {
         let dir = dsdir.join(set);
         if !dir.join("meta.json").exists() {
             let (_, a) = DATASETS.iter().find(|(n, _)| n == set).expect("dataset arguments");
@@ -390,11 +457,12 @@ fn train(args: &[String]) -> Result<()> {
         }
         data.push(dir);
     }
+    let (train_data, _) = data.split_at(sets.len());
     let tools = root().join("models/tools");
     let out = root().join("models").join(model);
     let ckpt = std::env::temp_dir().join("specfuse-ckpt").join(format!("{model}.pt"));
     let mut c = Command::new(&py);
-    c.arg(tools.join("train.py")).arg(model).arg("--data").args(&data);
+    c.arg(tools.join("train.py")).arg(model).arg("--data").args(train_data);
     c.arg("--out")
         .arg(&out)
         .args(["--minutes", &minutes.to_string(), "--seed", &seed.to_string()]);

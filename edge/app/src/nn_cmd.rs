@@ -187,6 +187,11 @@ impl PipelineArgs {
         if let DemosaicChoice::Classic(m) = self.demosaic {
             c.demosaic = m;
         }
+        if self.disparity.net().is_some() {
+            // A network at 1/N size resolves about one of its own pixels: N full-size
+            // pixels is the left-right agreement to ask of it.
+            c.lr_tolerance_px = c.lr_tolerance_px.max(self.disparity_scale as f32);
+        }
         c
     }
 

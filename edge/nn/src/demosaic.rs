@@ -38,7 +38,9 @@ pub struct CnnDemosaicer {
     n: usize,
     /// Tile side in pixels (a multiple of n); 0 runs whole images.
     tile: usize,
-    /// Overlap on each side of a tile (a multiple of n).
+    /// Overlap on each side of a tile (a multiple of n); the default, 12 periods, is wider
+    /// than the models' receptive field (about +-11 periods: the low-resolution head,
+    /// four residual blocks and the interpolation base).
     margin: usize,
     input: Vec<f32>,
     output: Vec<f32>,
@@ -77,7 +79,7 @@ impl CnnDemosaicer {
             model,
             n,
             tile: 0,
-            margin: 4 * n,
+            margin: 12 * n,
             input: Vec::new(),
             output: Vec::new(),
         };

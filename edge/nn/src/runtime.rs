@@ -9,7 +9,7 @@
 //!    above them (`cargo xtask setup` installs the PyPI wheel `onnxruntime==1.31.1` there).
 //!
 //! A process loads one library: the first successful [`Runtime::start`] fixes it, later
-//! calls reuse it. When none is found, every request for a network fails with
+//! calls reuse it (a failed attempt is not remembered). When none is found, every request for a network fails with
 //! [`NnError::Unavailable`], which lists the places tried and says to run
 //! `cargo xtask setup`; the classic methods need none of this.
 
@@ -104,7 +104,9 @@ struct Loaded {
     env: ort::environment::Environment,
 }
 
-static LOADED: OnceLock<Result<Arc<Loaded>, NnError>> = OnceLock::new();
+/// The loaded library; a failed attempt is not kept, so a later call with a better
+/// configuration may still succeed.
+static LOADED: OnceLock<Arc<Loaded>> = OnceLock::new();
 static START: Mutex<()> = Mutex::new(());
 
 /// Folders to search for the setup cache and `models/`: the working directory, the
@@ -251,7 +253,14 @@ impl Runtime {
     /// provider exists in it.
     pub fn start(config: &NnConfig) -> Result<Runtime, NnError> {
         let _guard = START.lock().unwrap_or_else(|e| e.into_inner());
-        let loaded = LOADED.get_or_init(|| load(config)).clone()?;
+        let loaded = match LOADED.get() {
+            Some(l) => l.clone(),
+            None => {
+                let l = load(config)?;
+                let _ = LOADED.set(l.clone());
+                l
+            }
+        };
         let rt = Runtime {
             loaded,
             config: config.clone(),

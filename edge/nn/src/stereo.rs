@@ -15,11 +15,13 @@
 //! networks' convention, so the pipeline runs them on mirrored images and `d = D`.
 //!
 //! The networks run at a reduced size (`scale`, default 2: 1088x2048 -> 544x1024) and
-//! search +-64 input pixels around their initial disparity. The initial disparity is the
-//! previous frame's low-resolution output when there is one (warm start); otherwise a
-//! coarse pass at a further reduced size, initialised at the middle of the working
-//! distances' disparity interval, whose size is chosen so that the whole interval lies
-//! within its search range. The result is upsampled by the pipeline's bilinear lookup
+//! search +-64 input pixels around their initial disparity. In the pipeline the initial
+//! disparity is the previous frame's low-resolution output when there is one (warm
+//! start); otherwise (first frame, `--no-warm-start`) the classic coarse-to-fine search
+//! over the working range stopped at 1/8 resolution. On plain pairs
+//! ([`DisparityNet::disparity_middlebury`]) it is a network pass at a further reduced
+//! size, initialised at the middle of the interval, where the interval is wider than the
+//! search. The result is upsampled by the pipeline's bilinear lookup
 //! ([`DisparityField::at`]).
 
 use std::path::Path;
@@ -419,7 +421,14 @@ impl DisparityMethod for NetDisparity {
         params: &DisparityParams,
     ) -> Result<DisparityField, String> {
         check_pair(reference, other).map_err(|e| e.to_string())?;
-        let warm = if self.warm_start { self.warm.as_ref() } else { None };
+        let cold;
+        let warm = match (self.warm_start, self.warm.as_ref()) {
+            (true, Some(w)) => Some(w),
+            _ => {
+                cold = self.cold_start(reference, other, params);
+                Some(&cold)
+            }
+        };
         let (d, low) = self
             .net
             .coarse_to_fine(
@@ -437,6 +446,54 @@ impl DisparityMethod for NetDisparity {
 
     fn reset(&mut self) {
         self.warm = None;
+    }
+}
+
+impl NetDisparity {
+    /// The initial field of a frame without a warm start: the classic coarse-to-fine
+    /// search over the whole working range, stopped at 1/8 resolution (cheap: the fine
+    /// levels are what costs), sampled on the network's low grid in its (mirrored,
+    /// reduced) pixels; unknown cells take the median of the known ones.
+    fn cold_start(&self, reference: &Plane, other: &Plane, params: &DisparityParams) -> Plane {
+        let coarse = DisparityParams {
+            finest_level: params.finest_level.max(3).min(params.coarsest_level),
+            finest_passes: 1,
+            ..params.clone()
+        };
+        let field = specfuse_core::disparity::disparity_coarse_to_fine(reference, other, &coarse);
+        let f = self.net.kind.low_factor();
+        let s = self.scale as f64;
+        let vw = valid_w(reference.width, self.scale);
+        let (w, h) = (
+            vw.div_ceil(8) * 8,
+            valid_w(reference.height, self.scale).div_ceil(8) * 8,
+        );
+        let (lw, lh) = (w / f, h / f);
+        let mut init = Plane::new(lw, lh);
+        for j in 0..lh {
+            for i in 0..lw {
+                // Cell centre in mirrored reduced pixels, then unmirrored full-size pixels.
+                let xm = (i * f) as f64 + 0.5 * (f as f64 - 1.0);
+                let yr = (j * f) as f64 + 0.5 * (f as f64 - 1.0);
+                let xr = (vw as f64 - 1.0 - xm).max(0.0);
+                let (xf, yf) = ((xr + 0.5) * s - 0.5, (yr + 0.5) * s - 0.5);
+                let d = field.at(xf, yf);
+                init.data[j * lw + i] = if d.is_finite() { d / s as f32 } else { f32::NAN };
+            }
+        }
+        let mut known: Vec<f32> = init.data.iter().copied().filter(|v| v.is_finite()).collect();
+        let fill = if known.is_empty() {
+            (0.5 * (params.min_disparity + params.max_disparity) / s) as f32
+        } else {
+            let mid = known.len() / 2;
+            *known.select_nth_unstable_by(mid, f32::total_cmp).1
+        };
+        for v in &mut init.data {
+            if !v.is_finite() {
+                *v = fill;
+            }
+        }
+        init
     }
 }
 

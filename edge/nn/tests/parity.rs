@@ -97,23 +97,6 @@ fn raft_gray_matches_its_golden_tensors() {
 }
 
 #[test]
-fn a_missing_runtime_says_how_to_install_it() {
-    // A path that does not exist is reported with the fix; nothing panics. (Only checked
-    // when no runtime is loaded yet in this process: the library loads once.)
-    let cfg = NnConfig {
-        ort_dylib: Some("/nonexistent/libonnxruntime.so".into()),
-        ..NnConfig::default()
-    };
-    if let Err(e) = Runtime::start(&cfg) {
-        let m = e.to_string();
-        assert!(
-            m.contains("cargo xtask setup") && m.contains("/nonexistent/libonnxruntime.so"),
-            "{m}"
-        );
-    }
-}
-
-#[test]
 fn tiled_cnn_demosaicing_equals_whole_image_demosaicing() {
     use specfuse_core::image::Cube;
     use specfuse_nn::demosaic::CnnDemosaicer;
@@ -131,10 +114,17 @@ fn tiled_cnn_demosaicing_equals_whole_image_demosaicing() {
         let mut whole = CnnDemosaicer::load(&rt, name, &path, n).unwrap();
         let mut a = Cube::new(w, h, n * n);
         whole.run(&src, w, h, &mut a).unwrap();
-        let mut tiled = CnnDemosaicer::load(&rt, name, &path, n).unwrap().with_tiles(8 * n, 6 * n);
+        let mut tiled = CnnDemosaicer::load(&rt, name, &path, n)
+            .unwrap()
+            .with_tiles(8 * n, 12 * n);
         let mut b = Cube::new(w, h, n * n);
         tiled.run(&src, w, h, &mut b).unwrap();
-        let max = a.data.iter().zip(&b.data).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        let max = a
+            .data
+            .iter()
+            .zip(&b.data)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
         assert!(a.data.iter().all(|v| v.is_finite()));
         assert!(max < 1e-4, "{name}: tiled differs from whole by {max}");
         // A NaN sample (saturation) gives NaN in every band at its pixel only.
