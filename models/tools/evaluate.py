@@ -615,7 +615,10 @@ LIMITS = {
     "raft_gray": """- **Not the paper's weights** (the paper trains on FlyingThings3D / Sintel); trained here from
   scratch for a few minutes on a 2-core CPU on simulator and synthetic pairs only, far from
   RAFT's usual schedule (100k+ steps on a GPU): treat it as a contract/plumbing model and a
-  baseline, compare with stereonet's metrics before using it.
+  baseline, compare with stereonet's metrics before using it. As trained here (143 steps)
+  it does not improve on its initialisation by more than 1-3 px EPE on any held-out set,
+  degrades a warm one and fails a cold start on Middlebury: **stereonet is the usable
+  disparity network**; raft_gray needs a real training run (GPU, FlyingThings-scale data).
 - **Not validated on real camera data.**
 - 2D flow although the pairs are rectified (as in the paper); flow_y is learned to stay near 0.
 - The all-pairs correlation grows with (H*W)^2: 303 MB and most of the run time at 544x1024.
@@ -651,7 +654,12 @@ def write_card(name: str, out_dir: str, metrics: dict) -> None:
             "",
             f"onnxruntime CPU time at {ex['ort_ms']['size']} (2 intra-op threads, {MACHINE}): median "
             f"{ex['ort_ms']['median']:.0f} ms, min {ex['ort_ms']['min']:.0f} ms (other jobs shared the machine; "
-            f"the minimum is the better estimate).",
+            f"the minimum is the better estimate)."
+            + (
+                f" With 1 intra-op thread: min {ex['ort_ms_1thread']['min']:.0f} ms ({ex['ort_ms_1thread']['note']})."
+                if "ort_ms_1thread" in ex
+                else ""
+            ),
             "",
         ]
     lines += ["## Architecture", "", arch_text(name, params), ""]
