@@ -50,14 +50,15 @@ fn shared_tools() -> Result<PathBuf> {
     Ok(p.canonicalize()?)
 }
 
-/// The project-local venv with numpy, spectral and onnxruntime (installed from PyPI by
-/// name); the edge finds `libonnxruntime.so` in it.
-fn setup() -> Result<PathBuf> {
-    let venv = root().join(".cache/venv");
+/// A project-local venv at `.cache/NAME` with the packages of `requirements` (a path
+/// from the repository root), created when `python -c "import MODULES"` fails; returns
+/// its python.
+fn venv(name: &str, requirements: &str, modules: &str) -> Result<PathBuf> {
+    let venv = root().join(".cache").join(name);
     let py = venv.join("bin/python");
     let ok = |py: &Path| {
         Command::new(py)
-            .args(["-c", "import numpy, spectral, onnxruntime"])
+            .args(["-c", &format!("import {modules}")])
             .stderr(Stdio::null())
             .status()
             .map(|s| s.success())
@@ -68,18 +69,24 @@ fn setup() -> Result<PathBuf> {
     }
     let mut c = Command::new("python3");
     c.args(["-m", "venv"]).arg(&venv);
-    run(c, "creating .cache/venv")?;
+    run(c, &format!("creating .cache/{name}"))?;
     let mut c = Command::new(&py);
     c.args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check", "-r"])
-        .arg(root().join("xtask/requirements-check.txt"));
-    run(c, "installing numpy, spectral and onnxruntime into .cache/venv")?;
+        .arg(root().join(requirements));
+    run(c, &format!("installing {requirements} into .cache/{name}"))?;
     if !ok(&py) {
         bail!(
-            "{} cannot import numpy, spectral and onnxruntime after installing them",
+            "{} cannot import {modules} after installing {requirements}",
             py.display()
         );
     }
     Ok(py)
+}
+
+/// The project-local venv with numpy, spectral and onnxruntime (installed from PyPI by
+/// name); the edge finds `libonnxruntime.so` in it.
+fn setup() -> Result<PathBuf> {
+    venv("venv", "xtask/requirements-check.txt", "numpy, spectral, onnxruntime")
 }
 
 fn bin(name: &str, release: bool) -> PathBuf {
@@ -219,25 +226,7 @@ fn bench() -> Result<()> {
 
 /// The bench-only venv with OpenCV (SGBM reference): `.cache/bench-venv`.
 fn bench_venv() -> Result<PathBuf> {
-    let venv = root().join(".cache/bench-venv");
-    let py = venv.join("bin/python");
-    let ok = Command::new(&py)
-        .args(["-c", "import cv2, numpy"])
-        .stderr(Stdio::null())
-        .status()
-        .map(|s| s.success())
-        .unwrap_or(false);
-    if ok {
-        return Ok(py);
-    }
-    let mut c = Command::new("python3");
-    c.args(["-m", "venv"]).arg(&venv);
-    run(c, "creating .cache/bench-venv")?;
-    let mut c = Command::new(&py);
-    c.args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check", "-r"])
-        .arg(root().join("models/tools/requirements-bench.txt"));
-    run(c, "installing opencv-python-headless into .cache/bench-venv")?;
-    Ok(py)
+    venv("bench-venv", "models/tools/requirements-bench.txt", "cv2, numpy")
 }
 
 /// The networks against the classic methods, side by side in one run: demosaicing on
@@ -357,33 +346,11 @@ fn bench_nn() -> Result<()> {
 /// The developer-only training venv with torch, onnx and onnxruntime:
 /// `.cache/train-venv` from `models/tools/requirements.txt` (CI never installs it).
 fn train_venv() -> Result<PathBuf> {
-    let venv = root().join(".cache/train-venv");
-    let py = venv.join("bin/python");
-    let ok = |py: &Path| {
-        Command::new(py)
-            .args(["-c", "import torch, onnx, onnxruntime, numpy"])
-            .stderr(Stdio::null())
-            .status()
-            .map(|s| s.success())
-            .unwrap_or(false)
-    };
-    if py.exists() && ok(&py) {
-        return Ok(py);
-    }
-    let mut c = Command::new("python3");
-    c.args(["-m", "venv"]).arg(&venv);
-    run(c, "creating .cache/train-venv")?;
-    let mut c = Command::new(&py);
-    c.args(["-m", "pip", "install", "--quiet", "--disable-pip-version-check", "-r"])
-        .arg(root().join("models/tools/requirements.txt"));
-    run(
-        c,
-        "installing torch, onnx, onnxruntime and numpy into .cache/train-venv",
-    )?;
-    if !ok(&py) {
-        bail!("{} cannot import torch, onnx, onnxruntime and numpy", py.display());
-    }
-    Ok(py)
+    venv(
+        "train-venv",
+        "models/tools/requirements.txt",
+        "torch, onnx, onnxruntime, numpy",
+    )
 }
 
 /// The `hil-sim dataset` arguments of each training set (the model cards state them).
