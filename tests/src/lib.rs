@@ -179,6 +179,18 @@ pub fn bin_dir() -> PathBuf {
         .expect("target/<profile>")
 }
 
+/// The path of workspace binary `name` in [`bin_dir`]; panics with what to build when it
+/// is missing (tests only).
+pub fn bin(name: &str) -> PathBuf {
+    let p = bin_dir().join(name);
+    assert!(
+        p.exists(),
+        "{} is missing: build the workspace binaries first (cargo xtask ci does)",
+        p.display()
+    );
+    p
+}
+
 /// The line `specfuse-edge run` prints once it listens (`edge/app/src/live.rs`).
 pub const LISTENING_PREFIX: &str = "specfuse-edge: listening on ";
 

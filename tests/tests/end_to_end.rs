@@ -6,19 +6,9 @@ use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use specfuse_e2e::{bin_dir, score_frame, spawn_live_edge, TOLERANCES};
+use specfuse_e2e::{bin, bin_dir, score_frame, spawn_live_edge, TOLERANCES};
 
 const FRAMES: u64 = 2;
-
-fn bin(name: &str) -> PathBuf {
-    let p = bin_dir().join(name);
-    assert!(
-        p.exists(),
-        "{} is missing: build the workspace binaries first (cargo xtask ci does)",
-        p.display()
-    );
-    p
-}
 
 fn work_dir(name: &str) -> PathBuf {
     let d = bin_dir().join("e2e").join(name);

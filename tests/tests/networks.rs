@@ -6,22 +6,11 @@
 //! network was not trained to bridge, is not within these tolerances with stereonet yet:
 //! README, Networks.)
 
-use std::path::PathBuf;
 use std::process::Command;
 
-use specfuse_e2e::{bin_dir, score_frame, TOLERANCES};
+use specfuse_e2e::{bin, bin_dir, score_frame, TOLERANCES};
 
 const FRAMES: u64 = 2;
-
-fn bin(name: &str) -> PathBuf {
-    let p = bin_dir().join(name);
-    assert!(
-        p.exists(),
-        "{} is missing: build the workspace binaries first (cargo xtask ci does)",
-        p.display()
-    );
-    p
-}
 
 fn run_scene(scene: &str, methods: &[&str]) {
     let work = bin_dir().join("e2e-nn").join(format!("{scene}-{}", methods.join("-")));
