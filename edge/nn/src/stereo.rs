@@ -138,9 +138,10 @@ impl DisparityNet {
     }
 
     /// Runs the network on prepared `left`/`right` (same size, multiples of 8) from the
-    /// initial disparity `init` (on the low grid, `w/f x h/f`, input pixels). Returns the
-    /// full-resolution and the low-resolution disparity (Middlebury convention).
-    fn infer(&mut self, left: &Prepared, right: &Prepared, init: &[f32]) -> Result<(Vec<f32>, Vec<f32>), NnError> {
+    /// initial disparity `init` (on the low grid, `w/f x h/f`, input pixels). Leaves the
+    /// full-resolution and the low-resolution disparity (Middlebury convention) in
+    /// `out_full[..w*h]` and `out_low[..w/f*h/f]` (buffers reused between frames).
+    fn infer(&mut self, left: &Prepared, right: &Prepared, init: &[f32]) -> Result<(), NnError> {
         let (w, h) = (left.w, left.h);
         let f = self.kind.low_factor();
         let (lw, lh) = (w / f, h / f);
@@ -162,7 +163,7 @@ impl DisparityNet {
                     &inputs,
                     &mut [([1, 1, h, w], &mut self.out_full), ([1, 1, lh, lw], &mut self.out_low)],
                 )?;
-                Ok((self.out_full.clone(), self.out_low.clone()))
+                Ok(())
             }
             NetKind::Raft => {
                 // flow = (-D, 0).
@@ -184,9 +185,10 @@ impl DisparityNet {
                     &inputs,
                     &mut [([1, 2, h, w], &mut self.out_full), ([1, 2, lh, lw], &mut self.out_low)],
                 )?;
-                let full = self.out_full[..w * h].iter().map(|v| -v).collect();
-                let low = self.out_low[..lw * lh].iter().map(|v| -v).collect();
-                Ok((full, low))
+                // D = -flow_x, in place in the reused buffers (flow_x is the first plane).
+                self.out_full[..w * h].iter_mut().for_each(|v| *v = -*v);
+                self.out_low[..lw * lh].iter_mut().for_each(|v| *v = -*v);
+                Ok(())
             }
         }
     }
@@ -235,16 +237,17 @@ impl DisparityNet {
                     let cl = prepare(reference, cs, mirror);
                     let cr = prepare(other, cs, mirror);
                     let cinit = vec![(mid / cs as f64) as f32; (cl.w / f) * (cl.h / f)];
-                    let (_, clow) = self.infer(&cl, &cr, &cinit)?;
+                    self.infer(&cl, &cr, &cinit)?;
                     let k = (cs / scale) as f32;
-                    resample(&clow, cl.w / f, cl.h / f, lw, lh, scale as f64 / cs as f64)
+                    resample(&self.out_low, cl.w / f, cl.h / f, lw, lh, scale as f64 / cs as f64)
                         .into_iter()
                         .map(|v| v * k)
                         .collect()
                 }
             }
         };
-        let (full, low) = self.infer(&l, &r, &init)?;
+        self.infer(&l, &r, &init)?;
+        let full = &self.out_full;
         // Crop the padding, undo the mirror, convert to full-size pixels, NaN where the
         // reference had no data.
         let (vw, vh) = (valid_w(reference.width, scale), valid_w(reference.height, scale));
@@ -259,7 +262,7 @@ impl DisparityNet {
         let low_plane = Plane {
             width: lw,
             height: lh,
-            data: low,
+            data: self.out_low[..lw * lh].to_vec(),
         };
         Ok((out, low_plane))
     }
