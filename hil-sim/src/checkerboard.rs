@@ -21,7 +21,7 @@ use serde::{Deserialize, Serialize};
 use specfuse_core::calib::rotation_axis_angle;
 use specfuse_core::image::{Cube, Plane};
 use specfuse_core::pipeline::{grey_from_cube, Camera};
-use specfuse_core::radiometry::reflectance_from_raw;
+use specfuse_core::reference::{reflectance_scaled_underflow_clamped, DarkModel};
 use specfuse_core::sensor::SensorCalibration;
 use specfuse_proto::files::{write_atomic, write_pgm};
 
@@ -317,11 +317,26 @@ pub fn true_corners(sim: &Simulator, c: Camera, frame: u64) -> Vec<Vector2<f64>>
 
 /// The grey image the calibrator reads, made as the edge pipeline makes its grey image:
 /// white-referenced reflectance, PPID demosaicing, mean of the channel-normalised bands.
+/// As `specfuse-edge calibrate` makes it from raw mosaics: saturated and unreferenced
+/// pixels NaN, underflowing ones (dark squares) 0 rather than NaN, so corner detection
+/// sees intact black squares ([`reflectance_scaled_underflow_clamped`]).
 pub fn grey_image(sensor: &SensorCalibration, raw: &RawFrame, dark: &RawFrame, white: &RawFrame) -> Plane {
     let (w, h) = (raw.width, raw.height);
     let mut refl = vec![0f32; w * h];
+    let mut flags = vec![0u8; w * h];
     let saturation = ((1u32 << sensor.bit_depth) - 1) as u16;
-    reflectance_from_raw(&raw.data, &dark.data, &white.data, saturation, &mut refl);
+    // Frames and references are rendered at the same nominal settings (`output::EXPOSURE_US`):
+    // no exposure scaling (1, 1).
+    reflectance_scaled_underflow_clamped(
+        &raw.data,
+        1.0,
+        &DarkModel::from_one(&dark.data),
+        &white.data,
+        1.0,
+        saturation,
+        &mut refl,
+        &mut flags,
+    );
     let mut cube = Cube::new(w, h, sensor.pattern_len());
     specfuse_core::demosaic::demosaic(
         specfuse_core::demosaic::DemosaicMethod::Ppid,
@@ -407,6 +422,37 @@ mod tests {
         assert!((at(c0.x, c0.y - s / 2.0, 2e-5) - 0.5).abs() < 1e-6);
         assert!((at(c0.x, c0.y, 2e-5) - 0.5).abs() < 1e-6);
         assert_eq!(at(0.0, 10.0 * s, 2e-5), 0.0);
+    }
+
+    #[test]
+    fn grey_image_keeps_underflowing_black_squares_black_not_nan() {
+        let path = crate::data::locate(None).unwrap().join(crate::units::VIS_SENSOR_FILE);
+        let sensor = SensorCalibration::from_xml(&std::fs::read_to_string(path).unwrap()).unwrap();
+        // 16-px squares: white ones at 600 DN, black ones below the 32 DN dark level (20 DN,
+        // underflow by more than the 8 DN margin) or at the ADC floor (0).
+        let (w, h) = (64, 64);
+        let frame = |data: Vec<u16>| RawFrame {
+            width: w,
+            height: h,
+            data,
+        };
+        let raw: Vec<u16> = (0..w * h)
+            .map(|i| {
+                let (x, y) = (i % w, i / w);
+                match ((x / 16 + y / 16) % 2, x % 2) {
+                    (0, _) => 600,
+                    (_, 0) => 20,
+                    _ => 0,
+                }
+            })
+            .collect();
+        let grey = grey_image(&sensor, &frame(raw), &frame(vec![32; w * h]), &frame(vec![800; w * h]));
+        assert!(grey.data.iter().all(|v| v.is_finite()), "no NaN from underflow");
+        // The centre of a black square is ~0 (PPID rings a little), of a white one ~2 (grey
+        // over its mean, 0.5).
+        let at = |x: usize, y: usize| grey.data[y * w + x];
+        assert!(at(24, 8).abs() < 0.05, "{}", at(24, 8));
+        assert!(at(8, 8) > 1.5, "{}", at(8, 8));
     }
 
     #[test]

@@ -13,7 +13,7 @@ use specfuse_core::calibrate::Board;
 use specfuse_core::demosaic::{demosaic, DemosaicMethod};
 use specfuse_core::image::{Cube, Plane};
 use specfuse_core::pipeline::grey_from_cube;
-use specfuse_core::radiometry::reflectance_from_raw;
+use specfuse_core::reference::{reflectance_scaled_underflow_clamped, DarkModel};
 use specfuse_core::sensor::SensorCalibration;
 
 use crate::recording;
@@ -321,23 +321,28 @@ impl Mosaic {
         (self.sensor.filter_area.width, self.sensor.filter_area.height)
     }
 
-    /// The frame as reflectance (white-referenced; saturated pixels NaN), or as raw values
-    /// over full scale without a white reference (minus the dark one if given).
+    /// The frame as reflectance (white-referenced; saturated and unreferenced pixels NaN,
+    /// underflowing ones 0), or as raw values over full scale without a white reference
+    /// (minus the dark one if given).
+    ///
+    /// Underflow (raw at 0 or well below dark: black squares, noise) is kept as 0, not NaN
+    /// as the pipeline has it: NaN would spread through demosaicing and break corner
+    /// detection in dark squares (see [`reflectance_scaled_underflow_clamped`]). No
+    /// exposure scaling: every band's sub-image and the grey image are normalised by their
+    /// own level, so a global exposure factor cancels, and the frames of a calibration set
+    /// share their settings.
     fn reflectance(&self, path: &Path) -> Result<Vec<f32>> {
         let raw = recording::read_raw(path, &self.sensor)?;
         let max = (1u32 << self.sensor.bit_depth) - 1;
         let mut refl = vec![0f32; raw.len()];
         match (&self.dark, &self.white) {
             (dark, Some(white)) => {
-                let zeros;
                 let dark = match dark {
-                    Some(d) => d,
-                    None => {
-                        zeros = vec![0u16; raw.len()];
-                        &zeros
-                    }
+                    Some(d) => DarkModel::from_one(d),
+                    None => DarkModel::from_one(&vec![0u16; raw.len()]),
                 };
-                reflectance_from_raw(&raw, dark, white, max as u16, &mut refl);
+                let mut flags = vec![0u8; raw.len()];
+                reflectance_scaled_underflow_clamped(&raw, 1.0, &dark, white, 1.0, max as u16, &mut refl, &mut flags);
             }
             (dark, None) => {
                 for (i, (o, &r)) in refl.iter_mut().zip(&raw).enumerate() {

@@ -11,8 +11,11 @@ use specfuse_core::demosaic::DemosaicMethod;
 use crate::nn_cmd::{DemosaicChoice, DemosaicRunner, NnArgs};
 use specfuse_core::image::Cube;
 use specfuse_core::metrics;
+use specfuse_core::reference::{reflectance_scaled, scaling_exposures, sidecar_path, DarkModel, WHITE_SATURATED};
 use specfuse_core::sensor::SensorCalibration;
 use specfuse_proto::files::{read_pgm, Pgm};
+
+use crate::recording::{self, read_sidecar};
 
 /// Reads a PGM; a full-sensor frame is cut to the filter area, any other size is taken
 /// as the active area itself.
@@ -62,8 +65,7 @@ pub fn demosaic_file(
     let raw = read_active(input, &cal)?;
     let (w, h) = (raw.width, raw.height);
     let n = w * h;
-    let reference = |p: Option<&Path>, what: &str| -> Result<Option<Vec<u16>>> {
-        let Some(p) = p else { return Ok(None) };
+    let reference = |p: &Path, what: &str| -> Result<Vec<u16>> {
         let r = read_active(p, &cal)?;
         if (r.width, r.height) != (w, h) {
             bail!(
@@ -73,25 +75,24 @@ pub fn demosaic_file(
                 r.height
             );
         }
-        Ok(Some(r.data))
+        Ok(r.data)
     };
-    let dark = reference(dark, "dark reference")?;
-    let white = reference(white, "white reference")?;
+    let dark = dark
+        .map(|p| Ok::<_, anyhow::Error>((p, reference(p, "dark reference")?)))
+        .transpose()?;
+    let white = white
+        .map(|p| Ok::<_, anyhow::Error>((p, reference(p, "white reference")?)))
+        .transpose()?;
     let mut src = vec![0f32; n];
-    let (radiometry, unit) = if dark.is_none() && white.is_none() {
+    let (radiometry, unit, flagged) = if dark.is_none() && white.is_none() {
         let inv = 1.0 / raw.maxval.max(1) as f32;
         for (s, &v) in src.iter_mut().zip(&raw.data) {
             *s = v as f32 * inv;
         }
-        (format!("raw DN / {}", raw.maxval), "raw")
+        (format!("raw DN / {}", raw.maxval), "raw", None)
     } else {
-        let dark = dark.unwrap_or_else(|| vec![0; n]);
-        let white = white.unwrap_or_else(|| vec![raw.maxval; n]);
-        specfuse_core::radiometry::reflectance_from_raw(&raw.data, &dark, &white, raw.maxval, &mut src);
-        (
-            "(raw - dark) / (white - dark), saturated pixels NaN".to_string(),
-            "reflectance",
-        )
+        let (radiometry, flagged) = referenced(input, &raw, dark, white, &mut src)?;
+        (radiometry, "reflectance", Some(flagged))
     };
     let mut cube = Cube::new(w, h, cal.pattern_len());
     let mut runner = DemosaicRunner::new(nn);
@@ -116,8 +117,11 @@ pub fn demosaic_file(
         }
     };
     println!(
-        "specfuse-edge: {} ({w}x{h}x{bands}, {method}, {ms:.0} ms, {unit}{})",
+        "specfuse-edge: {} ({w}x{h}x{bands}, {method}, {ms:.0} ms, {unit}{}{})",
         out.display(),
+        flagged.map_or(String::new(), |k| format!(
+            ", {k} saturated/underflowing/unreferenced pixels NaN"
+        )),
         if correction.is_some() {
             ", spectrally corrected"
         } else {
@@ -125,6 +129,116 @@ pub fn demosaic_file(
         }
     );
     Ok(())
+}
+
+/// Reflectance of `raw` (the frame at `input`) with its dark and/or white references
+/// (path, data) into `dst`, as the pipeline computes it
+/// ([`specfuse_core::reference::reflectance_scaled`]): the dark (one frame) taken as
+/// exposure-independent, the white scaled by the frame's exposure over the white's, both
+/// read from the metadata sidecars (`X.toml` beside `X.pgm`, read as `process` reads a
+/// recording's); flagged (saturated, underflowing, unreferenced) pixels NaN. A missing
+/// sidecar is reported once on stderr and the exposures are then taken as equal; the
+/// stale-reference warnings go to stderr. No dark: 0; no white: full scale (`maxval`).
+/// Returns the description of the radiometry and the number of flagged pixels.
+fn referenced(
+    input: &Path,
+    raw: &Pgm,
+    dark: Option<(&Path, Vec<u16>)>,
+    white: Option<(&Path, Vec<u16>)>,
+    dst: &mut [f32],
+) -> Result<(String, usize)> {
+    let n = raw.data.len();
+    let frame_meta = read_sidecar(input)?;
+    let meta_of = |r: &Option<(&Path, Vec<u16>)>| r.as_ref().map(|(p, _)| read_sidecar(p)).transpose();
+    let (dark_meta, white_meta) = (meta_of(&dark)?.flatten(), meta_of(&white)?.flatten());
+    let missing: Vec<String> = [
+        (Some(input), frame_meta.is_some()),
+        (dark.as_ref().map(|d| d.0), dark_meta.is_some()),
+        (white.as_ref().map(|w| w.0), white_meta.is_some()),
+    ]
+    .into_iter()
+    .filter_map(|(p, has)| p.filter(|_| !has))
+    .map(|p| sidecar_path(p).display().to_string())
+    .collect();
+    if !missing.is_empty() {
+        let mut lost = Vec::new();
+        if white.is_some() && (frame_meta.is_none() || white_meta.is_none()) {
+            lost.push("no exposure scaling (the frame is taken to be at the white reference's exposure)".to_string());
+        }
+        if frame_meta.is_none() {
+            lost.push("no stale-reference check".to_string());
+        } else {
+            for (what, r, m) in [
+                ("dark", dark.is_some(), &dark_meta),
+                ("white", white.is_some(), &white_meta),
+            ] {
+                if r && m.is_none() {
+                    lost.push(format!("no stale-reference check of the {what} reference"));
+                }
+            }
+        }
+        eprintln!(
+            "specfuse-edge demosaic: no metadata sidecar {}: {}",
+            missing.join(", "),
+            lost.join("; ")
+        );
+    }
+    if let Some(frame) = &frame_meta {
+        let refs = [
+            ("dark".to_string(), dark_meta.as_ref()),
+            ("white".to_string(), white_meta.as_ref()),
+        ];
+        for w in recording::stale_warnings_of(frame, &refs) {
+            eprintln!("specfuse-edge demosaic: warning: {w}");
+        }
+    }
+    let dark_model = match &dark {
+        Some((_, d)) => DarkModel::from_one(d),
+        None => DarkModel::from_one(&vec![0; n]),
+    };
+    let mut flags = vec![0u8; n];
+    let description = match &white {
+        Some((_, white)) => {
+            let (t_us, t_white_us) = scaling_exposures(
+                frame_meta.as_ref().map(|m| m.exposure_us),
+                white_meta.as_ref().map(|m| m.exposure_us),
+            );
+            reflectance_scaled(
+                &raw.data,
+                t_us,
+                &dark_model,
+                white,
+                t_white_us,
+                raw.maxval,
+                dst,
+                &mut flags,
+            );
+            if t_us == t_white_us {
+                "(raw - dark) / (white - dark)".to_string()
+            } else {
+                format!("(raw - dark) / ((white - dark) x {t_us} us / {t_white_us} us)")
+            }
+        }
+        None => {
+            // Full scale stands in for the white: it is no measured reference, so it cannot
+            // be saturated itself (WHITE_SATURATED does not apply); exposure is irrelevant.
+            let full = vec![raw.maxval; n];
+            reflectance_scaled(&raw.data, 1.0, &dark_model, &full, 1.0, raw.maxval, dst, &mut flags);
+            for i in 0..n {
+                flags[i] &= !WHITE_SATURATED;
+                if flags[i] == 0 {
+                    let d = dark_model.at(i, 1.0);
+                    dst[i] = (raw.data[i] as f32 - d) / (raw.maxval as f32 - d);
+                }
+            }
+            format!("(raw - dark) / ({} - dark)", raw.maxval)
+        }
+    };
+    let flagged = flags.iter().filter(|&&f| f != 0).count();
+    Ok((
+        format!("{description}, saturated, underflowing and unreferenced pixels NaN"),
+        flagged,
+    ))
 }
 
 /// One row of the evaluation table.

@@ -29,16 +29,17 @@ pub struct RefMeta {
     pub nir_white: Option<FrameMeta>,
 }
 
-/// Reads `image`'s sidecar (`X.toml` beside `X.pgm`); Ok(None) if there is none.
+/// Reads `image`'s sidecar (`X.toml` beside `X.pgm`); Ok(None) if there is none, an error
+/// naming the file (and, from [`FrameMeta::from_toml`], the field) if it cannot be used.
 pub fn read_sidecar(image: &Path) -> Result<Option<FrameMeta>> {
     let path = sidecar_path(image);
     if !path.exists() {
         return Ok(None);
     }
     let text = std::fs::read_to_string(&path).with_context(|| format!("reading {}", path.display()))?;
-    Ok(Some(
-        FrameMeta::from_toml(&text).with_context(|| path.display().to_string())?,
-    ))
+    Ok(Some(FrameMeta::from_toml(&text).with_context(|| {
+        format!("metadata sidecar {} of {}", path.display(), image.display())
+    })?))
 }
 
 /// Exposures of the frame in `frame_dir` from its sidecars (`vis_raw.toml`, `nir_raw.toml`).
@@ -52,7 +53,6 @@ pub fn frame_exposure(frame_dir: &Path) -> Result<specfuse_core::pipeline::Frame
 /// Stale-reference warnings for the frame in `frame_dir` (its `vis_raw.toml`,
 /// `nir_raw.toml` against the references' sidecars); none where either side has no sidecar.
 pub fn stale_warnings(meta: &RefMeta, frame_dir: &Path) -> Result<Vec<String>> {
-    let tol = StaleTolerance::default();
     let mut out = Vec::new();
     for (cam, refs) in [
         ("vis", [("dark", &meta.vis_dark), ("white", &meta.vis_white)]),
@@ -61,16 +61,19 @@ pub fn stale_warnings(meta: &RefMeta, frame_dir: &Path) -> Result<Vec<String>> {
         let Some(frame) = read_sidecar(&frame_dir.join(format!("{cam}_raw.pgm")))? else {
             continue;
         };
-        for (what, r) in refs {
-            if let Some(w) = r
-                .as_ref()
-                .and_then(|r| stale_warning(&format!("{cam} {what}"), &frame, r, &tol))
-            {
-                out.push(w);
-            }
-        }
+        let named = refs.map(|(what, r)| (format!("{cam} {what}"), r.as_ref()));
+        out.extend(stale_warnings_of(&frame, &named));
     }
     Ok(out)
+}
+
+/// Stale-reference warnings of one frame against its references (`(name, metadata)`, e.g.
+/// `("vis white", ..)`; None: no sidecar, nothing to check), at the default tolerance.
+pub fn stale_warnings_of(frame: &FrameMeta, refs: &[(String, Option<&FrameMeta>)]) -> Vec<String> {
+    let tol = StaleTolerance::default();
+    refs.iter()
+        .filter_map(|(name, r)| r.and_then(|r| stale_warning(name, frame, r, &tol)))
+        .collect()
 }
 
 pub fn read_sensor(path: &Path) -> Result<SensorCalibration> {

@@ -8,7 +8,6 @@ pub mod disparity;
 pub mod image;
 pub mod metrics;
 pub mod pipeline;
-pub mod radiometry;
 pub mod rectify;
 pub mod reference;
 pub mod sensor;

@@ -235,10 +235,7 @@ impl View {
         let saturation = ((1u32 << self.sensor.bit_depth) - 1) as u16;
         // Scale only when both exposures are known; otherwise the frame is taken to be at
         // the reference's exposure (a stale-reference check warns where metadata differ).
-        let (t_us, t_white_us) = match (exposure_us, self.white_exposure_us) {
-            (Some(t), Some(tw)) => (t, tw),
-            _ => (1.0, 1.0),
-        };
+        let (t_us, t_white_us) = crate::reference::scaling_exposures(exposure_us, self.white_exposure_us);
         crate::reference::reflectance_scaled(
             raw,
             t_us,

@@ -20,17 +20,20 @@
 //!
 //! **Flags** ([`flags`]): [`SATURATED`] raw at or above the saturation level,
 //! [`UNDERFLOW`] raw at the ADC floor (0) or more than [`UNDERFLOW_MARGIN_DN`] below
-//! `dark(t)`, [`WEAK_WHITE`] scaled white minus dark under
-//! [`crate::radiometry::MIN_WHITE_SIGNAL_DN`], [`WHITE_SATURATED`] the white reference
-//! itself saturated. A pixel is valid when its flags are 0; the reflectance is NaN
-//! otherwise.
+//! `dark(t)`, [`WEAK_WHITE`] scaled white minus dark under [`MIN_WHITE_SIGNAL_DN`],
+//! [`WHITE_SATURATED`] the white reference itself saturated. A pixel is valid when its
+//! flags are 0; the reflectance is NaN otherwise ([`reflectance_scaled`]). Images whose
+//! geometry rather than radiometry is measured (checkerboard corner detection) keep
+//! underflowing pixels at reflectance 0 instead
+//! ([`reflectance_scaled_underflow_clamped`]).
 
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use crate::radiometry::MIN_WHITE_SIGNAL_DN;
-
+/// Minimum white-minus-dark signal (in DN, at the frame's exposure) for a pixel to count
+/// as referenced.
+pub const MIN_WHITE_SIGNAL_DN: f32 = 4.0;
 /// Raw at or above the saturation level.
 pub const SATURATED: u8 = 1;
 /// Raw at 0 or clearly below the dark level.
@@ -191,6 +194,16 @@ pub fn flags(raw: u16, dark_dn: f32, white: u16, white_signal_dn: f32, saturatio
     f
 }
 
+/// The exposures `(t_us, t_white_us)` to scale with: the frame's and the white reference's
+/// where both are known (from their sidecars); otherwise `(1, 1)`, i.e. the frame is taken
+/// to be at the white reference's exposure (no scaling).
+pub fn scaling_exposures(frame_us: Option<f64>, white_us: Option<f64>) -> (f64, f64) {
+    match (frame_us, white_us) {
+        (Some(t), Some(tw)) => (t, tw),
+        _ => (1.0, 1.0),
+    }
+}
+
 /// Exposure-scaled reflectance and flags (see the module docs): `raw` taken at `t_us`,
 /// `white` at `t_white_us`; NaN where the flags are not 0. All slices the same length.
 #[allow(clippy::too_many_arguments)]
@@ -204,6 +217,52 @@ pub fn reflectance_scaled(
     dst: &mut [f32],
     flags_out: &mut [u8],
 ) {
+    reflectance_impl(raw, t_us, dark, white, t_white_us, saturation, dst, flags_out, 0);
+}
+
+/// [`reflectance_scaled`] for images whose geometry is measured (checkerboard corner
+/// detection), not their radiometry: a pixel flagged [`UNDERFLOW`] and nothing else keeps
+/// its value clamped at 0 (in practice 0: it reads below the dark level) instead of NaN.
+/// Its flag is still reported in `flags_out`.
+///
+/// Why: underflow happens in the darkest parts of the image (black checkerboard squares
+/// with read noise, a dark frame taken warmer than the frame); as NaN such pixels would
+/// spread through demosaicing and punch holes into black squares that corner detection
+/// needs intact, while "black" is the right value there for geometry. Clamped rather than
+/// the raw negative value: a reading below dark (or at the ADC floor, where the sensor has
+/// already clipped) carries no more information than "no signal". Saturated and
+/// unreferenced pixels stay NaN: their value is unknown, not just dark.
+#[allow(clippy::too_many_arguments)]
+pub fn reflectance_scaled_underflow_clamped(
+    raw: &[u16],
+    t_us: f64,
+    dark: &DarkModel,
+    white: &[u16],
+    t_white_us: f64,
+    saturation: u16,
+    dst: &mut [f32],
+    flags_out: &mut [u8],
+) {
+    reflectance_impl(
+        raw, t_us, dark, white, t_white_us, saturation, dst, flags_out, UNDERFLOW,
+    );
+}
+
+/// Both of the above: pixels whose flags are all within `clamped` keep their value clamped
+/// at 0; any other flag gives NaN.
+#[allow(clippy::too_many_arguments)]
+#[inline]
+fn reflectance_impl(
+    raw: &[u16],
+    t_us: f64,
+    dark: &DarkModel,
+    white: &[u16],
+    t_white_us: f64,
+    saturation: u16,
+    dst: &mut [f32],
+    flags_out: &mut [u8],
+    clamped: u8,
+) {
     let n = raw.len();
     assert!(dark.len() == n && white.len() == n && dst.len() == n && flags_out.len() == n);
     let k = (t_us / t_white_us) as f32;
@@ -212,7 +271,13 @@ pub fn reflectance_scaled(
         let ws = (white[i] as f32 - dark.at(i, t_white_us)) * k;
         let f = flags(raw[i], d, white[i], ws, saturation);
         flags_out[i] = f;
-        dst[i] = if f == 0 { (raw[i] as f32 - d) / ws } else { f32::NAN };
+        dst[i] = if f == 0 {
+            (raw[i] as f32 - d) / ws
+        } else if f & !clamped == 0 {
+            ((raw[i] as f32 - d) / ws).max(0.0)
+        } else {
+            f32::NAN
+        };
     }
 }
 
@@ -349,6 +414,16 @@ mod tests {
         let mut m = [0u8; 5];
         mask_from_flags(&f, &mut m);
         assert_eq!(m, [255, 0, 0, 0, 255]);
+        // For geometry: the underflowing pixel 2 is black (0), flagged; the others as above.
+        let (mut rc, mut fc) = ([0f32; 5], [0u8; 5]);
+        reflectance_scaled_underflow_clamped(&raw, 2000.0, &dark, &white, 1000.0, 1023, &mut rc, &mut fc);
+        assert_eq!(fc, f);
+        assert_eq!(rc[2], 0.0);
+        assert!(rc[1].is_nan() && rc[3].is_nan());
+        assert_eq!((rc[0], rc[4]), (r[0], r[4]));
+        assert_eq!(scaling_exposures(Some(2000.0), Some(1000.0)), (2000.0, 1000.0));
+        assert_eq!(scaling_exposures(Some(2000.0), None), (1.0, 1.0));
+        assert_eq!(scaling_exposures(None, Some(1000.0)), (1.0, 1.0));
         // One dark frame: exposure-independent.
         let d1 = DarkModel::from_one(&[32]);
         assert_eq!(d1.at(0, 1e6), 32.0);
