@@ -12,6 +12,7 @@ pub mod render;
 pub mod rng;
 pub mod scene;
 pub mod serve;
+pub mod sfnc;
 pub mod spectra;
 pub mod tone;
 pub mod units;

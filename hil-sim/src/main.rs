@@ -70,6 +70,21 @@ enum Cmd {
         /// stall:at=block5, disconnect:at=block8, pending-ack:p=0.1, busy:p=0.05 (seeded by --seed).
         #[arg(long = "fault", value_parser = parse_fault_arg)]
         faults: Vec<hil_sim::serve::FaultSpec>,
+        /// Power-on frame rate of both cameras (AcquisitionFrameRate), frames/s.
+        #[arg(long, default_value_t = 30.0)]
+        fps: f64,
+        /// Delay from the VIS strobe (Line1) to the NIR exposure start (Line0 trigger), us.
+        #[arg(long, default_value_t = 15.0)]
+        trigger_latency_us: f64,
+        /// Standard deviation of that delay, us (Gaussian, seeded by --seed).
+        #[arg(long, default_value_t = 2.0)]
+        trigger_jitter_us: f64,
+        /// The VIS and NIR device clocks' offsets at start, ms.
+        #[arg(long, value_delimiter = ',', num_args = 2, default_values_t = [0.0, 3_600_000.0])]
+        clock_offset_ms: Vec<f64>,
+        /// The VIS and NIR device clocks' drift, ppm.
+        #[arg(long, value_delimiter = ',', num_args = 2, default_values_t = [12.0, -30.0])]
+        clock_drift_ppm: Vec<f64>,
     },
     /// Write a dense reference cube of a scene (400-1000 nm) as the NIR camera sees it.
     Cube {
@@ -201,7 +216,28 @@ fn main() -> Result<()> {
             frames_per_acquisition,
             data,
             faults,
+            fps,
+            trigger_latency_us,
+            trigger_jitter_us,
+            clock_offset_ms,
+            clock_drift_ppm,
         } => {
+            if !(0.1..=60.0).contains(&fps) {
+                anyhow::bail!("--fps {fps}: the emulated cameras run at 0.1 to 60 frames/s");
+            }
+            if trigger_latency_us < 0.0 || trigger_jitter_us < 0.0 || clock_offset_ms.iter().any(|&o| o < 0.0) {
+                anyhow::bail!("--trigger-latency-us, --trigger-jitter-us and --clock-offset-ms must not be negative");
+            }
+            let sync = hil_sim::serve::SyncOptions {
+                frame_rate_hz: fps,
+                trigger_latency_ns: (trigger_latency_us * 1e3).round() as u64,
+                trigger_jitter_ns: (trigger_jitter_us * 1e3).round() as u64,
+                clock_offset_ns: [
+                    (clock_offset_ms[0] * 1e6).round() as u64,
+                    (clock_offset_ms[1] * 1e6).round() as u64,
+                ],
+                clock_drift_ppm: [clock_drift_ppm[0], clock_drift_ppm[1]],
+            };
             let data = data::locate(data.as_deref())?;
             let mut scene = Scene::resolve(&scene)?;
             if let Some(s) = seed {
@@ -212,6 +248,7 @@ fn main() -> Result<()> {
                 frames_per_acquisition,
                 faults,
                 seed: scene.seed,
+                sync,
             };
             hil_sim::serve::serve_forever(sim, &listen, &opts)
         }

@@ -591,12 +591,17 @@ impl Simulator {
 
     /// Converts mean signal to DN with noise; `averaged` frames are averaged (references).
     fn digitise(&self, c: Camera, signal: &[f32], stream: u64, averaged: u32) -> Vec<u16> {
+        self.digitise_with_gain(c, signal, stream, averaged, 1.0)
+    }
+
+    /// [`Self::digitise`] with an analog gain (linear factor on DN per electron; 1.0 is the nominal).
+    fn digitise_with_gain(&self, c: Camera, signal: &[f32], stream: u64, averaged: u32, gain: f64) -> Vec<u16> {
         let (cam, unit) = self.camera(c);
         let noise = &self.model.scene.noise;
         let n = signal.len();
         let (dsnu, prnu) = self.fixed_pattern(c, n);
         let maxdn = ((1u32 << unit.cal.bit_depth) - 1) as f64;
-        let dn_per_e = maxdn / unit.cal.full_well_capacity_e;
+        let dn_per_e = maxdn / unit.cal.full_well_capacity_e * gain;
         let w = cam.model.width;
         let mut out = vec![0u16; n];
         let seed = self.model.scene.seed;
@@ -615,14 +620,27 @@ impl Simulator {
         out
     }
 
-    /// Raw frame `frame` (0-based) of one camera.
+    /// Raw frame `frame` (0-based) of one camera at the nominal settings
+    /// ([`crate::output::EXPOSURE_US`], [`crate::output::GAIN_DB`]).
     pub fn raw_frame(&self, c: Camera, frame: u64) -> RawFrame {
+        self.raw_frame_at(c, frame, crate::output::EXPOSURE_US, crate::output::GAIN_DB)
+    }
+
+    /// Raw frame `frame` of one camera exposed for `exposure_us` at `gain_db`: the signal in electrons
+    /// scales with the exposure (shot noise follows it), the gain scales DN per electron (offsets and
+    /// fixed-pattern noise do not). At the nominal settings this is exactly [`Self::raw_frame`].
+    pub fn raw_frame_at(&self, c: Camera, frame: u64, exposure_us: f64, gain_db: f64) -> RawFrame {
         let (cam, _) = self.camera(c);
-        let s = self.signal_e(c, Exposure::Scene(frame));
+        let mut s = self.signal_e(c, Exposure::Scene(frame));
+        let t = exposure_us / crate::output::EXPOSURE_US;
+        if t != 1.0 {
+            s.iter_mut().for_each(|v| *v = (*v as f64 * t) as f32);
+        }
+        let g = 10f64.powf((gain_db - crate::output::GAIN_DB) / 20.0);
         RawFrame {
             width: cam.model.width,
             height: cam.model.height,
-            data: self.digitise(c, &s, 1000 + frame, 1),
+            data: self.digitise_with_gain(c, &s, 1000 + frame, 1, g),
         }
     }
 

@@ -48,31 +48,38 @@ use specfuse_u3v::usbip_server::{ServedDevice, ServerHandle, UsbipServer};
 
 use crate::render::Simulator;
 use crate::rng::Rng;
+use crate::sfnc::{self, DeviceClock};
 
-/// The SFNC feature registers of an emulated camera (device addresses, u32 little endian each).
-pub mod features {
-    /// Base of the feature block.
-    pub const BASE: u64 = 0x0004_0000;
-    /// `Width` (RO): active-area width, pixels.
-    pub const WIDTH: u64 = BASE;
-    /// `Height` (RO): active-area height, pixels.
-    pub const HEIGHT: u64 = BASE + 0x04;
-    /// `PixelFormat` (RW): PFNC code, Mono16 (default) or Mono10p; anything else reverts to Mono16.
-    pub const PIXEL_FORMAT: u64 = BASE + 0x08;
-    /// `PayloadSize` (RO): bytes of one image payload in the current pixel format.
-    pub const PAYLOAD_SIZE: u64 = BASE + 0x0C;
-    /// `AcquisitionStart` (WO command): write 1.
-    pub const ACQUISITION_START: u64 = BASE + 0x10;
-    /// `AcquisitionStop` (WO command): write 1.
-    pub const ACQUISITION_STOP: u64 = BASE + 0x14;
-    /// `AcquisitionActive` (RO): 1 while an acquisition runs (the SFNC `AcquisitionStatus` of `AcquisitionActive`).
-    pub const ACQUISITION_ACTIVE: u64 = BASE + 0x18;
-    /// Size of the block.
-    pub const LEN: usize = 0x1C;
+pub use crate::sfnc::{features, genicam_xml, model_name};
+
+/// Nominal frame period of the factory configuration (30 frames/s), ns.
+pub const FRAME_PERIOD_NS: u64 = 33_333_333;
+
+/// The cameras' frame rate, clocks and the trigger cable between them.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SyncOptions {
+    /// The power-on `AcquisitionFrameRate`, frames/s (0.1..=60).
+    pub frame_rate_hz: f64,
+    /// Strobe-to-exposure delay of the cable and the trigger input, ns.
+    pub trigger_latency_ns: u64,
+    /// Standard deviation of that delay (Gaussian, seeded), ns.
+    pub trigger_jitter_ns: u64,
+    /// VIS, NIR device clocks: offset at the simulator's start, ns, and drift, ppm.
+    pub clock_offset_ns: [u64; 2],
+    pub clock_drift_ppm: [f64; 2],
 }
 
-/// Nominal frame period of the virtual clock, ns.
-pub const FRAME_PERIOD_NS: u64 = 33_333_333;
+impl Default for SyncOptions {
+    fn default() -> Self {
+        Self {
+            frame_rate_hz: 30.0,
+            trigger_latency_ns: 15_000,
+            trigger_jitter_ns: 2_000,
+            clock_offset_ns: [0, 3_600_000_000_000],
+            clock_drift_ppm: [12.0, -30.0],
+        }
+    }
+}
 
 /// `hil-sim serve` options.
 #[derive(Debug, Clone, Default)]
@@ -81,8 +88,10 @@ pub struct ServeOptions {
     pub frames_per_acquisition: Option<u64>,
     /// Injected faults (none: a fault-free device).
     pub faults: Vec<FaultSpec>,
-    /// Seed of the fault streams.
+    /// Seed of the fault streams and the trigger jitter.
     pub seed: u64,
+    /// Clocks and trigger cable.
+    pub sync: SyncOptions,
 }
 
 /// What a fault does.
@@ -106,6 +115,9 @@ pub enum FaultKind {
     Busy,
     /// The device unplugs before the block and re-enumerates 0.5 s later.
     Disconnect,
+    /// The block's strobe (Line1, ExposureActive) never reaches the other camera's trigger input
+    /// (a camera whose Line1 is not a strobe output ignores it).
+    LoseStrobe,
 }
 
 /// When a fault fires.
@@ -130,7 +142,7 @@ pub struct FaultSpec {
 /// (per command: `p=` only).
 pub fn parse_fault(spec: &str) -> Result<FaultSpec> {
     const KINDS: &str = "drop-payload, truncate-payload, lose-leader, dup-leader, trailer-status:discarded|overrun, \
-                         stall, disconnect (p=F or at=blockN), pending-ack, busy (p=F)";
+                         stall, disconnect, lose-strobe (p=F or at=blockN), pending-ack, busy (p=F)";
     let bad = |why: String| anyhow::anyhow!("--fault {spec:?}: {why} (kinds: {KINDS}; e.g. drop-payload:p=0.05)");
     let parts: Vec<&str> = spec.trim().split(':').collect();
     let (name, arg, trig) = match parts.as_slice() {
@@ -148,6 +160,7 @@ pub fn parse_fault(spec: &str) -> Result<FaultSpec> {
         ("trailer-status", a) => return Err(bad(format!("trailer-status needs discarded or overrun, got {a:?}"))),
         ("stall", None) => FaultKind::Stall,
         ("disconnect", None) => FaultKind::Disconnect,
+        ("lose-strobe", None) => FaultKind::LoseStrobe,
         ("pending-ack", None) => FaultKind::PendingAck,
         ("busy", None) => FaultKind::Busy,
         (n, Some(a)) if !n.is_empty() => return Err(bad(format!("{n} takes no argument, got {a:?}"))),
@@ -224,60 +237,6 @@ fn ppm(p: f64) -> u32 {
 pub const VIS_BUSID: &str = "1-1";
 pub const NIR_BUSID: &str = "1-2";
 
-/// Model name of an emulated camera (the edge identifies the cameras by the `VIS` / `NIR` in it).
-pub fn model_name(c: Camera) -> &'static str {
-    match c {
-        Camera::Vis => "specfuse-sim VIS 4x4",
-        Camera::Nir => "specfuse-sim NIR 5x5",
-    }
-}
-
-/// The GenICam XML of an emulated camera: the SFNC features above, the identity strings in the ABRM.
-pub fn genicam_xml(c: Camera) -> String {
-    let int_reg = |name: &str, addr: u64, access: &str| {
-        format!(
-            "  <IntReg Name=\"{name}\"><Address>{addr:#x}</Address><Length>4</Length><AccessMode>{access}</AccessMode>\
-             <pPort>Device</pPort><Sign>Unsigned</Sign><Endianess>LittleEndian</Endianess></IntReg>\n"
-        )
-    };
-    let string_reg = |name: &str, addr: u64| {
-        format!(
-            "  <StringReg Name=\"{name}\"><Address>{addr:#x}</Address><Length>64</Length><AccessMode>RO</AccessMode>\
-             <pPort>Device</pPort></StringReg>\n"
-        )
-    };
-    let command = |name: &str, reg: &str| {
-        format!("  <Command Name=\"{name}\"><pValue>{reg}</pValue><CommandValue>1</CommandValue></Command>\n")
-    };
-    let mut x = format!(
-        "<?xml version=\"1.0\" encoding=\"utf-8\"?>\n<RegisterDescription ModelName=\"{}\" VendorName=\"specfuse\" \
-         StandardNameSpace=\"None\" SchemaMajorVersion=\"1\" SchemaMinorVersion=\"1\" SchemaSubMinorVersion=\"0\" \
-         MajorVersion=\"1\" MinorVersion=\"0\" SubMinorVersion=\"0\" ProductGuid=\"00000000-0000-0000-0000-000000000000\" \
-         VersionGuid=\"00000000-0000-0000-0000-000000000000\" xmlns=\"http://www.genicam.org/GenApi/Version_1_1\">\n",
-        model_name(c)
-    );
-    x += &string_reg("DeviceVendorName", 0x0004);
-    x += &string_reg("DeviceModelName", 0x0044);
-    x += &string_reg("DeviceSerialNumber", 0x0144);
-    x += &int_reg("Width", features::WIDTH, "RO");
-    x += &int_reg("Height", features::HEIGHT, "RO");
-    x += &format!(
-        "  <Enumeration Name=\"PixelFormat\"><EnumEntry Name=\"Mono16\"><Value>{:#x}</Value></EnumEntry>\
-         <EnumEntry Name=\"Mono10p\"><Value>{:#x}</Value></EnumEntry><pValue>PixelFormatReg</pValue></Enumeration>\n",
-        PixelFormat::MONO16.0,
-        PixelFormat::MONO10P.0
-    );
-    x += &int_reg("PixelFormatReg", features::PIXEL_FORMAT, "RW");
-    x += &int_reg("PayloadSize", features::PAYLOAD_SIZE, "RO");
-    x += &command("AcquisitionStart", "AcquisitionStartReg");
-    x += &int_reg("AcquisitionStartReg", features::ACQUISITION_START, "WO");
-    x += &command("AcquisitionStop", "AcquisitionStopReg");
-    x += &int_reg("AcquisitionStopReg", features::ACQUISITION_STOP, "WO");
-    x += &int_reg("AcquisitionActive", features::ACQUISITION_ACTIVE, "RO");
-    x += "  <Port Name=\"Device\"/>\n</RegisterDescription>\n";
-    x
-}
-
 fn size_of(sim: &Simulator, c: Camera) -> (u32, u32) {
     let m = match c {
         Camera::Vis => &sim.vis_cam.model,
@@ -286,8 +245,14 @@ fn size_of(sim: &Simulator, c: Camera) -> (u32, u32) {
     (m.width as u32, m.height as u32)
 }
 
-/// Builds the emulated device of camera `c` (register map, manifest, GenICam XML, feature block).
-pub fn emulated_camera(sim: &Simulator, c: Camera) -> Result<EmulatedDevice> {
+/// Builds the emulated device of camera `c` (register map, manifest, GenICam XML, feature block with
+/// its write semantics on `clock`).
+pub fn emulated_camera(
+    sim: &Simulator,
+    c: Camera,
+    clock: Arc<DeviceClock>,
+    frame_rate_hz: f64,
+) -> Result<EmulatedDevice> {
     let cal = match c {
         Camera::Vis => &sim.vis.cal,
         Camera::Nir => &sim.nir.cal,
@@ -311,24 +276,10 @@ pub fn emulated_camera(sim: &Simulator, c: Camera) -> Result<EmulatedDevice> {
     let mut d = EmulatedDevice::new(&id, genicam_xml(c).into_bytes(), FileType::UncompressedXml)
         .context("building the emulated camera")?;
     let (w, h) = size_of(sim, c);
-    let mut block = vec![0u8; features::LEN];
-    let mut put = |addr: u64, v: u32| {
-        let o = (addr - features::BASE) as usize;
-        block[o..o + 4].copy_from_slice(&v.to_le_bytes());
-    };
-    put(features::WIDTH, w);
-    put(features::HEIGHT, h);
-    put(features::PIXEL_FORMAT, PixelFormat::MONO16.0);
-    let rw = |addr: u64| (addr - features::BASE) as usize..(addr - features::BASE) as usize + 4;
-    d.registers.add_block(
-        features::BASE,
-        block,
-        vec![
-            rw(features::PIXEL_FORMAT),
-            rw(features::ACQUISITION_START),
-            rw(features::ACQUISITION_STOP),
-        ],
-    );
+    let factory = sfnc::factory_block(w, h, frame_rate_hz);
+    d.registers
+        .add_block(features::BASE, factory.clone(), sfnc::writable_ranges());
+    d.write_hook = Some(sfnc::write_hook(clock, factory));
     update_payload_size(&mut d, PixelFormat::MONO16, w, h);
     Ok(d)
 }
@@ -429,103 +380,254 @@ fn apply_block_fault(kind: FaultKind, t: &mut Vec<Vec<u8>>, block_id: u64, heigh
             let last = t.len() - 1;
             t[last] = trailer_bytes(block_id, status, valid as u64, height)?;
         }
-        FaultKind::Stall | FaultKind::Disconnect | FaultKind::PendingAck | FaultKind::Busy => {}
+        FaultKind::Stall | FaultKind::Disconnect | FaultKind::PendingAck | FaultKind::Busy | FaultKind::LoseStrobe => {}
     }
     Ok(())
 }
 
-/// The device comes back after an unplug: same identity, acquisition stopped, stream disabled.
-fn reenumerate(d: &mut EmulatedDevice) {
+/// The device comes back after an unplug: same identity, its power-on configuration (the set
+/// `UserSetDefault` names), acquisition stopped, stream disabled.
+fn reenumerate(d: &mut EmulatedDevice, factory: &[u8]) {
     d.faults.disconnected = false;
     d.faults.stream_stalled = false;
     d.clear_stream_transfers();
-    for a in [
-        features::ACQUISITION_START,
-        features::ACQUISITION_STOP,
-        features::ACQUISITION_ACTIVE,
-    ] {
-        poke_u32(d, a, 0);
-    }
+    sfnc::power_on(&mut d.registers, factory);
     poke_u32(d, layout::SIRM_ADDRESS + sirm::SI_CONTROL.offset, 0);
 }
 
+/// One strobe on a trigger input: when it arrives (world ns) and the scene frame the strobing camera
+/// exposed (the world the triggered camera sees at that moment).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Strobe {
+    pub world_ns: u64,
+    pub scene_frame: u64,
+}
+
+/// What a camera's trigger input saw.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct TriggerCounters {
+    /// Strobes sent on this camera's Line1 (its ExposureActive output).
+    pub strobes_sent: u64,
+    /// Strobes lost in the cable (`lose-strobe` faults; counted on the sender).
+    pub strobes_lost: u64,
+    /// Frame triggers (Line0 or software) that started a frame.
+    pub accepted: u64,
+    /// Triggers that came while the sensor was still exposing or reading out (ignored, as a real
+    /// sensor does without trigger overlap).
+    pub missed_busy: u64,
+    /// Triggers that came while the camera was not armed (no acquisition, or trigger mode off).
+    pub ignored: u64,
+}
+
+/// A camera's trigger input (Line0) and its counters, shared with the camera that strobes it.
+#[derive(Debug, Default)]
+struct TriggerLine {
+    strobes: std::collections::VecDeque<Strobe>,
+    counters: TriggerCounters,
+}
+
+/// Per-camera timing and wiring of a producer.
+struct Wiring {
+    clock: Arc<DeviceClock>,
+    factory: Vec<u8>,
+    /// This camera's Line0.
+    input: Arc<Mutex<TriggerLine>>,
+    /// The other camera's Line0 (driven by this camera's Line1).
+    output: Arc<Mutex<TriggerLine>>,
+    sync: SyncOptions,
+    jitter: Rng,
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// Sleeps until world time `t` (at most 1 ms per call, so the producer keeps watching its registers).
+fn wait_until(clock: &DeviceClock, t: u64) -> bool {
+    let now = clock.world_now_ns();
+    if now >= t {
+        return true;
+    }
+    thread::sleep(Duration::from_nanos((t - now).min(1_000_000)));
+    false
+}
+
+/// The frame's pixels within the ROI.
+fn crop(frame: &[u16], full_w: u32, cfg: &sfnc::Config) -> Vec<u16> {
+    let (x0, y0, w, h) = (
+        cfg.offset_x as usize,
+        cfg.offset_y as usize,
+        cfg.width as usize,
+        cfg.height as usize,
+    );
+    let fw = full_w as usize;
+    if x0 == 0 && y0 == 0 && w == fw && frame.len() == w * h {
+        return frame.to_vec();
+    }
+    let mut out = Vec::with_capacity(w * h);
+    for y in y0..y0 + h {
+        out.extend_from_slice(&frame[y * fw + x0..y * fw + x0 + w]);
+    }
+    out
+}
+
 /// Watches one camera's registers and feeds its stream endpoint until `stop`.
+///
+/// Timing, on the world clock: free running, frame `k + 1` starts one period after frame `k` (or as
+/// soon as the host has room for it, if later: the emulated device buffers rather than drops); with
+/// TriggerMode On it starts at the trigger (Line0: the strobe's arrival; Software: the command), and
+/// a trigger that comes while the sensor is still busy (exposure + readout of the previous frame) is
+/// missed. The block's timestamp is the device clock at the start of its exposure. With Line1 an
+/// ExposureActive output, every frame start strobes the other camera's Line0 after the cable's
+/// latency and jitter.
 fn producer(
     sim: Arc<Simulator>,
     c: Camera,
     dev: Arc<Mutex<EmulatedDevice>>,
     opts: ServeOptions,
     mut plan: FaultPlan,
+    mut wiring: Wiring,
     stop: Arc<AtomicBool>,
 ) {
-    let (w, h) = size_of(&sim, c);
-    let offset_ns = match c {
-        Camera::Vis => 0,
-        Camera::Nir => 250_000,
-    };
+    let (full_w, _) = size_of(&sim, c);
+    let clock = Arc::clone(&wiring.clock);
     let mut active = false;
     let mut generation = 0u64;
     let mut k = 0u64;
     let mut per_block = 3usize;
+    // The next free-running frame start, the end of the sensor's busy time (world ns).
+    let (mut next_start, mut busy_until) = (0u64, 0u64);
+    // The frame start taken for block k + 1: (world ns, scene frame); kept while the producer waits.
+    let mut taken: Option<(u64, u64)> = None;
+    let mut software_frames = 0u64;
     // The fault decided for (generation, block id): drawn once, kept while the producer waits.
     let mut decided: Option<(u64, u64, Option<FaultKind>)> = None;
     while !stop.load(Ordering::Relaxed) {
-        let (format, transfer_size, want) = {
-            let mut d = dev.lock().unwrap_or_else(|e| e.into_inner());
+        let now = clock.world_now_ns();
+        let (cfg, transfer_size, want) = {
+            let mut d = lock(&dev);
+            let temp = sfnc::temperature_c(now);
+            let _ = d.registers.poke(features::DEVICE_TEMPERATURE, &temp.to_le_bytes());
             let enabled =
                 read_u32(&d, layout::SIRM_ADDRESS + sirm::SI_CONTROL.offset) & sirm::CONTROL_STREAM_ENABLE != 0;
+            // Stopped from outside the producer (a re-enumeration after an unplug).
+            if active && read_u32(&d, features::ACQUISITION_ACTIVE) == 0 {
+                active = false;
+                taken = None;
+            }
             // A Stop then a Start written since the last turn: the acquisition restarts.
             if read_u32(&d, features::ACQUISITION_STOP) != 0 {
                 poke_u32(&mut d, features::ACQUISITION_STOP, 0);
                 d.clear_stream_transfers();
                 active = false;
+                taken = None;
             }
             if read_u32(&d, features::ACQUISITION_START) != 0 {
                 poke_u32(&mut d, features::ACQUISITION_START, 0);
+                poke_u32(&mut d, features::SOFTWARE_TRIGGERS, 0);
                 d.clear_stream_transfers();
                 active = true;
                 generation += 1;
-                k = 0;
+                (k, software_frames, next_start, taken) = (0, 0, now, None);
+                // Strobes that came before the camera was armed started nothing.
+                let mut line = lock(&wiring.input);
+                let n = line.strobes.len() as u64;
+                line.counters.ignored += n;
+                line.strobes.clear();
             }
             if !enabled && d.stream_transfers_pending() > 0 {
                 d.clear_stream_transfers();
             }
-            if active && opts.frames_per_acquisition.is_some_and(|n| k >= n) && d.stream_transfers_pending() == 0 {
+            let cfg = sfnc::config(&d.registers);
+            let frames = opts.frames_per_acquisition.or(cfg.frames);
+            if active && frames.is_some_and(|n| k >= n) && d.stream_transfers_pending() == 0 {
                 active = false;
             }
             poke_u32(&mut d, features::ACQUISITION_ACTIVE, active.into());
-            let mut format = PixelFormat(read_u32(&d, features::PIXEL_FORMAT));
-            if format != PixelFormat::MONO16 && format != PixelFormat::MONO10P {
-                format = PixelFormat::MONO16;
-                poke_u32(&mut d, features::PIXEL_FORMAT, format.0);
-            }
-            update_payload_size(&mut d, format, w, h);
+            update_payload_size(&mut d, cfg.format, cfg.width, cfg.height);
             let ts = read_u32(&d, layout::SIRM_ADDRESS + sirm::SI_PAYLOAD_TRANSFER_SIZE.offset) as usize;
-            let more = opts.frames_per_acquisition.is_none_or(|n| k < n);
+            let more = frames.is_none_or(|n| k < n);
             let want = active && enabled && more && d.stream_transfers_pending() < per_block;
-            (format, ts, want)
+            if !active || cfg.trigger != Some(0) {
+                // Trigger input not armed: strobes are ignored.
+                let mut line = lock(&wiring.input);
+                let n = line.strobes.len() as u64;
+                line.counters.ignored += n;
+                line.strobes.clear();
+            }
+            (cfg, ts, want)
         };
         if !want {
             thread::sleep(Duration::from_millis(1));
             continue;
         }
+        // When block k + 1 starts, and which scene frame it sees.
+        if taken.is_none() {
+            taken = match cfg.trigger {
+                None => {
+                    if !wait_until(&clock, next_start) {
+                        continue;
+                    }
+                    Some((clock.world_now_ns().max(next_start), k))
+                }
+                Some(0) => {
+                    let mut line = lock(&wiring.input);
+                    let mut got = None;
+                    while let Some(s) = line.strobes.pop_front() {
+                        if s.world_ns < busy_until {
+                            line.counters.missed_busy += 1;
+                        } else {
+                            line.counters.accepted += 1;
+                            got = Some((s.world_ns, s.scene_frame));
+                            break;
+                        }
+                    }
+                    got
+                }
+                Some(_) => {
+                    let mut d = lock(&dev);
+                    let pending = read_u32(&d, features::SOFTWARE_TRIGGERS);
+                    if pending > 0 {
+                        poke_u32(&mut d, features::SOFTWARE_TRIGGERS, pending - 1);
+                        let t = clock.world_now_ns();
+                        let mut line = lock(&wiring.input);
+                        if t < busy_until {
+                            line.counters.missed_busy += 1;
+                            None
+                        } else {
+                            line.counters.accepted += 1;
+                            software_frames += 1;
+                            Some((t, software_frames - 1))
+                        }
+                    } else {
+                        None
+                    }
+                }
+            };
+            if taken.is_none() {
+                thread::sleep(Duration::from_millis(1));
+                continue;
+            }
+        }
+        let (start, scene_frame) = taken.expect("set above");
         let block_id = k + 1;
         if decided.is_none_or(|(g, b, _)| g != generation || b != block_id) {
             decided = Some((generation, block_id, plan.decide(block_id)));
         }
         let fault = decided.and_then(|d| d.2);
         if let Some(kind @ (FaultKind::Stall | FaultKind::Disconnect)) = fault {
-            let mut d = dev.lock().unwrap_or_else(|e| e.into_inner());
+            let mut d = lock(&dev);
             if d.stream_transfers_pending() > 0 {
                 drop(d);
                 thread::sleep(Duration::from_millis(1));
                 continue;
             }
-            plan.log.lock().unwrap_or_else(|e| e.into_inner()).push(Injection {
+            lock(&plan.log).push(Injection {
                 generation,
                 block_id,
                 kind,
             });
+            taken = None;
             if kind == FaultKind::Stall {
                 d.faults.stream_stalled = true;
                 k += 1;
@@ -535,42 +637,62 @@ fn producer(
             d.clear_stream_transfers();
             drop(d);
             thread::sleep(Duration::from_millis(500));
-            reenumerate(&mut dev.lock().unwrap_or_else(|e| e.into_inner()));
+            reenumerate(&mut lock(&dev), &wiring.factory);
             active = false;
             continue;
         }
         let gen = generation;
-        let frame = sim.raw_frame(c, k);
-        let ts = offset_ns + k * FRAME_PERIOD_NS;
-        let transfers = match block_transfers(k + 1, ts, format, w, h, &frame.data, transfer_size).and_then(|mut t| {
-            if let Some(kind) = fault {
-                apply_block_fault(kind, &mut t, block_id, h, &mut plan.rng)?;
-            }
-            Ok(t)
-        }) {
+        let full = sim.raw_frame_at(c, scene_frame, cfg.exposure_us, cfg.gain_db);
+        let pixels = crop(&full.data, full_w, &cfg);
+        let ts = clock.device_ns(start);
+        let transfers = match block_transfers(block_id, ts, cfg.format, cfg.width, cfg.height, &pixels, transfer_size)
+            .and_then(|mut t| {
+                if let Some(kind) = fault {
+                    apply_block_fault(kind, &mut t, block_id, cfg.height, &mut plan.rng)?;
+                }
+                Ok(t)
+            }) {
             Ok(t) => t,
             Err(e) => {
-                eprintln!("hil-sim serve: {c:?} block {}: {e:#}", k + 1);
+                eprintln!("hil-sim serve: {c:?} block {block_id}: {e:#}");
                 thread::sleep(Duration::from_millis(10));
                 continue;
             }
         };
         per_block = transfers.len();
-        let mut d = dev.lock().unwrap_or_else(|e| e.into_inner());
+        let mut d = lock(&dev);
         // An AcquisitionStart / Stop written while rendering is handled on the next turn; a restart
         // already seen there discards this block (`generation` changed only under the lock above).
         if gen == generation && read_u32(&d, features::ACQUISITION_STOP) == 0 {
             for t in transfers {
                 d.push_stream_transfer(t);
             }
-            if let Some(kind) = fault {
-                plan.log.lock().unwrap_or_else(|e| e.into_inner()).push(Injection {
+            drop(d);
+            let lost = fault == Some(FaultKind::LoseStrobe) && cfg.strobe_out;
+            if let Some(kind) = fault.filter(|&f| f != FaultKind::LoseStrobe || lost) {
+                lock(&plan.log).push(Injection {
                     generation,
                     block_id,
                     kind,
                 });
             }
+            if cfg.strobe_out {
+                let jitter = (wiring.jitter.normal() * wiring.sync.trigger_jitter_ns as f64).round() as i64;
+                let arrive = (start + wiring.sync.trigger_latency_ns).saturating_add_signed(jitter);
+                lock(&wiring.input).counters.strobes_sent += 1;
+                if lost {
+                    lock(&wiring.input).counters.strobes_lost += 1;
+                } else {
+                    lock(&wiring.output).strobes.push_back(Strobe {
+                        world_ns: arrive,
+                        scene_frame,
+                    });
+                }
+            }
             k += 1;
+            busy_until = start + cfg.busy_ns();
+            next_start = start + cfg.period_ns();
+            taken = None;
         }
     }
 }
@@ -580,6 +702,11 @@ pub struct Served {
     pub server: ServerHandle,
     pub devices: Vec<(Camera, Arc<Mutex<EmulatedDevice>>)>,
     injections: Vec<(Camera, Arc<Mutex<Vec<Injection>>>)>,
+    /// Each camera's trigger input (Line0), in `devices` order.
+    lines: Vec<Arc<Mutex<TriggerLine>>>,
+    /// Each camera's clock and power-on block, in `devices` order.
+    clocks: Vec<Arc<DeviceClock>>,
+    factories: Vec<Vec<u8>>,
     stop: Arc<AtomicBool>,
     producers: Vec<JoinHandle<()>>,
 }
@@ -618,7 +745,22 @@ impl Served {
             d.clear_stream_transfers();
         }
         thread::sleep(gone);
-        reenumerate(&mut dev.lock().unwrap_or_else(|e| e.into_inner()));
+        let i = self.index(c);
+        reenumerate(&mut dev.lock().unwrap_or_else(|e| e.into_inner()), &self.factories[i]);
+    }
+
+    fn index(&self, c: Camera) -> usize {
+        self.devices.iter().position(|(cam, _)| *cam == c).unwrap_or(0)
+    }
+
+    /// Camera `c`'s trigger counters (its Line0 input and its Line1 strobes).
+    pub fn trigger_counters(&self, c: Camera) -> TriggerCounters {
+        lock(&self.lines[self.index(c)]).counters
+    }
+
+    /// Camera `c`'s device clock (offset and drift against the simulator's world clock).
+    pub fn clock(&self, c: Camera) -> DeviceClock {
+        *self.clocks[self.index(c)]
     }
 
     /// Stops the producers, then the server (its handle stops it when dropped).
@@ -636,16 +778,28 @@ impl Drop for Served {
     }
 }
 
-/// Starts both cameras on a USB/IP server bound to `listen` (port 0 picks a free port).
+/// Starts both cameras on a USB/IP server bound to `listen` (port 0 picks a free port). Each camera's
+/// Line1 is wired to the other's Line0.
 pub fn start(sim: Simulator, listen: &str, opts: &ServeOptions) -> Result<Served> {
     let sim = Arc::new(sim);
+    let world = std::time::Instant::now();
     let mut devices = Vec::new();
     let mut served = Vec::new();
+    let mut clocks = Vec::new();
+    let mut factories = Vec::new();
     for (i, (c, busid)) in [(Camera::Vis, VIS_BUSID), (Camera::Nir, NIR_BUSID)]
         .into_iter()
         .enumerate()
     {
-        let mut dev = emulated_camera(&sim, c)?;
+        let clock = Arc::new(DeviceClock {
+            start: world,
+            offset_ns: opts.sync.clock_offset_ns[i],
+            drift_ppm: opts.sync.clock_drift_ppm[i],
+        });
+        let mut dev = emulated_camera(&sim, c, Arc::clone(&clock), opts.sync.frame_rate_hz)?;
+        let (w, h) = size_of(&sim, c);
+        factories.push(sfnc::factory_block(w, h, opts.sync.frame_rate_hz));
+        clocks.push(clock);
         let chance = |k: FaultKind| {
             opts.faults
                 .iter()
@@ -674,6 +828,7 @@ pub fn start(sim: Simulator, listen: &str, opts: &ServeOptions) -> Result<Served
         .spawn()
         .context("starting the USB/IP server")?;
     let stop = Arc::new(AtomicBool::new(false));
+    let lines: Vec<Arc<Mutex<TriggerLine>>> = devices.iter().map(|_| Arc::default()).collect();
     let mut injections = Vec::new();
     let producers = devices
         .iter()
@@ -688,13 +843,24 @@ pub fn start(sim: Simulator, listen: &str, opts: &ServeOptions) -> Result<Served
                 rng: Rng::new(&[opts.seed, i as u64, 0x5712_EA40]),
                 log,
             };
-            thread::spawn(move || producer(sim, c, d, o, plan, s))
+            let wiring = Wiring {
+                clock: Arc::clone(&clocks[i]),
+                factory: factories[i].clone(),
+                input: Arc::clone(&lines[i]),
+                output: Arc::clone(&lines[1 - i]),
+                sync: opts.sync,
+                jitter: Rng::new(&[opts.seed, i as u64, 0x7819_6E12]),
+            };
+            thread::spawn(move || producer(sim, c, d, o, plan, wiring, s))
         })
         .collect();
     Ok(Served {
         server,
         devices,
         injections,
+        lines,
+        clocks,
+        factories,
         stop,
         producers,
     })

@@ -30,7 +30,7 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::atomic::{AtomicBool, AtomicI64, AtomicU32, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
@@ -122,10 +122,13 @@ impl Identity {
     }
 }
 
-/// Feature addresses from the device's GenICam XML (IntReg / StringReg / Enumeration / Command).
+/// Feature addresses from the device's GenICam XML (IntReg / StringReg / FloatReg registers, and the
+/// Integer / Float / Enumeration / Command features pointing at them).
 #[derive(Debug, Clone, Default)]
 pub struct Features {
     regs: BTreeMap<String, (u64, usize)>,
+    /// Features whose register is an IEEE 754 float (FloatReg).
+    floats: std::collections::BTreeSet<String>,
     enums: BTreeMap<String, BTreeMap<String, u64>>,
     commands: BTreeMap<String, u64>,
 }
@@ -153,12 +156,20 @@ impl Features {
         for n in doc.descendants().filter(|n| n.is_element()) {
             let Some(name) = n.attribute("Name") else { continue };
             match n.tag_name().name() {
-                "IntReg" | "StringReg" | "MaskedIntReg" => {
+                tag @ ("IntReg" | "StringReg" | "MaskedIntReg" | "FloatReg") => {
                     if let (Some(a), Some(l)) = (
                         child(n, "Address").and_then(|s| parse_int(&s)),
                         child(n, "Length").and_then(|s| parse_int(&s)),
                     ) {
                         f.regs.insert(name.into(), (a, l as usize));
+                        if tag == "FloatReg" {
+                            f.floats.insert(name.into());
+                        }
+                    }
+                }
+                "Integer" | "Float" => {
+                    if let Some(p) = child(n, "pValue") {
+                        pvalues.insert(name.to_string(), p);
                     }
                 }
                 "Enumeration" => {
@@ -186,10 +197,18 @@ impl Features {
         }
         for (name, p) in pvalues {
             if let Some(&r) = f.regs.get(&p) {
-                f.regs.entry(name).or_insert(r);
+                f.regs.entry(name.clone()).or_insert(r);
+                if f.floats.contains(&p) {
+                    f.floats.insert(name);
+                }
             }
         }
         Ok(f)
+    }
+
+    /// Whether the device offers feature `name`.
+    pub fn has(&self, name: &str) -> bool {
+        self.regs.contains_key(name) || self.commands.contains_key(name)
     }
 
     pub fn register(&self, name: &str) -> Result<(u64, usize)> {
@@ -231,34 +250,117 @@ pub struct StreamCounters {
     pub reconnects: u64,
     /// Stall completions of transfers queued before the clear-halt (part of a counted stall).
     pub stale_stalls: u64,
-    /// Acquisition restarts to follow the rig into a newer epoch (the other camera reconnected).
+    /// Acquisition restarts of the master after the slave came back from an unplug.
     pub restarts: u64,
 }
 
-/// The connection epochs of the rig's cameras, shared by their acquisition threads. A camera that
-/// reconnects moves the rig to a new epoch; a camera that reaches its last block in an older epoch
-/// restarts its acquisition and acquires again in the rig's epoch, so that the two cameras' block ids
-/// (which restart at 1 on every acquisition) pair again. A camera ends when every camera has finished
-/// in the rig's epoch.
+/// The state the rig's acquisition threads share. The VIS camera is the master (free running, its
+/// Line1 strobes the NIR camera's trigger input); the NIR camera is the slave. When the slave comes
+/// back after an unplug it is armed again and asks the master to restart its acquisition, so that a
+/// `--frames N` acquisition still gets frames 0..N of one master acquisition; when the master comes
+/// back it simply starts again at frame 0 while the slave stays armed. Frames pair by time, not by
+/// block id ([`acquire_pairs`]), so the two cameras' block ids need not agree.
 pub struct Rig {
-    epoch: AtomicU32,
-    finished: Vec<AtomicI64>,
     busids: Vec<String>,
+    /// Host time zero of every camera's [`ClockMap`].
+    t0: Instant,
+    /// Set by the slave after it re-armed; the master restarts and clears it.
+    restart_master: AtomicBool,
+    /// Set by the master when it has finished its last block (host ns of that frame + 1, 0: not yet).
+    master_done: AtomicI64,
     /// Set to end every camera's stream (the sink said stop, it failed, or a camera failed): each
     /// stops its acquisition at its next turn.
     stop: AtomicBool,
+    /// Frames pair when their host times are at most this far apart (half the master's period), ns.
+    tolerance_ns: i64,
 }
 
 impl Rig {
     /// The rig of the cameras at these bus ids.
     pub fn new(busids: Vec<String>) -> Self {
         Self {
-            epoch: AtomicU32::new(0),
-            finished: busids.iter().map(|_| AtomicI64::new(-1)).collect(),
             busids,
+            t0: Instant::now(),
+            restart_master: AtomicBool::new(false),
+            master_done: AtomicI64::new(0),
             stop: AtomicBool::new(false),
+            tolerance_ns: 16_666_667,
         }
     }
+}
+
+/// One latch of a device clock: host time (ns since the rig's start, the middle of the latch
+/// command's round trip), the device's reading, and the round trip (the bound on the host time's error).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+pub struct ClockSample {
+    pub host_ns: i64,
+    pub device: u64,
+    pub round_trip_ns: u64,
+}
+
+/// Maps a camera's timestamps to host time: the offset from the latest latch, the rate (device ticks
+/// per host ns) from the first and the latest once they are 10 s apart (1 tick = 1 ns before that:
+/// over a shorter baseline the latches' own error, up to half a round trip each, would dominate).
+/// The cameras latch again every second, so drift between the two clocks never accumulates: a clock
+/// 100 ppm off moves 100 us between latches, far inside the pairing tolerance.
+#[derive(Debug, Clone, Default)]
+pub struct ClockMap {
+    first: Option<ClockSample>,
+    last: Option<ClockSample>,
+    pub latches: u64,
+    pub max_round_trip_ns: u64,
+}
+
+impl ClockMap {
+    fn add(&mut self, s: ClockSample) {
+        self.first.get_or_insert(s);
+        self.last = Some(s);
+        self.latches += 1;
+        self.max_round_trip_ns = self.max_round_trip_ns.max(s.round_trip_ns);
+    }
+
+    /// Device ticks per host ns.
+    pub fn rate(&self) -> f64 {
+        match (self.first, self.last) {
+            (Some(a), Some(b)) if b.host_ns - a.host_ns > RATE_BASELINE_NS && b.device > a.device => {
+                (b.device - a.device) as f64 / (b.host_ns - a.host_ns) as f64
+            }
+            _ => 1.0,
+        }
+    }
+
+    /// Host ns of device time `device` (None before the first latch).
+    pub fn host_ns(&self, device: u64) -> Option<i64> {
+        let l = self.last?;
+        Some(l.host_ns + ((device as f64 - l.device as f64) / self.rate()).round() as i64)
+    }
+
+    /// A new connection: the device clock may have been reset.
+    fn reset(&mut self) {
+        (self.first, self.last) = (None, None);
+    }
+}
+
+/// The latches a clock rate is estimated from are at least this far apart, ns.
+const RATE_BASELINE_NS: i64 = 10_000_000_000;
+
+/// What the clock mapping of one camera looked like (stats.json).
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct ClockStats {
+    pub latches: u64,
+    /// Device clock rate against the host's, minus one, ppm (0 until two latches 10 s apart).
+    pub drift_ppm: f64,
+    /// The slowest latch round trip (the bound on a latch's error), us.
+    pub max_latch_round_trip_us: f64,
+}
+
+/// Exposure, gain and sensor temperature of a frame, as the camera reported them (read with the clock
+/// latches, once a second).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct FrameSettings {
+    pub exposure_us: Option<f64>,
+    pub gain_db: Option<f64>,
+    pub temperature_c: Option<f64>,
 }
 
 /// How a stream continues after an unplug or when the rig moved on.
@@ -299,11 +401,16 @@ impl ControlStats {
 /// A finished frame.
 #[derive(Debug)]
 pub struct Frame {
-    /// Connection of the camera the frame came from (0, then +1 per reconnect): frames pair only within
-    /// the same epoch, since every reconnect restarts the acquisition at block id 1.
+    /// Acquisition of the camera the frame came from (0, then +1 per reconnect or restart; each starts
+    /// again at block id 1).
     pub epoch: u32,
     pub block_id: u64,
+    /// The leader's timestamp (device clock).
     pub timestamp: u64,
+    /// The timestamp in host time (ns since the rig's start, [`ClockMap`]).
+    pub host_ns: i64,
+    /// The camera's settings when the frame was taken.
+    pub settings: FrameSettings,
     pub width: u32,
     pub height: u32,
     pub pixels: Vec<u16>,
@@ -590,6 +697,130 @@ impl CameraHandle {
         Ok(u64::from_le_bytes(b))
     }
 
+    fn write_float(&mut self, name: &str, v: f64) -> Result<()> {
+        let (a, len) = self.features.register(name)?;
+        if !self.features.floats.contains(name) {
+            bail!("{}: feature {name} is not a float register", self.identity.model);
+        }
+        let bytes = if len == 4 {
+            (v as f32).to_le_bytes().to_vec()
+        } else {
+            v.to_le_bytes().to_vec()
+        };
+        self.ctl
+            .write_mem(a, &bytes)
+            .with_context(|| format!("{}: writing {name} = {v}", self.identity.model))
+    }
+
+    fn read_float(&mut self, name: &str) -> Result<f64> {
+        let (a, len) = self.features.register(name)?;
+        let mut b = [0u8; 8];
+        let len = if len == 4 { 4 } else { 8 };
+        self.ctl
+            .read_mem(a, &mut b[..len])
+            .with_context(|| format!("reading {name}"))?;
+        Ok(if len == 4 {
+            f64::from(f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        } else {
+            f64::from_le_bytes(b)
+        })
+    }
+
+    /// Sets enumeration `name` to its entry `entry`.
+    fn set_enum(&mut self, name: &str, entry: &str) -> Result<()> {
+        let v = self
+            .features
+            .enums
+            .get(name)
+            .and_then(|e| e.get(entry))
+            .copied()
+            .with_context(|| format!("{}: {name} has no entry {entry}", self.identity.model))?;
+        self.write_feature(name, v)
+            .with_context(|| format!("{}: setting {name} to {entry}", self.identity.model))
+    }
+
+    /// Latches the device clock (SFNC `TimestampLatch`, else the ABRM's `Timestamp_Latch`) and returns
+    /// it with the host time (ns since `epoch`) at the middle of the latch command's round trip.
+    pub fn latch_timestamp(&mut self, epoch: Instant) -> Result<ClockSample> {
+        let t0 = epoch.elapsed();
+        let sfnc = self.features.has("TimestampLatch");
+        if sfnc {
+            self.command("TimestampLatch")?;
+        } else {
+            self.ctl
+                .write_u32(abrm::TIMESTAMP_LATCH.offset, 1)
+                .context("writing Timestamp_Latch")?;
+        }
+        let t1 = epoch.elapsed();
+        let device = if sfnc {
+            self.read_feature("TimestampLatchValue")?
+        } else {
+            self.ctl.read_u64(abrm::TIMESTAMP.offset).context("reading Timestamp")?
+        };
+        Ok(ClockSample {
+            host_ns: ((t0 + t1) / 2).as_nanos() as i64,
+            device,
+            round_trip_ns: (t1 - t0).as_nanos() as u64,
+        })
+    }
+
+    /// Applies the rig settings of this camera's role: exposure, gain, frame rate, and the trigger wiring
+    /// (the VIS camera free-runs and strobes Line1 on every exposure; the NIR camera's frames start on
+    /// its Line0 trigger). Features the device lacks are skipped when not asked for explicitly.
+    pub fn configure(&mut self, role: Role, cfg: &CameraSettings) -> Result<()> {
+        if self.features.has("AcquisitionMode") {
+            self.set_enum("AcquisitionMode", "Continuous")?;
+        }
+        for (name, v) in [("ExposureTime", cfg.exposure_us), ("Gain", cfg.gain_db)] {
+            if let Some(v) = v {
+                self.write_float(name, v)?;
+            }
+        }
+        if let Some(f) = cfg.frame_rate_hz {
+            if role == Role::Vis || cfg.sync == Sync::Free {
+                self.write_float("AcquisitionFrameRate", f)?;
+            }
+        }
+        if cfg.sync == Sync::Free && !self.features.has("TriggerMode") {
+            return Ok(());
+        }
+        self.set_enum("TriggerSelector", "FrameStart")?;
+        match (role, cfg.sync) {
+            (Role::Nir, Sync::Trigger) => {
+                self.set_enum("TriggerMode", "On")?;
+                self.set_enum("TriggerSource", "Line0")?;
+            }
+            _ => self.set_enum("TriggerMode", "Off")?,
+        }
+        if role == Role::Vis && cfg.sync == Sync::Trigger {
+            self.set_enum("LineSelector", "Line1")?;
+            self.set_enum("LineMode", "Output")?;
+            self.set_enum("LineSource", "ExposureActive")?;
+        }
+        Ok(())
+    }
+
+    /// Exposure, gain and sensor temperature now (None where the device lacks the feature).
+    pub fn acquisition_meta(&mut self) -> (Option<f64>, Option<f64>, Option<f64>) {
+        let mut get = |n: &str| {
+            if self.features.has(n) {
+                self.read_float(n).ok()
+            } else {
+                None
+            }
+        };
+        (get("ExposureTime"), get("Gain"), get("DeviceTemperature"))
+    }
+
+    /// The free-running frame period the camera reports (AcquisitionFrameRate), ns.
+    pub fn frame_period_ns(&mut self) -> Option<u64> {
+        if !self.features.has("AcquisitionFrameRate") {
+            return None;
+        }
+        let f = self.read_float("AcquisitionFrameRate").ok()?;
+        (f > 0.0).then(|| (1e9 / f).round() as u64)
+    }
+
     fn command(&mut self, name: &str) -> Result<()> {
         let v = *self
             .features
@@ -754,6 +985,49 @@ pub struct StreamArgs {
     /// Seconds without a completed frame before giving up.
     #[arg(long, default_value_t = 30.0)]
     pub timeout_s: f64,
+    /// ExposureTime of both cameras, us (default: as the cameras are).
+    #[arg(long)]
+    pub exposure_us: Option<f64>,
+    /// Gain of both cameras, dB (default: as the cameras are).
+    #[arg(long)]
+    pub gain_db: Option<f64>,
+    /// AcquisitionFrameRate of the master (VIS) camera, frames/s (default: as it is).
+    #[arg(long)]
+    pub fps: Option<f64>,
+    /// trigger: the VIS camera strobes the NIR camera's trigger input (Line1 -> Line0, the rig's
+    /// cable); free: both free-run (rigs without the cable; pairs are the nearest frames in time).
+    #[arg(long, value_enum, default_value = "trigger")]
+    pub sync: Sync,
+}
+
+/// How the two cameras are synchronised.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Sync {
+    /// Hardware trigger: VIS Line1 (ExposureActive) drives NIR Line0 (TriggerSource).
+    Trigger,
+    /// Both cameras free-run.
+    Free,
+}
+
+/// The camera settings an acquisition applies ([`CameraHandle::configure`]).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CameraSettings {
+    pub exposure_us: Option<f64>,
+    pub gain_db: Option<f64>,
+    pub frame_rate_hz: Option<f64>,
+    pub sync: Sync,
+}
+
+impl Default for CameraSettings {
+    fn default() -> Self {
+        Self {
+            exposure_us: None,
+            gain_db: None,
+            frame_rate_hz: None,
+            sync: Sync::Trigger,
+        }
+    }
 }
 
 impl StreamArgs {
@@ -766,6 +1040,12 @@ impl StreamArgs {
             max_transfer: self.max_transfer,
             queue: self.queue,
             timeout: Duration::from_secs_f64(self.timeout_s.max(0.1)),
+            camera: CameraSettings {
+                exposure_us: self.exposure_us,
+                gain_db: self.gain_db,
+                frame_rate_hz: self.fps,
+                sync: self.sync,
+            },
         }
     }
 }
@@ -826,6 +1106,8 @@ pub struct AcquireOptions {
     pub queue: usize,
     /// Give up when no frame completes for this long.
     pub timeout: Duration,
+    /// Exposure, gain, frame rate and synchronisation applied to the cameras.
+    pub camera: CameraSettings,
 }
 
 /// The result of one camera's stream.
@@ -839,17 +1121,59 @@ pub struct CameraStats {
     pub width: u32,
     pub height: u32,
     pub pixel_format: String,
+    /// Its device clock against the host's.
+    pub clock: ClockStats,
 }
 
-/// One paired frame.
+/// One paired frame: the master's (VIS) frame and the slave's (NIR) frame nearest to it in host time.
 #[derive(Debug, Clone, Serialize)]
 pub struct Pair {
+    /// The frame index in the master's acquisition (its block id - 1).
     pub frame: u64,
-    /// Connection epoch of both cameras (0 before any reconnect).
+    /// The master's acquisition (0, then +1 per reconnect or restart).
     pub epoch: u32,
+    /// The master's block id.
     pub block_id: u64,
+    /// The slave's block id and acquisition (they differ from the master's after a missed trigger or
+    /// a reconnect).
+    pub nir_block_id: u64,
+    pub nir_epoch: u32,
+    /// The leaders' timestamps (device clocks).
     pub vis_timestamp: u64,
     pub nir_timestamp: u64,
+    /// NIR exposure start minus VIS exposure start, in host time, ns (the trigger latency plus the
+    /// clock mapping's error).
+    pub skew_ns: i64,
+    pub vis_settings: FrameSettings,
+    pub nir_settings: FrameSettings,
+}
+
+/// How well the pairs were synchronised (stats.json).
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct SyncStats {
+    pub sync: Option<Sync>,
+    /// Frames pair when their host times are at most this far apart, us.
+    pub tolerance_us: f64,
+    pub pairs: u64,
+    pub skew_mean_us: f64,
+    pub skew_std_us: f64,
+    pub skew_max_abs_us: f64,
+}
+
+impl SyncStats {
+    fn of(sync: Sync, tolerance_ns: i64, skews: &[i64]) -> Self {
+        let n = skews.len().max(1) as f64;
+        let mean = skews.iter().map(|&s| s as f64).sum::<f64>() / n;
+        let var = skews.iter().map(|&s| (s as f64 - mean).powi(2)).sum::<f64>() / n;
+        Self {
+            sync: Some(sync),
+            tolerance_us: tolerance_ns as f64 / 1e3,
+            pairs: skews.len() as u64,
+            skew_mean_us: mean / 1e3,
+            skew_std_us: var.sqrt() / 1e3,
+            skew_max_abs_us: skews.iter().map(|s| s.unsigned_abs()).max().unwrap_or(0) as f64 / 1e3,
+        }
+    }
 }
 
 /// `stats.json`.
@@ -860,9 +1184,10 @@ pub struct AcquireStats {
     pub vis: CameraStats,
     pub nir: CameraStats,
     pub pairs: Vec<Pair>,
-    /// Block ids that arrived from only one camera, or only in different epochs (never merged).
+    /// Block ids of frames no frame of the other camera came close enough in time to (never merged).
     pub unpaired_vis: Vec<u64>,
     pub unpaired_nir: Vec<u64>,
+    pub sync: SyncStats,
     pub seconds: f64,
 }
 
@@ -946,15 +1271,53 @@ fn reconnect_usb(old: &Identity, skip: &[String], deadline: Instant, stop: &Atom
     }
 }
 
-/// Streams one camera until block `last_block` has ended (in the rig's epoch, on every camera), the rig
-/// is told to stop ([`Rig::stop`]), or `timeout` passes without progress.
+/// Latches the camera's clock into `clock` and reads its settings; a camera that cannot latch keeps
+/// its old mapping (frames then fall back to their arrival time).
+fn latch(cam: &mut CameraHandle, rig: &Rig, clock: &mut ClockMap, settings: &mut FrameSettings) {
+    let best = (0..LATCH_TRIES)
+        .map(|_| cam.latch_timestamp(rig.t0))
+        .try_fold(None::<ClockSample>, |best, s| {
+            s.map(|s| Some(best.filter(|b| b.round_trip_ns <= s.round_trip_ns).unwrap_or(s)))
+        });
+    match best {
+        Ok(Some(s)) => clock.add(s),
+        Ok(None) => {}
+        Err(e) if clock.latches == 0 => eprintln!(
+            "specfuse-edge: {}: cannot latch the device clock ({e:#}); pairing by arrival time",
+            cam.identity.model
+        ),
+        Err(_) => {}
+    }
+    let (exposure_us, gain_db, temperature_c) = cam.acquisition_meta();
+    *settings = FrameSettings {
+        exposure_us,
+        gain_db,
+        temperature_c,
+    };
+}
+
+/// The clock latches of a stream are this far apart.
+const LATCH_INTERVAL: Duration = Duration::from_secs(1);
+/// After the master's last frame, the slave waits this long for its own last one.
+const SLAVE_GRACE: Duration = Duration::from_secs(5);
+/// Latch attempts per clock sample: the one with the shortest round trip is kept.
+const LATCH_TRIES: usize = 4;
+
+/// Streams one started camera (`started`: its transfer sizes and image size) until the acquisition is
+/// over, the rig is told to stop ([`Rig::stop`]), or `timeout` passes without progress. The master (and
+/// either camera when free running) is over after block `last_block`; the triggered slave once the
+/// master is over and the slave has its frame of the master's last (or after a grace second).
 ///
 /// Recovery: a stall is counted once and cleared with CLEAR_FEATURE(ENDPOINT_HALT) (the transfers
 /// queued before the clear complete with stalls too: `stale_stalls`); an unplug (`Disconnected`)
-/// re-opens the same serial ([`reconnect`]), restarts the acquisition and continues with a new epoch;
-/// everything else in the stream is the assembler's resynchronisation.
+/// re-opens the same serial ([`reconnect`]), configures and starts the camera again and continues with
+/// a new epoch (a slave then asks the master to restart, [`Rig`]); everything else in the stream is the
+/// assembler's resynchronisation. The device clock is latched at every start and once a second.
+#[allow(clippy::too_many_arguments)]
 fn stream_camera(
     mut cam: CameraHandle,
+    started: (StreamTransfers, u32, u32),
+    role: Role,
     opts: &AcquireOptions,
     last_block: u64,
     tx: Sender<Frame>,
@@ -970,8 +1333,14 @@ fn stream_camera(
         .filter(|&(i, _)| i != me)
         .map(|(_, b)| b.clone())
         .collect();
-    let (t, width, height) = cam.start(&opts.pixel_format, opts.max_transfer)?;
+    let slave = role == Role::Nir && opts.camera.sync == Sync::Trigger;
+    let (t, width, height) = started;
     let format = PixelFormat(cam.read_feature("PixelFormat")? as u32);
+    let mut clock = ClockMap::default();
+    let mut settings = FrameSettings::default();
+    latch(&mut cam, rig, &mut clock, &mut settings);
+    let mut last_latch = Instant::now();
+    let mut clock_stats = (0u64, 0u64, 0f64);
     let buf_len = t.payload_transfer_size.max(t.leader_size).max(t.trailer_size) as usize;
     let queue = opts.queue.max(2);
     let transport = cam.ctl.transport_mut();
@@ -986,6 +1355,8 @@ fn stream_camera(
     let mut epoch = 0u32;
     let mut last_block_ids = Vec::new();
     let mut last_progress = Instant::now();
+    let mut last_host_ns = i64::MIN;
+    let mut master_done_seen: Option<Instant> = None;
     let n = (width * height) as usize;
     let mut resume: Option<(Resume, Vec<Vec<u8>>)> = None;
     let result = loop {
@@ -1005,6 +1376,9 @@ fn stream_camera(
                                 control.add(cam.ctl.counters);
                                 cam = fresh;
                                 asm.counters.reconnects += 1;
+                                clock_stats.0 += clock.latches;
+                                clock.latches = 0;
+                                clock.reset();
                             }
                             Err(e) => break Err(e),
                         }
@@ -1014,7 +1388,10 @@ fn stream_camera(
                         asm.counters.restarts += 1;
                     }
                 }
-                match cam.start(&opts.pixel_format, opts.max_transfer) {
+                let start = cam
+                    .configure(role, &opts.camera)
+                    .and_then(|()| cam.start(&opts.pixel_format, opts.max_transfer));
+                match start {
                     Ok((t2, w2, h2)) if t2 == t && (w2, h2) == (width, height) => break Ok(()),
                     Ok(_) => break Err(anyhow::anyhow!("{}: the stream layout changed", cam.identity.model)),
                     Err(e) if is_disconnected(&e) => how = Resume::Reconnect,
@@ -1027,9 +1404,13 @@ fn stream_camera(
             if let Err(e) = r {
                 break Err(e);
             }
-            let target = (epoch + 1).max(rig.epoch.load(Ordering::SeqCst));
-            rig.epoch.fetch_max(target, Ordering::SeqCst);
-            epoch = target;
+            if slave {
+                // Armed again: the master restarts so that the acquisition's frames come again.
+                rig.restart_master.store(true, Ordering::SeqCst);
+            }
+            latch(&mut cam, rig, &mut clock, &mut settings);
+            last_latch = Instant::now();
+            epoch += 1;
             last_block_ids.push(asm.last_block_id());
             asm.reset();
             pool.resize_with(queue, || vec![0u8; buf_len]);
@@ -1045,6 +1426,21 @@ fn stream_camera(
         if rig.stop.load(Ordering::SeqCst) {
             break Ok(());
         }
+        if !slave && opts.camera.sync == Sync::Trigger && rig.restart_master.swap(false, Ordering::SeqCst) {
+            resume = Some((Resume::Restart, Vec::new()));
+            continue;
+        }
+        if slave {
+            let done = rig.master_done.load(Ordering::SeqCst);
+            if done != 0 {
+                let seen = *master_done_seen.get_or_insert_with(Instant::now);
+                // The slave's frame of the master's last strobe may still be on its way (rendering,
+                // transfer); a strobe lost on the cable ends the wait after a grace period.
+                if last_host_ns >= done - 1 - rig.tolerance_ns || seen.max(last_progress).elapsed() > SLAVE_GRACE {
+                    break Ok(());
+                }
+            }
+        }
         if last_progress.elapsed() > opts.timeout {
             break Err(anyhow::anyhow!(
                 "{}: no frame for {:?} (counters {:?})",
@@ -1052,6 +1448,10 @@ fn stream_camera(
                 opts.timeout,
                 asm.counters
             ));
+        }
+        if last_latch.elapsed() > LATCH_INTERVAL {
+            latch(&mut cam, rig, &mut clock, &mut settings);
+            last_latch = Instant::now();
         }
         let transport = cam.ctl.transport_mut();
         let reap = match transport.stream_reap(Duration::from_millis(200)) {
@@ -1091,10 +1491,17 @@ fn stream_camera(
                             && pfnc::u16_from_mono(payload, i.pixel_format, width, height, i.padding_x, &mut px).is_ok()
                     });
                     if ok {
+                        let timestamp = info.map_or(0, |i| i.timestamp);
+                        let host_ns = clock
+                            .host_ns(timestamp)
+                            .unwrap_or_else(|| rig.t0.elapsed().as_nanos() as i64);
+                        last_host_ns = host_ns;
                         let f = Frame {
                             epoch,
                             block_id: leader.block_id,
-                            timestamp: info.map_or(0, |i| i.timestamp),
+                            timestamp,
+                            host_ns,
+                            settings,
                             width,
                             height,
                             pixels: px,
@@ -1135,30 +1542,18 @@ fn stream_camera(
             Err(TransportError::Disconnected) => {}
             Err(e) => break Err(e.into()),
         }
-        if ended.is_some_and(|b| b >= last_block) {
-            rig.finished[me].store(i64::from(epoch), Ordering::SeqCst);
-            let waited = Instant::now();
-            let behind = loop {
-                let r = rig.epoch.load(Ordering::SeqCst);
-                if r > epoch {
-                    break true;
-                }
-                if rig.finished.iter().all(|f| f.load(Ordering::SeqCst) == i64::from(r))
-                    || waited.elapsed() > opts.timeout
-                    || rig.stop.load(Ordering::SeqCst)
-                {
-                    break false;
-                }
-                std::thread::sleep(Duration::from_millis(5));
-            };
-            if !behind {
-                break Ok(());
+        if !slave && ended.is_some_and(|b| b >= last_block) {
+            if role == Role::Vis {
+                rig.master_done.store(last_host_ns.max(0) + 1, Ordering::SeqCst);
             }
-            resume = Some((Resume::Restart, Vec::new()));
+            break Ok(());
         }
     };
     cam.stop();
     control.add(cam.ctl.counters);
+    clock_stats.0 += clock.latches;
+    clock_stats.1 = clock_stats.1.max(clock.max_round_trip_ns);
+    clock_stats.2 = (clock.rate() - 1.0) * 1e6;
     result?;
     Ok(CameraStats {
         identity: cam.identity.clone(),
@@ -1171,6 +1566,11 @@ fn stream_camera(
         width,
         height,
         pixel_format: format.name().unwrap_or("?").to_string(),
+        clock: ClockStats {
+            latches: clock_stats.0,
+            drift_ppm: clock_stats.2,
+            max_latch_round_trip_us: clock_stats.1 as f64 / 1e3,
+        },
     })
 }
 
@@ -1215,23 +1615,31 @@ pub struct PairStats {
     pub nir: CameraStats,
     /// Pairs handed to the sink.
     pub delivered: u64,
-    /// Block ids that arrived from only one camera, or only in different epochs (never merged), in
-    /// arrival order.
+    /// Block ids of frames that found no partner close enough in time (never merged), in arrival order.
     pub unpaired_vis: Vec<u64>,
     pub unpaired_nir: Vec<u64>,
+    pub sync: SyncStats,
     pub seconds: f64,
 }
 
-/// Streams both cameras of `opts.source` and hands every VIS/NIR pair, matched by (epoch, block id),
-/// to `sink` on the calling thread, until `opts.frames` pairs per acquisition (block ids 1..=N) are
-/// through, the sink returns [`Flow::Stop`] or an error, or a camera fails. Then both cameras stop
-/// (AcquisitionStop, stream disabled, transfers cancelled).
+/// Frames of one camera kept waiting for a partner at most.
+const PAIRING_DEPTH: usize = 16;
+
+/// Streams both cameras of `opts.source` and hands every VIS/NIR pair to `sink` on the calling thread,
+/// until `opts.frames` frames of the master's acquisition (block ids 1..=N) are through, the sink
+/// returns [`Flow::Stop`] or an error, or a camera fails. Then both cameras stop (AcquisitionStop,
+/// stream disabled, transfers cancelled).
+///
+/// Both cameras are configured ([`CameraHandle::configure`]: with `--sync trigger` the VIS camera
+/// strobes the NIR camera's trigger input), the NIR camera is armed first, then the VIS camera
+/// starts. Each camera's timestamps are mapped to host time through its clock latches
+/// ([`ClockMap`]); a VIS frame and a NIR frame pair when they are the nearest in host time and at most
+/// half a frame period apart. A frame no partner came close to is released and listed as unpaired:
+/// frames are never merged by block id, so a missed trigger or a reconnect cannot shift the pairing.
 ///
 /// The camera threads never wait for the sink: a frame that finds the pairing channel full is dropped
 /// and counted (`dropped_by_consumer`). The sink borrows the pair; its pixel buffers go back to the
-/// cameras' pools when it returns (a sink that keeps a frame copies it). A frame whose partner can no
-/// longer come (the other camera is past its (epoch, block id)) is released at once and listed as
-/// unpaired.
+/// cameras' pools when it returns (a sink that keeps a frame copies it).
 pub fn acquire_pairs(opts: &AcquireOptions, mut sink: impl FnMut(&PairedFrame) -> Result<Flow>) -> Result<PairStats> {
     let source = Source::parse(&opts.source)?;
     if opts.frames == Some(0) {
@@ -1247,36 +1655,44 @@ pub fn acquire_pairs(opts: &AcquireOptions, mut sink: impl FnMut(&PairedFrame) -
             _ => eprintln!("specfuse-edge: ignoring camera {:?}", c.identity),
         }
     }
-    let (Some(vis), Some(nir)) = (vis, nir) else {
+    let (Some(mut vis), Some(mut nir)) = (vis, nir) else {
         bail!(
             "{}: need one VIS and one NIR camera (by model name or serial)",
             opts.source
         );
     };
+    // The slave is armed before the master's first strobe.
+    nir.configure(Role::Nir, &opts.camera)?;
+    vis.configure(Role::Vis, &opts.camera)?;
+    let period = vis.frame_period_ns().unwrap_or(33_333_333) as i64;
+    let nir_started = nir.start(&opts.pixel_format, opts.max_transfer)?;
+    let vis_started = vis.start(&opts.pixel_format, opts.max_transfer)?;
     let (vtx, vrx) = bounded::<Frame>(8);
     let (ntx, nrx) = bounded::<Frame>(8);
     let (vrec_tx, vrec_rx) = bounded::<Vec<u16>>(8);
     let (nrec_tx, nrec_rx) = bounded::<Vec<u16>>(8);
     let last = opts.frames.unwrap_or(u64::MAX);
-    let rig = Rig::new(vec![vis.identity.busid.clone(), nir.identity.busid.clone()]);
+    let mut rig = Rig::new(vec![vis.identity.busid.clone(), nir.identity.busid.clone()]);
+    rig.tolerance_ns = period / 2;
+    let tol = rig.tolerance_ns;
     let rig = &rig;
     // A camera that fails stops the other one too (it could never pair again).
-    let camera = |cam, tx, recycle, me| {
-        let r = stream_camera(cam, opts, last, tx, recycle, rig, me);
+    let camera = |cam, started, role, tx, recycle, me| {
+        let r = stream_camera(cam, started, role, opts, last, tx, recycle, rig, me);
         if r.is_err() {
             rig.stop.store(true, Ordering::SeqCst);
         }
         r
     };
     std::thread::scope(|s| -> Result<PairStats> {
-        let vh = s.spawn(move || camera(vis, vtx, vrec_rx, 0));
-        let nh = s.spawn(move || camera(nir, ntx, nrec_rx, 1));
+        let vh = s.spawn(move || camera(vis, vis_started, Role::Vis, vtx, vrec_rx, 0));
+        let nh = s.spawn(move || camera(nir, nir_started, Role::Nir, ntx, nrec_rx, 1));
         let recycle = [&vrec_tx, &nrec_tx];
-        // Keyed by (epoch, block id): a frame pairs only with the other camera's frame of the same
-        // connection epoch and block id, never across a reconnect. Each camera's keys only grow.
-        let mut pending: [BTreeMap<(u32, u64), Frame>; 2] = [BTreeMap::new(), BTreeMap::new()];
+        // Each camera's frames arrive in increasing host time.
+        let mut pending: [std::collections::VecDeque<Frame>; 2] = Default::default();
         let mut unpaired: [Vec<u64>; 2] = [Vec::new(), Vec::new()];
         let (mut open, mut delivered, mut stopped) = ([true, true], 0u64, false);
+        let mut skews = Vec::new();
         let mut sink_err = None;
         while open[0] || open[1] {
             let (me, m) = crossbeam_channel::select! {
@@ -1287,32 +1703,50 @@ pub fn acquire_pairs(opts: &AcquireOptions, mut sink: impl FnMut(&PairedFrame) -
                 open[me] = false;
                 continue;
             };
-            let key = (f.epoch, f.block_id);
-            // The other camera's frames before this key can no longer pair.
             let other = 1 - me;
-            while let Some(e) = pending[other].first_entry() {
-                if *e.key() >= key {
-                    break;
-                }
-                let old = e.remove();
-                unpaired[other].push(old.block_id);
-                let _ = recycle[other].try_send(old.pixels);
+            // The other camera's frames too early for this frame are too early for every later one.
+            while pending[other].front().is_some_and(|o| o.host_ns < f.host_ns - tol) {
+                let o = pending[other].pop_front().expect("checked");
+                unpaired[other].push(o.block_id);
+                let _ = recycle[other].try_send(o.pixels);
             }
-            let Some(partner) = pending[other].remove(&key) else {
-                pending[me].insert(key, f);
+            let nearest = pending[other]
+                .iter()
+                .enumerate()
+                .min_by_key(|(_, o)| (o.host_ns - f.host_ns).abs())
+                .filter(|(_, o)| (o.host_ns - f.host_ns).abs() <= tol)
+                .map(|(i, _)| i);
+            let Some(i) = nearest else {
+                pending[me].push_back(f);
+                if pending[me].len() > PAIRING_DEPTH {
+                    let old = pending[me].pop_front().expect("non-empty");
+                    unpaired[me].push(old.block_id);
+                    let _ = recycle[me].try_send(old.pixels);
+                }
                 continue;
             };
+            for o in pending[other].drain(..i).collect::<Vec<_>>() {
+                unpaired[other].push(o.block_id);
+                let _ = recycle[other].try_send(o.pixels);
+            }
+            let partner = pending[other].pop_front().expect("index i is now first");
             let (v, n) = if me == 0 { (f, partner) } else { (partner, f) };
-            let id = key.1;
+            let id = v.block_id;
             if (1..=last).contains(&id) && !stopped {
+                skews.push(n.host_ns - v.host_ns);
                 let p = PairedFrame {
                     seq: delivered,
                     pair: Pair {
                         frame: id - 1,
-                        epoch: key.0,
+                        epoch: v.epoch,
                         block_id: id,
+                        nir_block_id: n.block_id,
+                        nir_epoch: n.epoch,
                         vis_timestamp: v.timestamp,
                         nir_timestamp: n.timestamp,
+                        skew_ns: n.host_ns - v.host_ns,
+                        vis_settings: v.settings,
+                        nir_settings: n.settings,
                     },
                     vis: v,
                     nir: n,
@@ -1347,7 +1781,7 @@ pub fn acquire_pairs(opts: &AcquireOptions, mut sink: impl FnMut(&PairedFrame) -
         }
         let (vs, ns) = (vs?, ns?);
         for (u, p) in unpaired.iter_mut().zip(&pending) {
-            u.extend(p.keys().map(|k| k.1));
+            u.extend(p.iter().map(|f| f.block_id));
         }
         let [unpaired_vis, unpaired_nir] = unpaired;
         Ok(PairStats {
@@ -1356,6 +1790,7 @@ pub fn acquire_pairs(opts: &AcquireOptions, mut sink: impl FnMut(&PairedFrame) -
             delivered,
             unpaired_vis,
             unpaired_nir,
+            sync: SyncStats::of(opts.camera.sync, tol, &skews),
             seconds: t0.elapsed().as_secs_f64(),
         })
     })
@@ -1374,11 +1809,16 @@ pub fn acquire(opts: &AcquireOptions, out: &Path, run_files: Option<&Path>) -> R
     }
     // By frame: a frame acquired again after a reconnect is written again (same bytes), listed once.
     let mut pairs = BTreeMap::new();
+    // Host times are ns since the rig started, about now.
+    let started = std::time::SystemTime::now();
     let s = acquire_pairs(opts, |p| {
         let dir = hil_sim::output::frame_dir(out, p.pair.frame);
         std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
         write_raw(&dir.join("vis_raw.pgm"), &p.vis)?;
         write_raw(&dir.join("nir_raw.pgm"), &p.nir)?;
+        for (name, f) in [("vis_raw.pgm", &p.vis), ("nir_raw.pgm", &p.nir)] {
+            write_sidecar(&dir.join(name), f, started)?;
+        }
         pairs.insert(p.pair.frame, p.pair.clone());
         Ok(Flow::Continue)
     })?;
@@ -1390,11 +1830,62 @@ pub fn acquire(opts: &AcquireOptions, out: &Path, run_files: Option<&Path>) -> R
         pairs: pairs.into_values().collect(),
         unpaired_vis: s.unpaired_vis,
         unpaired_nir: s.unpaired_nir,
+        sync: s.sync,
         seconds: s.seconds,
     };
     let json = serde_json::to_string_pretty(&stats)?;
     specfuse_proto::files::write_atomic(&out.join("stats.json"), json.as_bytes())?;
     Ok(stats)
+}
+
+/// Writes the frame's metadata sidecar (`specfuse_core::reference`: exposure, gain and temperature as
+/// the camera reported them, the exposure start in UTC) beside `image`, when the camera reported all
+/// three settings. The sensor id is left empty: a camera does not know its sensor file.
+fn write_sidecar(image: &Path, f: &Frame, started: std::time::SystemTime) -> Result<()> {
+    let FrameSettings {
+        exposure_us: Some(exposure_us),
+        gain_db: Some(gain_db),
+        temperature_c: Some(sensor_temperature_c),
+    } = f.settings
+    else {
+        return Ok(());
+    };
+    let at = started + Duration::from_nanos(f.host_ns.max(0) as u64);
+    let meta = specfuse_core::reference::FrameMeta {
+        sensor_id: String::new(),
+        exposure_us,
+        gain_db,
+        sensor_temperature_c,
+        frames_averaged: 1,
+        timestamp: rfc3339_utc(at),
+    };
+    let path = specfuse_core::reference::sidecar_path(image);
+    specfuse_proto::files::write_atomic(&path, meta.to_toml().as_bytes())
+        .with_context(|| format!("writing {}", path.display()))
+}
+
+/// `t` as an RFC 3339 UTC time with milliseconds (proleptic Gregorian calendar).
+pub fn rfc3339_utc(t: std::time::SystemTime) -> String {
+    let d = t.duration_since(std::time::UNIX_EPOCH).unwrap_or_default();
+    let secs = d.as_secs() as i64;
+    let (days, rem) = (secs.div_euclid(86_400), secs.rem_euclid(86_400));
+    // Civil date from days since 1970-01-01 (H. Hinnant's algorithm).
+    let z = days + 719_468;
+    let era = z.div_euclid(146_097);
+    let doe = z.rem_euclid(146_097);
+    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
+    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
+    let mp = (5 * doy + 2) / 153;
+    let day = doy - (153 * mp + 2) / 5 + 1;
+    let month = if mp < 10 { mp + 3 } else { mp - 9 };
+    let year = yoe + era * 400 + i64::from(month <= 2);
+    format!(
+        "{year:04}-{month:02}-{day:02}T{:02}:{:02}:{:02}.{:03}Z",
+        rem / 3600,
+        rem % 3600 / 60,
+        rem % 60,
+        d.subsec_millis()
+    )
 }
 
 fn write_raw(path: &Path, f: &Frame) -> Result<()> {
@@ -1405,6 +1896,38 @@ fn write_raw(path: &Path, f: &Frame) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn rfc3339_of_known_instants() {
+        let at = |s: u64, ms: u64| std::time::UNIX_EPOCH + Duration::from_millis(s * 1000 + ms);
+        assert_eq!(rfc3339_utc(at(0, 0)), "1970-01-01T00:00:00.000Z");
+        // `date -u -d @951782400` = Tue Feb 29 00:00:00 UTC 2000 (a leap day of a century leap year).
+        assert_eq!(rfc3339_utc(at(951_782_400, 5)), "2000-02-29T00:00:00.005Z");
+        // `date -u -d @1797292799` = 2026-12-14T23:59:59Z.
+        assert_eq!(rfc3339_utc(at(1_797_292_799, 999)), "2026-12-14T23:59:59.999Z");
+    }
+
+    #[test]
+    fn clock_map_follows_offset_and_rate() {
+        let mut m = ClockMap::default();
+        assert_eq!(m.host_ns(5), None);
+        let s = |host_ns: i64, device: u64| ClockSample {
+            host_ns,
+            device,
+            round_trip_ns: 100,
+        };
+        m.add(s(1_000, 7_000_000_000));
+        assert_eq!(m.host_ns(7_000_000_500), Some(1_500));
+        // A device clock 100 ppm fast, seen 2 s later: the baseline is too short for a rate.
+        m.add(s(2_000_001_000, 7_000_000_000 + 2_000_200_000));
+        assert_eq!(m.rate(), 1.0);
+        assert_eq!(m.host_ns(7_000_000_000 + 2_000_200_000 + 1_000), Some(2_000_002_000));
+        // 20 s later.
+        m.add(s(20_000_001_000, 7_000_000_000 + 20_002_000_000));
+        assert!((m.rate() - 1.0001).abs() < 1e-12, "{}", m.rate());
+        let h = m.host_ns(7_000_000_000 + 20_002_000_000 + 1_000_100).unwrap();
+        assert!((h - 20_001_001_000).abs() <= 1, "{h}");
+    }
 
     #[test]
     fn sources_parse() {

@@ -190,6 +190,7 @@ fn acquire_under_faults_counts_them_and_stays_bit_exact() {
             frames_per_acquisition: None,
             faults: specs.iter().map(|s| hil_sim::serve::parse_fault(s).unwrap()).collect(),
             seed,
+            ..Default::default()
         },
     )
     .unwrap();
@@ -333,23 +334,23 @@ fn acquire_from_a_separate_hil_sim_process() {
     );
 }
 
-#[test]
-fn one_camera_unplugged_mid_stream_both_reacquire_and_pair() {
-    let seed = 9;
+/// Unplugs `unplugged` once frame 0 is written; the acquisition still delivers frames 0..N of one
+/// master acquisition, bit-exact.
+fn unplugged_mid_stream(unplugged: Camera, seed: u64) {
     let frames = 4u64;
     let served =
         hil_sim::serve::start(simulator(seed), "127.0.0.1:0", &hil_sim::serve::ServeOptions::default()).unwrap();
-    let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("acquire_unplug");
+    let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("acquire_unplug_{unplugged:?}"));
     let _ = std::fs::remove_dir_all(&out);
     std::thread::scope(|s| {
         s.spawn(|| {
-            // Unplug VIS once frame 0 is written.
+            // Unplug once frame 0 is written.
             let first = hil_sim::output::frame_dir(&out, 0).join("nir_raw.pgm");
             let t0 = std::time::Instant::now();
             while !first.exists() && t0.elapsed() < std::time::Duration::from_secs(30) {
                 std::thread::sleep(std::time::Duration::from_millis(5));
             }
-            served.unplug(Camera::Vis, std::time::Duration::from_millis(500));
+            served.unplug(unplugged, std::time::Duration::from_millis(500));
         });
         edge(&[
             "acquire",
@@ -365,9 +366,32 @@ fn one_camera_unplugged_mid_stream_both_reacquire_and_pair() {
     });
     served.stop();
     let stats: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("stats.json")).unwrap()).unwrap();
-    assert_eq!(stats["vis"]["counters"]["reconnects"], 1, "{stats:#}");
-    assert_eq!(stats["nir"]["counters"]["reconnects"], 0, "{stats:#}");
-    assert_eq!(stats["nir"]["counters"]["restarts"], 1, "{stats:#}");
+    let (master, slave) = (&stats["vis"]["counters"], &stats["nir"]["counters"]);
+    if unplugged == Camera::Vis {
+        // The master came back and started again at frame 0; the slave stayed armed.
+        assert_eq!(
+            (master["reconnects"].as_u64(), master["restarts"].as_u64()),
+            (Some(1), Some(0)),
+            "{stats:#}"
+        );
+        assert_eq!(
+            (slave["reconnects"].as_u64(), slave["restarts"].as_u64()),
+            (Some(0), Some(0)),
+            "{stats:#}"
+        );
+    } else {
+        // The slave came back armed and had the master start again at frame 0.
+        assert_eq!(
+            (master["reconnects"].as_u64(), master["restarts"].as_u64()),
+            (Some(0), Some(1)),
+            "{stats:#}"
+        );
+        assert_eq!(
+            (slave["reconnects"].as_u64(), slave["restarts"].as_u64()),
+            (Some(1), Some(0)),
+            "{stats:#}"
+        );
+    }
     let pairs = stats["pairs"].as_array().unwrap();
     assert_eq!(pairs.len() as u64, frames, "{stats:#}");
     assert!(pairs.iter().all(|p| p["epoch"] == 1), "{stats:#}");
@@ -380,4 +404,89 @@ fn one_camera_unplugged_mid_stream_both_reacquire_and_pair() {
             assert!(got == want, "frame {k} {name} differs from render");
         }
     }
+}
+
+#[test]
+fn master_unplugged_mid_stream_reacquires_and_pairs() {
+    unplugged_mid_stream(Camera::Vis, 9);
+}
+
+#[test]
+fn slave_unplugged_mid_stream_reacquires_and_pairs() {
+    unplugged_mid_stream(Camera::Nir, 10);
+}
+
+/// A strobe lost on the cable: the NIR camera misses that frame, its block ids fall one behind the
+/// VIS camera's, and pairing by time (not block id) still gives bit-exact pairs; the measured skew is
+/// the simulator's trigger latency.
+#[test]
+fn lost_strobe_shifts_block_ids_and_pairing_follows_time() {
+    let seed = 21;
+    let frames = 5u64;
+    let sync = hil_sim::serve::SyncOptions {
+        trigger_latency_ns: 3_000_000,
+        trigger_jitter_ns: 300_000,
+        ..Default::default()
+    };
+    let served = hil_sim::serve::start(
+        simulator(seed),
+        "127.0.0.1:0",
+        &hil_sim::serve::ServeOptions {
+            faults: vec![hil_sim::serve::parse_fault("lose-strobe:at=block2").unwrap()],
+            seed,
+            sync,
+            ..Default::default()
+        },
+    )
+    .unwrap();
+    let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("acquire_lost_strobe");
+    let _ = std::fs::remove_dir_all(&out);
+    edge(&[
+        "acquire",
+        "--source",
+        &format!("usbip://{}", served.addr()),
+        "--frames",
+        &frames.to_string(),
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    let vis_lines = served.trigger_counters(Camera::Vis);
+    let nir_lines = served.trigger_counters(Camera::Nir);
+    served.stop();
+    let stats: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("stats.json")).unwrap()).unwrap();
+    assert_eq!(vis_lines.strobes_lost, 1, "{vis_lines:?}");
+    assert!(nir_lines.accepted >= frames - 1, "{nir_lines:?}");
+    let pairs = stats["pairs"].as_array().unwrap();
+    let frames_paired: Vec<u64> = pairs.iter().map(|p| p["frame"].as_u64().unwrap()).collect();
+    assert_eq!(frames_paired, vec![0, 2, 3, 4], "{stats:#}");
+    assert_eq!(stats["unpaired_vis"], serde_json::json!([2]), "{stats:#}");
+    for p in pairs {
+        let (v, n) = (p["block_id"].as_u64().unwrap(), p["nir_block_id"].as_u64().unwrap());
+        assert_eq!(n, if v >= 3 { v - 1 } else { v }, "{p}");
+    }
+    let reference = simulator(seed);
+    for &k in &frames_paired {
+        for (c, name) in [(Camera::Vis, "vis"), (Camera::Nir, "nir")] {
+            let f = reference.raw_frame(c, k);
+            let want = specfuse_proto::files::encode_pgm(f.width, f.height, 1023, &f.data);
+            let got = std::fs::read(hil_sim::output::frame_dir(&out, k).join(format!("{name}_raw.pgm"))).unwrap();
+            assert!(got == want, "frame {k} {name} differs from render");
+        }
+        // The frame's sidecar carries the camera's settings.
+        let meta = specfuse_core::reference::FrameMeta::from_toml(
+            &std::fs::read_to_string(hil_sim::output::frame_dir(&out, k).join("nir_raw.toml")).unwrap(),
+        )
+        .unwrap();
+        assert_eq!((meta.exposure_us, meta.gain_db), (10_000.0, 0.0));
+        assert!((35.0..36.0).contains(&meta.sensor_temperature_c), "{meta:?}");
+    }
+    // Skew = latency + jitter + the latches' errors (each at most half its round trip).
+    let s = &stats["sync"];
+    let rtt = stats["vis"]["clock"]["max_latch_round_trip_us"].as_f64().unwrap()
+        + stats["nir"]["clock"]["max_latch_round_trip_us"].as_f64().unwrap();
+    let mean = s["skew_mean_us"].as_f64().unwrap();
+    assert!(
+        (mean - 3000.0).abs() < rtt / 2.0 + 4.0 * 300.0,
+        "{s} (latch round trips {rtt} us)"
+    );
 }

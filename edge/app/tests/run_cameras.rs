@@ -212,6 +212,7 @@ fn run_over_usbip_streams_what_process_computes() {
         "--out",
         processed.to_str().unwrap(),
     ]);
+    let mut last_vis_ts = None;
     for k in 0..FRAMES {
         let file = |dir: &Path, suffix: &str| dir.join(format!("frame_{k:06}{suffix}"));
         let mask = read_pgm(&file(&rec, "_mask.pgm")).unwrap();
@@ -244,16 +245,26 @@ fn run_over_usbip_streams_what_process_computes() {
             .filter(|(a, b)| a.to_bits() != b.to_bits() && !(a.is_nan() && b.is_nan()))
             .count();
         assert_eq!(differ, 0, "frame {k}: {differ} cube samples differ from process's");
-        // Frame ids are the block ids (k + 1), timestamps the cameras' (hil-sim: VIS k x 33.3 ms,
-        // NIR 250 us later).
+        // Frame ids are the block ids (k + 1), timestamps the cameras': hil-sim's default clocks are
+        // VIS 0 + 12 ppm and NIR 3600 s - 30 ppm of its world clock, and the NIR frame starts 15 us
+        // (jitter 2 us) after the VIS strobe.
         let hdr = std::fs::read_to_string(file(&rec, ".hdr")).unwrap();
-        let ts = k * hil_sim::serve::FRAME_PERIOD_NS;
-        let ids = format!(
-            "VIS frame {} at {ts} ns; NIR frame {} at {} ns",
-            k + 1,
-            k + 1,
-            ts + 250_000
+        let (vis_id, vis_ts, nir_id, nir_ts) = frame_ids(&hdr).unwrap_or_else(|| panic!("frame {k}: no ids in\n{hdr}"));
+        assert_eq!((vis_id, nir_id), (k + 1, k + 1), "frame {k}: {hdr}");
+        let world = vis_ts as f64 / (1.0 + 12e-6);
+        let want_nir = 3_600e9 + (world + 15_000.0) * (1.0 - 30e-6);
+        assert!(
+            (nir_ts as f64 - want_nir).abs() < 12_000.0,
+            "frame {k}: NIR at {nir_ts} ns, the trigger model says {want_nir:.0}"
         );
+        if let Some(prev) = last_vis_ts.replace(vis_ts) {
+            assert!(
+                vis_ts >= prev + 33_000_000,
+                "frame {k}: VIS {vis_ts} ns only {} ns after the last",
+                vis_ts - prev
+            );
+        }
+        let ids = format!("VIS frame {vis_id} at {vis_ts} ns");
         assert!(hdr.contains(&ids), "frame {k}: {ids:?} not in\n{hdr}");
     }
     assert!(!file_exists(&rec, FRAMES), "more frames than asked for");
@@ -262,4 +273,13 @@ fn run_over_usbip_streams_what_process_computes() {
 
 fn file_exists(dir: &Path, k: u64) -> bool {
     dir.join(format!("frame_{k:06}.hdr")).exists()
+}
+
+/// (VIS frame id, VIS ns, NIR frame id, NIR ns) from a recording header's
+/// "VIS frame A at T ns; NIR frame B at U ns".
+fn frame_ids(hdr: &str) -> Option<(u64, u64, u64, u64)> {
+    let at = hdr.find("VIS frame ")?;
+    let w: Vec<&str> = hdr[at..].split_whitespace().take(11).collect();
+    let n = |i: usize| w.get(i)?.trim_end_matches(';').parse().ok();
+    Some((n(2)?, n(4)?, n(8)?, n(10)?))
 }

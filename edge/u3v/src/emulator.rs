@@ -5,6 +5,7 @@
 //! This is the device side the simulator (hil-sim) builds on; the host code talks to it through the
 //! same [`Transport`] trait as to a real camera.
 
+use alloc::boxed::Box;
 use alloc::collections::VecDeque;
 use alloc::string::String;
 use alloc::vec;
@@ -169,12 +170,38 @@ pub struct EmulatorCounters {
     pub injected_pending_acks: u64,
 }
 
+/// What a [`WriteHook`] decided about a WRITEMEM.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum HookAction {
+    /// Store the bytes in the register map as usual (write protection applies).
+    Write,
+    /// The hook did everything (e.g. a command register that latches a value elsewhere): store nothing.
+    Done,
+}
+
+/// Device-side semantics of register writes (features whose effect must be visible to the very next
+/// command: a timestamp latch, a selector, a range check). Called with the register map, the address
+/// and the bytes of every WRITEMEM before they are stored; an `Err(status)` is the acknowledge's status
+/// and nothing is stored.
+pub struct WriteHook(pub Box<WriteFn>);
+
+/// The function of a [`WriteHook`]: register map, address, bytes.
+pub type WriteFn = dyn FnMut(&mut RegisterMap, u64, &[u8]) -> Result<HookAction, Status> + Send;
+
+impl core::fmt::Debug for WriteHook {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.write_str("WriteHook(..)")
+    }
+}
+
 /// An emulated U3V device.
 #[derive(Debug)]
 pub struct EmulatedDevice {
     pub registers: RegisterMap,
     pub faults: Faults,
     pub counters: EmulatorCounters,
+    /// Device-side semantics of writes (None: plain memory).
+    pub write_hook: Option<WriteHook>,
     acks: VecDeque<Vec<u8>>,
     queued: VecDeque<Vec<u8>>,
     device_transfers: VecDeque<Vec<u8>>,
@@ -299,6 +326,7 @@ impl EmulatedDevice {
             acks: VecDeque::new(),
             queued: VecDeque::new(),
             device_transfers: VecDeque::new(),
+            write_hook: None,
         })
     }
 
@@ -333,7 +361,7 @@ impl EmulatedDevice {
         }
         match cmd.command {
             Command::ReadMem { .. } => status_ack(Status::SUCCESS, Ack::ReadMem { data: &[] }),
-            Command::WriteMem { address, data } => match self.registers.write(address, data) {
+            Command::WriteMem { address, data } => match self.write(address, data) {
                 Ok(()) => status_ack(
                     Status::SUCCESS,
                     Ack::WriteMem {
@@ -342,6 +370,17 @@ impl EmulatedDevice {
                 ),
                 Err(s) => status_ack(s, Ack::WriteMem { bytes_written: Some(0) }),
             },
+        }
+    }
+
+    fn write(&mut self, address: u64, data: &[u8]) -> Result<(), Status> {
+        let action = match self.write_hook.as_mut() {
+            Some(WriteHook(hook)) => hook(&mut self.registers, address, data)?,
+            None => HookAction::Write,
+        };
+        match action {
+            HookAction::Write => self.registers.write(address, data),
+            HookAction::Done => Ok(()),
         }
     }
 
