@@ -1,5 +1,7 @@
 //! The wire layer's one error type.
 
+use alloc::string::String;
+
 /// Why bytes could not be decoded or a value could not be encoded.
 ///
 /// `what` names the structure being read or written (for example `"GenCP command"`), `field` the field, so
@@ -60,6 +62,28 @@ pub enum Error {
     /// {what}: {field} is not valid UTF-8
     #[error("{what}: {field} is not valid UTF-8")]
     BadString { what: &'static str, field: &'static str },
+
+    /// GenICam ZIP: {why} (the archive as a whole: no end of central directory record, ZIP64, no XML entry, ...)
+    #[error("GenICam ZIP: {why}")]
+    Zip { why: &'static str },
+
+    /// GenICam ZIP: entry {entry:?}: {why}
+    #[error("GenICam ZIP: entry {entry:?}: {why}")]
+    ZipEntry { entry: String, why: &'static str },
+
+    /// GenICam ZIP: entry {entry:?} uses compression method {method}; only 0 (stored) and 8 (deflate) are read
+    #[error("GenICam ZIP: entry {entry:?} uses compression method {method}; only 0 (stored) and 8 (deflate) are read")]
+    ZipMethod { entry: String, method: u16 },
+
+    /// GenICam ZIP: CRC mismatch in entry {entry:?}: the directory says {expected:#010x}, the data has {found:#010x}
+    #[error(
+        "GenICam ZIP: CRC mismatch in entry {entry:?}: the directory says {expected:#010x}, the data has {found:#010x}"
+    )]
+    ZipCrc { entry: String, expected: u32, found: u32 },
+
+    /// GenICam ZIP: several *.xml entries ({first:?}, {second:?}, ...); expected exactly one
+    #[error("GenICam ZIP: several *.xml entries ({first:?}, {second:?}); expected exactly one")]
+    ZipSeveralXml { first: String, second: String },
 
     /// pixel format {0:#010x} is not one this crate can unpack
     #[error(

@@ -9,7 +9,10 @@ mod bytes;
 pub mod descriptors;
 pub mod emulator;
 mod error;
+#[doc(hidden)]
+pub mod fuzzing;
 pub mod gencp;
+pub mod genicam_file;
 pub mod manifest;
 pub mod pfnc;
 pub mod registers;

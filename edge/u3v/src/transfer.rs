@@ -22,9 +22,13 @@ use crate::Error;
 
 const WHAT: &str = "payload transfer sizing";
 
-/// `x` rounded up to a multiple of `alignment` (a power of two), or `None` on overflow.
+/// `x` rounded up to a multiple of `alignment` (a power of two), or `None` on overflow or for an
+/// alignment of 0.
 pub const fn align_up(x: u64, alignment: u32) -> Option<u64> {
     let a = alignment as u64;
+    if a == 0 {
+        return None;
+    }
     match x.checked_add(a - 1) {
         Some(v) => Some(v / a * a),
         None => None,
