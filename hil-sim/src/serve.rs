@@ -16,8 +16,14 @@
 //!   about two blocks per camera are in memory.
 //! - With `frames_per_acquisition` set, the acquisition ends by itself after that many blocks.
 //!
-//! Virtual clock: block `k` has timestamp `offset + k * 33_333_333` ns (30 frames/s); VIS offset 0, NIR
-//! offset 250 µs (a fixed per-device offset; drift and trigger latency are not modelled yet).
+//! Timing ([`SyncOptions`]): one world clock (the simulator's start) for both cameras; each device
+//! clock has its own offset and drift, and a block's timestamp is the device clock at the start of its
+//! exposure. Free running, a frame starts every `max(1 / AcquisitionFrameRate, exposure + readout)`
+//! (paced in real time; later if the host has no room for it); triggered (`TriggerMode On`), at the
+//! trigger, and triggers while the sensor is busy are missed. Each camera's Line1, as an
+//! ExposureActive output, is wired to the other's Line0 through a cable with latency and Gaussian
+//! jitter; a triggered camera renders the scene frame of the strobe that started it. See
+//! [`crate::sfnc`] for the features and [`TriggerCounters`] for what the lines saw.
 //!
 //! Faults ([`FaultSpec`], `--fault SPEC`, repeatable; [`parse_fault`] documents the syntax) apply to both
 //! cameras, each with its own random stream seeded by `ServeOptions::seed` and the camera. Stream faults
@@ -273,8 +279,17 @@ pub fn emulated_camera(
         serial_number: format!("SIM-{tag}-{}", cal.sensor_id).chars().take(63).collect(),
         user_defined_name: tag.into(),
     };
-    let mut d = EmulatedDevice::new(&id, genicam_xml(c).into_bytes(), FileType::UncompressedXml)
-        .context("building the emulated camera")?;
+    // The VIS camera offers its GenICam XML raw, the NIR camera zipped (as many real cameras do), so
+    // every acquisition reads both kinds of manifest entry.
+    let xml = genicam_xml(c).into_bytes();
+    let (file, file_type) = match c {
+        Camera::Vis => (xml, FileType::UncompressedXml),
+        Camera::Nir => (
+            specfuse_u3v::genicam_file::zip_genicam(&format!("{}.xml", model_name(c).replace(' ', "_")), &xml),
+            FileType::Zip,
+        ),
+    };
+    let mut d = EmulatedDevice::new(&id, file, file_type).context("building the emulated camera")?;
     let (w, h) = size_of(sim, c);
     let factory = sfnc::factory_block(w, h, frame_rate_hz);
     d.registers

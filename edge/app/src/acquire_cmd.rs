@@ -13,16 +13,20 @@
 //! stream and start the acquisition. A thread per camera keeps `queue` bulk transfers in flight on a
 //! fixed pool of buffers, assembles leader / payload / trailer into frames ([`Assembler`]) and sends
 //! finished frames to the pairing without ever blocking (a full channel drops the frame, counted).
-//! [`acquire_pairs`] pairs VIS and NIR by (epoch, block id) (block `k + 1` is frame `k`) and hands
-//! each pair to a sink: `acquire` writes `OUT/frame_NNNNNN/{vis,nir}_raw.pgm` (16-bit, maxval 1023)
-//! and `OUT/stats.json`; `run` (`crate::live`) hands them to the pipeline.
+//! Before streaming, [`CameraHandle::configure`] sets the rig up through SFNC features (exposure, gain,
+//! frame rate; with `--sync trigger` the VIS camera's Line1 strobes the NIR camera's Line0 trigger),
+//! the NIR camera is armed, then the VIS camera starts. Each camera's clock is latched
+//! ([`ClockMap`]) so that [`acquire_pairs`] pairs VIS and NIR frames by host time (nearest, within
+//! half a frame period) and hands each pair to a sink: `acquire` writes
+//! `OUT/frame_NNNNNN/{vis,nir}_raw.pgm` (16-bit, maxval 1023) with metadata sidecars and
+//! `OUT/stats.json`; `run` (`crate::live`) hands them to the pipeline.
 //!
 //! Recovery, per camera (counters in [`StreamCounters`] and [`ControlStats`]): the assembler resyncs on
 //! missing / duplicate leaders, short payloads and bad trailers; a stall is counted once and cleared
 //! with CLEAR_FEATURE(ENDPOINT_HALT); GenCP BUSY is retried and PENDING_ACKs followed; an unplug
-//! re-opens the same serial and restarts the acquisition in a new epoch ([`Rig`]): frames pair only
-//! within one epoch, and a camera left in an older epoch acquires again in the new one, so pairs are
-//! never merged across a reconnect. Unpaired block ids are listed in stats.json.
+//! re-opens the same serial, configures and restarts the camera in a new epoch ([`Rig`]: a slave back
+//! from an unplug has the master restart). Frames no partner came close to in time are listed in
+//! stats.json as unpaired, never merged.
 //!
 //! Run files (sensor XMLs, calibration, references): `--run-files DIR` copies them from a
 //! `hil-sim render --frames 0` output (or any recording folder) into OUT, so OUT reads like a
@@ -36,6 +40,7 @@ use std::time::{Duration, Instant};
 use anyhow::{bail, Context, Result};
 use crossbeam_channel::{bounded, Receiver, Sender, TrySendError};
 use serde::Serialize;
+use specfuse_u3v::genicam_file;
 use specfuse_u3v::manifest::{self, FileType};
 use specfuse_u3v::pfnc::{self, PixelFormat};
 use specfuse_u3v::registers::{abrm, decode_string, sbrm, sirm, Register};
@@ -662,15 +667,16 @@ impl CameraHandle {
         let mut tb = vec![0u8; manifest::table_len(count.min(16))?];
         ctl.read_mem(table, &mut tb).context("reading the manifest")?;
         let entries = manifest::decode_table(&tb)?;
-        let entry = entries
+        // The raw XML if the device offers it, else its ZIP.
+        let entry = [FileType::UncompressedXml, FileType::Zip]
             .iter()
-            .find(|e| e.file_type() == Ok(FileType::UncompressedXml))
-            .with_context(|| {
-                format!("{busid}: the manifest has no uncompressed GenICam XML (ZIP is not supported yet)")
-            })?;
-        let mut xml = vec![0u8; usize::try_from(entry.size).context("GenICam file size")?.min(16 << 20)];
-        ctl.read_mem(entry.address, &mut xml)
-            .context("reading the GenICam XML")?;
+            .find_map(|t| entries.iter().find(|e| e.file_type() == Ok(*t)))
+            .with_context(|| format!("{busid}: the manifest has no GenICam file (raw XML or ZIP)"))?;
+        let mut file = vec![0u8; usize::try_from(entry.size).context("GenICam file size")?.min(16 << 20)];
+        ctl.read_mem(entry.address, &mut file)
+            .context("reading the GenICam file")?;
+        let xml = genicam_file::genicam_xml(entry.file_type()?, &file)
+            .with_context(|| format!("{busid}: the device's GenICam file"))?;
         let features = Features::parse(&String::from_utf8_lossy(&xml))?;
         Ok(Self {
             identity,
@@ -992,8 +998,8 @@ pub struct StreamArgs {
     #[arg(long)]
     pub gain_db: Option<f64>,
     /// AcquisitionFrameRate of the master (VIS) camera, frames/s (default: as it is).
-    #[arg(long)]
-    pub fps: Option<f64>,
+    #[arg(long = "camera-fps")]
+    pub camera_fps: Option<f64>,
     /// trigger: the VIS camera strobes the NIR camera's trigger input (Line1 -> Line0, the rig's
     /// cable); free: both free-run (rigs without the cable; pairs are the nearest frames in time).
     #[arg(long, value_enum, default_value = "trigger")]
@@ -1043,7 +1049,7 @@ impl StreamArgs {
             camera: CameraSettings {
                 exposure_us: self.exposure_us,
                 gain_db: self.gain_db,
-                frame_rate_hz: self.fps,
+                frame_rate_hz: self.camera_fps,
                 sync: self.sync,
             },
         }
@@ -1357,6 +1363,8 @@ fn stream_camera(
     let mut last_progress = Instant::now();
     let mut last_host_ns = i64::MIN;
     let mut master_done_seen: Option<Instant> = None;
+    // (first frame's arrival, frames, stream start): the slave's pace.
+    let mut frame_arrivals: (Option<Instant>, u32, Instant) = (None, 0, Instant::now());
     let n = (width * height) as usize;
     let mut resume: Option<(Resume, Vec<Vec<u8>>)> = None;
     let result = loop {
@@ -1436,7 +1444,14 @@ fn stream_camera(
                 let seen = *master_done_seen.get_or_insert_with(Instant::now);
                 // The slave's frame of the master's last strobe may still be on its way (rendering,
                 // transfer); a strobe lost on the cable ends the wait after a grace period.
-                if last_host_ns >= done - 1 - rig.tolerance_ns || seen.max(last_progress).elapsed() > SLAVE_GRACE {
+                // Frames come as fast as the emulator or camera delivers them: wait three of the
+                // slave's own frame intervals, at least SLAVE_GRACE, at most the stall timeout.
+                let interval = match frame_arrivals {
+                    (Some(first), n, _) if n >= 2 => first.elapsed() / (n - 1),
+                    (_, _, since) => since.elapsed(),
+                };
+                let grace = (3 * interval).clamp(SLAVE_GRACE, opts.timeout.max(SLAVE_GRACE));
+                if last_host_ns >= done - 1 - rig.tolerance_ns || seen.max(last_progress).elapsed() > grace {
                     break Ok(());
                 }
             }
@@ -1496,6 +1511,8 @@ fn stream_camera(
                             .host_ns(timestamp)
                             .unwrap_or_else(|| rig.t0.elapsed().as_nanos() as i64);
                         last_host_ns = host_ns;
+                        frame_arrivals.0.get_or_insert_with(Instant::now);
+                        frame_arrivals.1 += 1;
                         let f = Frame {
                             epoch,
                             block_id: leader.block_id,
