@@ -65,10 +65,14 @@ fn is_zero(v: &f64) -> bool {
 /// Reference wavelength of [`BoardSpec::chromatic_focal_per_nm`], nm.
 pub const CHROMATIC_REFERENCE_NM: f64 = 550.0;
 
-/// Per band of `sensor` the focal-length scale of the scene's lens (all 1 without
-/// chromatic aberration, or for scenes other than the checkerboard).
+/// Per band of `sensor` the focal-length scale of the scene's lens (all 1 without chromatic
+/// aberration: `Scene::chromatic_focal_per_nm`, else the board's).
 pub fn focal_scales(scene: &Scene, sensor: &SensorCalibration) -> Vec<f64> {
-    let k = scene.board.as_ref().map_or(0.0, |b| b.chromatic_focal_per_nm);
+    let k = if scene.chromatic_focal_per_nm != 0.0 {
+        scene.chromatic_focal_per_nm
+    } else {
+        scene.board.as_ref().map_or(0.0, |b| b.chromatic_focal_per_nm)
+    };
     sensor
         .band_centres()
         .iter()

@@ -90,6 +90,8 @@ pub fn calibration_of(vis: &RigCamera, nir: &RigCamera, id: &str) -> RigCalibrat
             rotation_nir_from_vis: rows(&r),
             translation_nir_from_vis_m: [t.x, t.y, t.z],
         },
+        vis_band_focal_scales: Vec::new(),
+        nir_band_focal_scales: Vec::new(),
     }
 }
 
@@ -524,12 +526,20 @@ impl Simulator {
         &self.fused
     }
 
+    /// The true calibration, with the lenses' per-band focal scales where the scene has chromatic
+    /// magnification (`Scene::chromatic_focal_per_nm`; not for checkerboard sets, whose per-band
+    /// focal lengths are what `calibrate --per-band` is to find).
     pub fn calibration(&self) -> RigCalibration {
-        calibration_of(
+        let mut c = calibration_of(
             &self.vis_cam,
             &self.nir_cam,
             &format!("hil-sim-true-{}", self.model.scene.name),
-        )
+        );
+        if self.model.scene.chromatic_focal_per_nm != 0.0 {
+            c.vis_band_focal_scales = crate::checkerboard::focal_scales(&self.model.scene, &self.vis.cal);
+            c.nir_band_focal_scales = crate::checkerboard::focal_scales(&self.model.scene, &self.nir.cal);
+        }
+        c
     }
 
     /// Relative irradiance at a surface point from the point light (cosine / r^2).

@@ -63,6 +63,16 @@ pub struct Scene {
     /// Board geometry and pose ranges of `kind = "checkerboard"` (default when absent).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub board: Option<crate::checkerboard::BoardSpec>,
+    /// Chromatic magnification of both lenses for any scene: a band centred at `nm` images with a
+    /// focal length `f * (1 + chromatic_focal_per_nm * (nm - 550))` (0: none; a checkerboard scene's
+    /// `board.chromatic_focal_per_nm` is used when this is 0). The true calibration then carries the
+    /// per-band focal scales.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub chromatic_focal_per_nm: f64,
+}
+
+fn is_zero(x: &f64) -> bool {
+    *x == 0.0
 }
 
 impl Scene {
@@ -90,6 +100,7 @@ impl Scene {
                 },
                 noise,
                 board: None,
+                chromatic_focal_per_nm: 0.0,
             }),
             "tissue" => Some(Scene {
                 name: name.into(),
@@ -106,6 +117,7 @@ impl Scene {
                 },
                 noise: noise.clone(),
                 board: None,
+                chromatic_focal_per_nm: 0.0,
             }),
             "checkerboard" => Some(Scene {
                 name: name.into(),
@@ -124,6 +136,7 @@ impl Scene {
                 },
                 noise,
                 board: Some(crate::checkerboard::BoardSpec::default()),
+                chromatic_focal_per_nm: 0.0,
             }),
             _ => None,
         }

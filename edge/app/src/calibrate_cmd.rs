@@ -710,8 +710,7 @@ pub fn run(a: &CalibrateArgs) -> Result<()> {
         height: s.1,
         views: v,
     };
-    let s = stereo::calibrate(&board, &cv(&lv, ls), &cv(&rv, rs), &a.id, &sopt)?;
-    std::fs::write(&a.out, s.rig.to_toml()).with_context(|| format!("writing {}", a.out.display()))?;
+    let mut s = stereo::calibrate(&board, &cv(&lv, ls), &cv(&rv, rs), &a.id, &sopt)?;
     let name = |paths: &[PathBuf], j: usize| {
         paths[j]
             .file_name()
@@ -754,6 +753,38 @@ pub fn run(a: &CalibrateArgs) -> Result<()> {
             per_band.extend(calibrate_bands(m, &input.paths, side, &board, &opt, &bb, &sopt.mono)?);
         }
     }
+    // The pipeline registers each band with its focal length over the camera's (calib.toml
+    // `vis_band_focal_scales` / `nir_band_focal_scales`), when every band of that side fitted.
+    for (side, scales) in [
+        ("left", &mut s.rig.vis_band_focal_scales),
+        ("right", &mut s.rig.nir_band_focal_scales),
+    ] {
+        let mut bands: Vec<&BandResult> = per_band.iter().filter(|b| b.side == side).collect();
+        if bands.is_empty() {
+            continue;
+        }
+        bands.sort_by_key(|b| b.band);
+        let fitted: Option<Vec<f64>> = bands
+            .iter()
+            .enumerate()
+            .map(|(i, b)| {
+                let m = b.fit.as_ref().ok().filter(|_| b.band == i)?;
+                Some(m.camera.fx / b.broadband_fx)
+            })
+            .collect();
+        match fitted {
+            Some(v) => *scales = v,
+            None => eprintln!(
+                "calibrate: not every {side} band calibrated: {} gets no per-band focal scales (the pipeline will not \
+                 register that camera's bands)",
+                a.out.display()
+            ),
+        }
+    }
+    s.rig
+        .validate()
+        .with_context(|| format!("the calibration for {}", a.out.display()))?;
+    std::fs::write(&a.out, s.rig.to_toml()).with_context(|| format!("writing {}", a.out.display()))?;
     let v = &s.validation;
     let report = json!({
         "board": { "cols": board.cols, "rows": board.rows, "square_mm": a.square_mm },

@@ -216,5 +216,27 @@ fn per_band_calibration_measures_a_simulated_chromatic_focal_shift() {
         assert!(worst < 0.2, "{side}: worst {worst} %");
         assert!((rel_slope / k - 1.0).abs() < 0.1, "{side}: slope {rel_slope} vs {k}");
     }
+    // calib.toml carries each band's focal length over its camera's, for the pipeline's per-band
+    // registration: proportional to the true scales, the broadband fit near their mean.
+    let est = specfuse_core::calib::RigCalibration::from_toml(&std::fs::read_to_string(&out).unwrap()).unwrap();
+    for (name, got, sensor) in [
+        ("vis", &est.vis_band_focal_scales, &sim.vis.cal),
+        ("nir", &est.nir_band_focal_scales, &sim.nir.cal),
+    ] {
+        let truth = focal_scales(&sim.model.scene, sensor);
+        assert_eq!(got.len(), truth.len(), "{name}");
+        let c = got.iter().zip(&truth).map(|(g, t)| g / t).sum::<f64>() / got.len() as f64;
+        let worst = got
+            .iter()
+            .zip(&truth)
+            .map(|(g, t)| (g / (c * t) - 1.0).abs())
+            .fold(0.0, f64::max);
+        println!(
+            "{name}: calib.toml band focal scales within {:.3} % of the truth (common factor {c:.5})",
+            worst * 100.0
+        );
+        let mean = truth.iter().sum::<f64>() / truth.len() as f64;
+        assert!(worst < 0.002 && (c * mean - 1.0).abs() < 0.003, "{name}: {got:?} vs {truth:?}");
+    }
     let _ = std::fs::remove_dir_all(&dir);
 }

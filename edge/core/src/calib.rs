@@ -107,6 +107,15 @@ pub struct RigCalibration {
     pub vis: CameraModel,
     pub nir: CameraModel,
     pub stereo: StereoExtrinsics,
+    /// Per band of the VIS mosaic (sensor band index order), its focal length over the camera's:
+    /// the lens's chromatic magnification from per-band calibration (`calibrate --per-band`). The
+    /// pipeline registers each band to the camera's model with it
+    /// ([`crate::rectify::register_bands`]). Empty: every band 1.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub vis_band_focal_scales: Vec<f64>,
+    /// The same for the NIR mosaic.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub nir_band_focal_scales: Vec<f64>,
 }
 
 /// Error loading a rig calibration.
@@ -145,6 +154,19 @@ impl RigCalibration {
                 return Err(CalibError::Field {
                     field,
                     what: "intrinsics must be finite with fx, fy > 0 and a non-empty image size".into(),
+                });
+            }
+        }
+        for (field, scales) in [
+            ("vis_band_focal_scales", &self.vis_band_focal_scales),
+            ("nir_band_focal_scales", &self.nir_band_focal_scales),
+        ] {
+            if let Some(bad) = scales.iter().find(|s| !(0.8..=1.25).contains(*s)) {
+                return Err(CalibError::Field {
+                    field,
+                    what: format!(
+                        "{bad} is not a plausible focal-length ratio (0.8..1.25); re-run `calibrate --per-band`"
+                    ),
                 });
             }
         }
@@ -217,8 +239,13 @@ mod tests {
                 rotation_nir_from_vis: rows(&rotation_axis_angle(Vector3::y(), 0.2)),
                 translation_nir_from_vis_m: [-0.06, 0.0, 0.006],
             },
+            vis_band_focal_scales: vec![0.99, 1.0, 1.01],
+            nir_band_focal_scales: Vec::new(),
         };
         let back = RigCalibration::from_toml(&rig.to_toml()).unwrap();
+        let mut bad = rig.clone();
+        bad.vis_band_focal_scales[1] = f64::NAN;
+        assert!(format!("{}", bad.validate().unwrap_err()).contains("vis_band_focal_scales"));
         assert_eq!(back, rig);
         let mut bad = rig.clone();
         bad.stereo.rotation_nir_from_vis[0][0] = 2.0;

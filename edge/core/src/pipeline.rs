@@ -1,7 +1,8 @@
 //! The per-frame-pair pipeline: raw VIS + NIR mosaics in, fused cube, mask, depth and
 //! correspondence out, all on the NIR camera's sensor grid (its active area).
 //!
-//! Stages: reflectance (dark/white references) -> bilinear demosaicing -> grey images ->
+//! Stages: reflectance (dark/white references) -> demosaicing -> per-band registration (when the
+//! calibration has band focal scales, [`crate::rectify::register_bands`]) -> grey images ->
 //! rectification of the grey images -> coarse-to-fine cross-spectral disparity in both
 //! directions (left-right check) ->
 //! NIR-to-VIS correspondence -> warp of the VIS cube into the NIR view -> occlusion test ->
@@ -195,6 +196,10 @@ struct View {
     method: crate::demosaic::DemosaicMethod,
     /// Replaces `method` when set (`Pipeline::with_demosaic`).
     external: Option<Box<dyn crate::demosaic::MosaicDemosaic>>,
+    /// Per-band focal-length scales and the principal point they are about (empty: none).
+    band_scales: Vec<f64>,
+    centre: (f64, f64),
+    scratch: Vec<f32>,
 }
 
 impl View {
@@ -223,6 +228,9 @@ impl View {
             demosaicer: Default::default(),
             method,
             external: None,
+            band_scales: Vec::new(),
+            centre: (0.0, 0.0),
+            scratch: Vec::new(),
         }
     }
 
@@ -257,6 +265,11 @@ impl View {
                 .run(self.method, &self.refl, w, h, pw, ph, &mut self.cube),
         }
         timings.lap("demosaic", &mut t);
+        if self.band_scales.iter().any(|&s| s != 1.0) {
+            let (cx, cy) = self.centre;
+            crate::rectify::register_bands(&mut self.cube, &self.band_scales, cx, cy, &mut self.scratch);
+            timings.lap("band registration", &mut t);
+        }
         grey_from_cube(&self.cube, &mut self.grey);
         remap_bilinear(&self.grey.data, w, h, &self.remap, &mut self.rect.data);
         timings.lap("grey+rectify", &mut t);
@@ -369,6 +382,19 @@ impl Pipeline {
                 nir_rect_of_raw.push([r.x as f32, r.y as f32]);
             }
         }
+        for (name, scales, sensor) in [
+            ("vis_band_focal_scales", &rig.vis_band_focal_scales, &vis),
+            ("nir_band_focal_scales", &rig.nir_band_focal_scales, &nir),
+        ] {
+            if !scales.is_empty() && scales.len() != sensor.pattern_len() {
+                return Err(PipelineError::Config(format!(
+                    "calibration {name} has {} bands, sensor {} has {}: was it calibrated with this sensor file?",
+                    scales.len(),
+                    sensor.sensor_id,
+                    sensor.pattern_len()
+                )));
+            }
+        }
         let vis_remap = rect.remap_table(&rig.vis, true);
         let nir_remap = rect.remap_table(&rig.nir, false);
         let bands = fused_bands(&vis, &nir);
@@ -381,25 +407,29 @@ impl Pipeline {
             vis_white_exposure_us,
             nir_white_exposure_us,
         } = refs;
+        let mut vis_view = View::new(
+            vis,
+            vis_dark,
+            vis_white,
+            vis_remap,
+            rect_size,
+            config.demosaic,
+            vis_white_exposure_us,
+        );
+        let mut nir_view = View::new(
+            nir,
+            nir_dark,
+            nir_white,
+            nir_remap,
+            rect_size,
+            config.demosaic,
+            nir_white_exposure_us,
+        );
+        (vis_view.band_scales, vis_view.centre) = (rig.vis_band_focal_scales.clone(), (rig.vis.cx, rig.vis.cy));
+        (nir_view.band_scales, nir_view.centre) = (rig.nir_band_focal_scales.clone(), (rig.nir.cx, rig.nir.cy));
         Ok(Pipeline {
-            vis: View::new(
-                vis,
-                vis_dark,
-                vis_white,
-                vis_remap,
-                rect_size,
-                config.demosaic,
-                vis_white_exposure_us,
-            ),
-            nir: View::new(
-                nir,
-                nir_dark,
-                nir_white,
-                nir_remap,
-                rect_size,
-                config.demosaic,
-                nir_white_exposure_us,
-            ),
+            vis: vis_view,
+            nir: nir_view,
             rig,
             rect,
             config,

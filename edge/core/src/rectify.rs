@@ -115,6 +115,32 @@ impl Rectification {
     }
 }
 
+/// Registers every band of `cube` to its camera's broadband model. Band `b`'s lens has a focal
+/// length `scales[b]` times the camera's (chromatic magnification, measured by per-band
+/// calibration with the principal point `(cx, cy)` fixed), so the band sees at pixel `x` what the
+/// broadband camera sees at `c + (x - c) / s`; after registration, pixel `p` of every band shows what
+/// the broadband camera sees at `p`: `band(c + (p - c) s)`, bilinear, NaN where that falls outside
+/// the sensor. Bands with scale 1 (and all bands, when `scales` is empty) are left as they are.
+/// `scratch` holds one band while it is resampled.
+pub fn register_bands(cube: &mut crate::image::Cube, scales: &[f64], cx: f64, cy: f64, scratch: &mut Vec<f32>) {
+    let (w, h) = (cube.width, cube.height);
+    for (b, &s) in scales.iter().enumerate().take(cube.bands) {
+        if s == 1.0 {
+            continue;
+        }
+        let band = cube.band_mut(b);
+        scratch.clear();
+        scratch.extend_from_slice(band);
+        for (y, row) in band.chunks_exact_mut(w).enumerate() {
+            let sy = cy + (y as f64 - cy) * s;
+            for (x, o) in row.iter_mut().enumerate() {
+                let sx = cx + (x as f64 - cx) * s;
+                *o = crate::image::sample_bilinear(scratch, w, h, sx, sy).unwrap_or(f32::NAN);
+            }
+        }
+    }
+}
+
 /// Resamples `src` (raw view) into the rectified view with a table from
 /// [`Rectification::remap_table`]; NaN outside the source.
 pub fn remap_bilinear(src: &[f32], src_w: usize, src_h: usize, table: &[[f32; 2]], dst: &mut [f32]) {
@@ -154,7 +180,44 @@ mod tests {
                 rotation_nir_from_vis: rows(&r),
                 translation_nir_from_vis_m: [t.x, t.y, t.z],
             },
+            vis_band_focal_scales: Vec::new(),
+            nir_band_focal_scales: Vec::new(),
         }
+    }
+
+    #[test]
+    fn band_registration_undoes_a_magnification() {
+        // A band imaged through a lens 1 % longer: the scene point the broadband camera sees at p
+        // lands at c + (p - c) * 1.01. A smooth scene: f(p) = p.x + 2 p.y (in broadband pixels).
+        let (w, h, cx, cy, s) = (64usize, 48usize, 30.5, 22.0, 1.01);
+        let mut cube = crate::image::Cube::new(w, h, 2);
+        for y in 0..h {
+            for x in 0..w {
+                // Band 0 unscaled; band 1 at pixel x shows the broadband point c + (x - c) / s.
+                cube.band_mut(0)[y * w + x] = x as f32 + 2.0 * y as f32;
+                let (px, py) = (cx + (x as f64 - cx) / s, cy + (y as f64 - cy) / s);
+                cube.band_mut(1)[y * w + x] = (px + 2.0 * py) as f32;
+            }
+        }
+        let before = cube.band(0).to_vec();
+        let mut scratch = Vec::new();
+        register_bands(&mut cube, &[1.0, s], cx, cy, &mut scratch);
+        assert_eq!(cube.band(0), &before[..]);
+        let mut inside = 0;
+        for y in 0..h {
+            for x in 0..w {
+                let v = cube.band(1)[y * w + x];
+                if v.is_nan() {
+                    // Only where c + (p - c) s leaves the sensor.
+                    let (sx, sy) = (cx + (x as f64 - cx) * s, cy + (y as f64 - cy) * s);
+                    assert!(sx < 0.0 || sy < 0.0 || sx > (w - 1) as f64 || sy > (h - 1) as f64);
+                } else {
+                    inside += 1;
+                    assert!((v - (x as f32 + 2.0 * y as f32)).abs() < 1e-3, "{x},{y}: {v}");
+                }
+            }
+        }
+        assert!(inside > w * h * 9 / 10);
     }
 
     #[test]

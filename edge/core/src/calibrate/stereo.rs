@@ -354,6 +354,8 @@ pub fn calibrate(
             rotation_nir_from_vis: rows(&rel.rotation()),
             translation_nir_from_vis_m: rel.t.into(),
         },
+        vis_band_focal_scales: Vec::new(),
+        nir_band_focal_scales: Vec::new(),
     };
     let pairs: Vec<CornerPair> = used
         .iter()
