@@ -25,7 +25,7 @@ use specfuse_proto::{
     DEFAULT_SCALE,
 };
 
-use crate::acquire_cmd::{acquire_pairs, AcquireOptions, Flow, PairedFrame};
+use crate::acquire_cmd::{acquire_pairs, AcquireOptions, Flow, FrameSettings, PairedFrame};
 use crate::recording::RunFiles;
 
 /// A synchronised raw frame pair with its ids and timestamps.
@@ -41,6 +41,9 @@ pub struct FramePair {
     pub nir_timestamp_ns: u64,
     pub vis: Vec<u16>,
     pub nir: Vec<u16>,
+    /// The cameras' exposure times as they reported them (None: at the references' exposure, as
+    /// the in-process simulator's frames are); the pipeline scales the references with them.
+    pub exposure: specfuse_core::pipeline::FrameExposure,
 }
 
 /// Counters of the live path (public in the stream's stats).
@@ -161,12 +164,12 @@ pub fn run(source: LiveSource, opts: &RunOptions) -> Result<()> {
                     acquire_sim(sim, frames, fps, &pair_tx, &pair_rx_drop, &c);
                     Ok(())
                 }
-                LiveSource::Cameras { acquire, .. } => {
+                LiveSource::Cameras { acquire, rig, .. } => {
                     let acquire = AcquireOptions {
                         frames,
                         ..acquire.clone()
                     };
-                    acquire_cameras(&acquire, sensors, &pair_tx, &pair_rx_drop, &recycle_rx, &c)
+                    acquire_cameras(&acquire, sensors, &rig.meta, &pair_tx, &pair_rx_drop, &recycle_rx, &c)
                 }
             };
             // Closing the pairs channel ends the pipeline, then the stream (whose Stats
@@ -183,7 +186,7 @@ pub fn run(source: LiveSource, opts: &RunOptions) -> Result<()> {
                     break;
                 }
                 let frame = pipeline
-                    .process(&pair.vis, &pair.nir)
+                    .process_exposed(&pair.vis, &pair.nir, pair.exposure)
                     .with_context(|| format!("processing frame {}", pair.index))?;
                 let _ = recycle_tx.try_send((std::mem::take(&mut pair.vis), std::mem::take(&mut pair.nir)));
                 c.processed.fetch_add(1, Ordering::Relaxed);
@@ -264,6 +267,7 @@ fn acquire_sim(
             nir_timestamp_ns: t_ns,
             vis: sim.raw_frame(Camera::Vis, k).data,
             nir: sim.raw_frame(Camera::Nir, k).data,
+            exposure: Default::default(),
         };
         c.acquired.fetch_add(1, Ordering::Relaxed);
         if !send_dropping_oldest(tx, rx, pair, &c.dropped) {
@@ -277,6 +281,7 @@ fn acquire_sim(
 fn acquire_cameras(
     opts: &AcquireOptions,
     (vis_cal, nir_cal): (&SensorCalibration, &SensorCalibration),
+    refs: &crate::recording::RefMeta,
     tx: &Sender<FramePair>,
     rx: &Receiver<FramePair>,
     recycle: &Receiver<(Vec<u16>, Vec<u16>)>,
@@ -297,12 +302,21 @@ fn acquire_cameras(
         }
         Ok(())
     };
+    let mut warned_for = None;
     let stats = acquire_pairs(opts, |p: &PairedFrame| {
         if c.stop.load(Ordering::Relaxed) {
             return Ok(Flow::Stop);
         }
         check("vis", &p.vis, vis_cal)?;
         check("nir", &p.nir, nir_cal)?;
+        // The references against the cameras' settings: warned once per change of settings.
+        let now = (p.pair.vis_settings, p.pair.nir_settings);
+        if warned_for.is_none_or(|w| settings_moved(w, now)) {
+            warned_for = Some(now);
+            for w in stale_camera_references(&now, refs) {
+                eprintln!("specfuse-edge: warning: {w}");
+            }
+        }
         let (mut vis, mut nir) = recycle.try_recv().unwrap_or_default();
         vis.clear();
         vis.extend_from_slice(&p.vis.pixels);
@@ -317,6 +331,10 @@ fn acquire_cameras(
             nir_timestamp_ns: p.pair.nir_timestamp,
             vis,
             nir,
+            exposure: specfuse_core::pipeline::FrameExposure {
+                vis_us: p.pair.vis_settings.exposure_us,
+                nir_us: p.pair.nir_settings.exposure_us,
+            },
         };
         c.acquired.fetch_add(1, Ordering::Relaxed);
         Ok(if send_dropping_oldest(tx, rx, pair, &c.dropped) {
@@ -422,4 +440,46 @@ fn stream_to_host(
     w.finish()
         .with_context(|| format!("closing the stream to host {peer}"))?;
     Ok(())
+}
+
+/// Whether the cameras' settings moved enough since `then` to check the references again: exposure or
+/// gain changed, or the sensor warmed or cooled by a degree.
+fn settings_moved(then: (FrameSettings, FrameSettings), now: (FrameSettings, FrameSettings)) -> bool {
+    let moved = |a: &FrameSettings, b: &FrameSettings| {
+        a.exposure_us != b.exposure_us
+            || a.gain_db != b.gain_db
+            || match (a.temperature_c, b.temperature_c) {
+                (Some(x), Some(y)) => (x - y).abs() >= 1.0,
+                (x, y) => x.is_some() != y.is_some(),
+            }
+    };
+    moved(&then.0, &now.0) || moved(&then.1, &now.1)
+}
+
+/// The stale-reference warnings for frames taken at the cameras' `settings` (VIS, NIR); a camera
+/// that does not report all of exposure, gain and temperature is not checked.
+fn stale_camera_references(settings: &(FrameSettings, FrameSettings), refs: &crate::recording::RefMeta) -> Vec<String> {
+    let meta = |s: &FrameSettings| {
+        Some(specfuse_core::reference::FrameMeta {
+            sensor_id: String::new(),
+            exposure_us: s.exposure_us?,
+            gain_db: s.gain_db?,
+            sensor_temperature_c: s.temperature_c?,
+            frames_averaged: 1,
+            timestamp: String::new(),
+        })
+    };
+    let mut out = Vec::new();
+    for (cam, s, dark, white) in [
+        ("vis", &settings.0, &refs.vis_dark, &refs.vis_white),
+        ("nir", &settings.1, &refs.nir_dark, &refs.nir_white),
+    ] {
+        if let Some(m) = meta(s) {
+            out.extend(crate::recording::stale_warnings_of(
+                &m,
+                &[(format!("{cam} dark"), dark.as_ref()), (format!("{cam} white"), white.as_ref())],
+            ));
+        }
+    }
+    out
 }
