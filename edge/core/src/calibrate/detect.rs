@@ -619,6 +619,67 @@ mod tests {
         ));
     }
 
+    fn worst_error(d: &Detection, board: &Board, hom: &nalgebra::Matrix3<f64>) -> f64 {
+        let mut worst: f64 = 0.0;
+        for (k, c) in d.corners.iter().enumerate() {
+            let (i, j) = ((k % board.cols) as f64 + 1.0, (k / board.cols) as f64 + 1.0);
+            let t = hom * nalgebra::Vector3::new(i, j, 1.0);
+            worst = worst.max((Vector2::new(t.x / t.z, t.y / t.z) - c).norm());
+        }
+        worst
+    }
+
+    /// Defocus, uneven light with vignetting and noise, and a board the image cuts: the corners
+    /// stay sub-pixel where the board is whole, and a cut board is rejected with its reason.
+    #[test]
+    fn blur_uneven_light_and_cut_boards() {
+        let board = Board::new(7, 5, 1.0);
+        let hom = nalgebra::Matrix3::new(31.0, 4.0, 60.3, -3.0, 29.0, 50.7, 0.0002, 0.0003, 1.0);
+        let sharp = synthetic(&board, 400, 300, hom);
+        // Defocus blur (squares are ~30 px): sigma 1.5 and 3 px.
+        for (sigma, limit) in [(1.5f32, 0.05), (3.0, 0.1)] {
+            let img = gaussian(&sharp, sigma);
+            let d = detect(&img, &board, &DetectOptions::default()).unwrap_or_else(|e| panic!("blur {sigma}: {e}"));
+            let e = worst_error(&d, &board, &hom);
+            assert!(e < limit, "blur sigma {sigma}: worst corner error {e} px");
+        }
+        // Light falling across the board (to 60 %, and to 15 %), vignetting to 73 % at the image
+        // corners, uniform noise of +-2 DN (squares 30 and 220 DN). The gradient-orthogonality
+        // refinement is biased by the light's own gradient (flat squares then have gradients too):
+        // measured 0.057 px worst at 40 % falloff, 0.11 px at 85 % (0.02 px with neither).
+        for (falloff, limit) in [(0.4f32, 0.08), (0.85, 0.17)] {
+            let mut lit = gaussian(&sharp, 1.0);
+            let mut state = 0x2545_f491_4f6c_dd1du64;
+            let (w, h) = (lit.width, lit.height);
+            for y in 0..h {
+                for x in 0..w {
+                    let gain = 1.0 - falloff * x as f32 / (w - 1) as f32;
+                    let r2 = ((x as f32 - 200.0).powi(2) + (y as f32 - 150.0).powi(2)) / (300.0f32).powi(2);
+                    let vignette = (1.0 / (1.0 + 0.25 * r2)).powi(2);
+                    state ^= state << 13;
+                    state ^= state >> 7;
+                    state ^= state << 17;
+                    let noise = ((state >> 40) as f32 / (1u64 << 24) as f32 - 0.5) * 4.0;
+                    let v = &mut lit.data[y * w + x];
+                    *v = *v * gain * vignette + noise;
+                }
+            }
+            let d = detect(&lit, &board, &DetectOptions::default())
+                .unwrap_or_else(|e| panic!("light falloff {falloff}: {e}"));
+            let e = worst_error(&d, &board, &hom);
+            println!("light falloff {falloff}: worst corner error {e:.3} px");
+            assert!(e < limit, "light falloff {falloff}: worst corner error {e} px");
+        }
+        // The same board shifted half out of the image: rejected as partial (or not found), never
+        // returned with corners that are not the board's.
+        let cut_hom = nalgebra::Matrix3::new(31.0, 4.0, -110.0, -3.0, 29.0, 50.7, 0.0002, 0.0003, 1.0);
+        let cut = synthetic(&board, 400, 300, cut_hom);
+        match detect(&cut, &board, &DetectOptions::default()) {
+            Err(Rejection::Partial { .. } | Rejection::WrongCount { .. } | Rejection::NotFound { .. }) => {}
+            other => panic!("a cut board must be rejected: {other:?}"),
+        }
+    }
+
     #[test]
     fn all_opencv_sample_views_are_detected() {
         let board = testdata::board();
