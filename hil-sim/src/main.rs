@@ -70,9 +70,14 @@ enum Cmd {
         /// stall:at=block5, disconnect:at=block8, pending-ack:p=0.1, busy:p=0.05 (seeded by --seed).
         #[arg(long = "fault", value_parser = parse_fault_arg)]
         faults: Vec<hil_sim::serve::FaultSpec>,
-        /// Power-on frame rate of both cameras (AcquisitionFrameRate), frames/s.
+        /// Power-on frame rate of both cameras (AcquisitionFrameRate), frames/s (0.1 to 200).
         #[arg(long, default_value_t = 30.0)]
         fps: f64,
+        /// Stream scene frames 0..M over and over (frame k shows scene frame k mod M), each rendered
+        /// once per camera and cached: frames as cheap as a camera's, for throughput benchmarks
+        /// (default: every frame rendered, bit-exact with `hil-sim render`).
+        #[arg(long)]
+        repeat_frames: Option<u64>,
         /// Delay from the VIS strobe (Line1) to the NIR exposure start (Line0 trigger), us.
         #[arg(long, default_value_t = 15.0)]
         trigger_latency_us: f64,
@@ -217,13 +222,18 @@ fn main() -> Result<()> {
             data,
             faults,
             fps,
+            repeat_frames,
             trigger_latency_us,
             trigger_jitter_us,
             clock_offset_ms,
             clock_drift_ppm,
         } => {
-            if !(0.1..=60.0).contains(&fps) {
-                anyhow::bail!("--fps {fps}: the emulated cameras run at 0.1 to 60 frames/s");
+            let (lo, hi) = hil_sim::sfnc::FRAME_RATE_HZ;
+            if !(lo..=hi).contains(&fps) {
+                anyhow::bail!("--fps {fps}: the emulated cameras run at {lo} to {hi} frames/s");
+            }
+            if repeat_frames == Some(0) {
+                anyhow::bail!("--repeat-frames must be at least 1");
             }
             if trigger_latency_us < 0.0 || trigger_jitter_us < 0.0 || clock_offset_ms.iter().any(|&o| o < 0.0) {
                 anyhow::bail!("--trigger-latency-us, --trigger-jitter-us and --clock-offset-ms must not be negative");
@@ -249,6 +259,7 @@ fn main() -> Result<()> {
                 faults,
                 seed: scene.seed,
                 sync,
+                repeat_frames,
             };
             hil_sim::serve::serve_forever(sim, &listen, &opts)
         }

@@ -13,7 +13,10 @@
 //!   a leader (52 bytes), the payload in `SI_Payload_Transfer_Size` pieces (one piece if the host left it
 //!   0) and a trailer (32 bytes). `AcquisitionStop`, or clearing stream enable, drops queued blocks.
 //! - Frames are rendered lazily: the next one only when less than one block is still queued, so at most
-//!   about two blocks per camera are in memory.
+//!   about two blocks per camera are in memory. With `ServeOptions::repeat_frames` = M (`--repeat-frames`),
+//!   frame `k` shows scene frame `k mod M`, rendered once per camera (and exposure, gain) and then taken
+//!   from a cache, so frames cost what a camera's cost (packing, copying) and a benchmark measures the
+//!   transport, not the renderer.
 //! - With `frames_per_acquisition` set, the acquisition ends by itself after that many blocks.
 //!
 //! Timing ([`SyncOptions`]): one world clock (the simulator's start) for both cameras; each device
@@ -24,6 +27,9 @@
 //! ExposureActive output, is wired to the other's Line0 through a cable with latency and Gaussian
 //! jitter; a triggered camera renders the scene frame of the strobe that started it. See
 //! [`crate::sfnc`] for the features and [`TriggerCounters`] for what the lines saw.
+//!
+//! [`start`] serves the cameras on a USB/IP server; [`start_devices`] runs the same cameras and producers
+//! without one, for an in-process host (`specfuse_u3v::emulator::SharedDevice` over [`Devices::devices`]).
 //!
 //! Faults ([`FaultSpec`], `--fault SPEC`, repeatable; [`parse_fault`] documents the syntax) apply to both
 //! cameras, each with its own random stream seeded by `ServeOptions::seed` and the camera. Stream faults
@@ -52,7 +58,7 @@ use specfuse_u3v::registers::sirm;
 use specfuse_u3v::stream::{ImageInfo, Leader, LeaderPayload, Trailer, IMAGE_LEADER_LEN, IMAGE_TRAILER_LEN};
 use specfuse_u3v::usbip_server::{ServedDevice, ServerHandle, UsbipServer};
 
-use crate::render::Simulator;
+use crate::render::{RawFrame, Simulator};
 use crate::rng::Rng;
 use crate::sfnc::{self, DeviceClock};
 
@@ -64,7 +70,7 @@ pub const FRAME_PERIOD_NS: u64 = 33_333_333;
 /// The cameras' frame rate, clocks and the trigger cable between them.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SyncOptions {
-    /// The power-on `AcquisitionFrameRate`, frames/s (0.1..=60).
+    /// The power-on `AcquisitionFrameRate`, frames/s ([`sfnc::FRAME_RATE_HZ`]: 0.1..=200).
     pub frame_rate_hz: f64,
     /// Strobe-to-exposure delay of the cable and the trigger input, ns.
     pub trigger_latency_ns: u64,
@@ -98,6 +104,9 @@ pub struct ServeOptions {
     pub seed: u64,
     /// Clocks and trigger cable.
     pub sync: SyncOptions,
+    /// Some(M): frame `k` shows scene frame `k mod M`, each rendered once per camera and cached (for
+    /// benchmarks); None: every frame rendered, bit-exact with `hil-sim render`.
+    pub repeat_frames: Option<u64>,
 }
 
 /// What a fault does.
@@ -467,8 +476,52 @@ fn wait_until(clock: &DeviceClock, t: u64) -> bool {
     false
 }
 
-/// The frame's pixels within the ROI.
-fn crop(frame: &[u16], full_w: u32, cfg: &sfnc::Config) -> Vec<u16> {
+/// Where a producer's frames come from: the renderer, or with `repeat_frames` = M its cache of scene
+/// frames 0..M.
+pub struct FrameSource {
+    sim: Arc<Simulator>,
+    repeat: Option<u64>,
+    /// (scene frame, exposure bits, gain bits) and the frame; at most M entries.
+    cache: Vec<((u64, u64, u64), Arc<RawFrame>)>,
+    /// Frames rendered so far.
+    pub renders: u64,
+}
+
+impl FrameSource {
+    /// `repeat`: see [`ServeOptions::repeat_frames`] (Some(0) is taken as Some(1)).
+    pub fn new(sim: Arc<Simulator>, repeat: Option<u64>) -> Self {
+        Self {
+            sim,
+            repeat: repeat.map(|m| m.max(1)),
+            cache: Vec::new(),
+            renders: 0,
+        }
+    }
+
+    /// Camera `c`'s raw frame of scene frame `scene_frame` (`scene_frame mod M` with a repeat, from
+    /// the cache after its first render at these settings).
+    pub fn frame(&mut self, c: Camera, scene_frame: u64, exposure_us: f64, gain_db: f64) -> Arc<RawFrame> {
+        let Some(m) = self.repeat else {
+            self.renders += 1;
+            return Arc::new(self.sim.raw_frame_at(c, scene_frame, exposure_us, gain_db));
+        };
+        let key = (scene_frame % m, exposure_us.to_bits(), gain_db.to_bits());
+        if let Some((_, f)) = self.cache.iter().find(|(k, _)| *k == key) {
+            return Arc::clone(f);
+        }
+        self.renders += 1;
+        let f = Arc::new(self.sim.raw_frame_at(c, key.0, exposure_us, gain_db));
+        if self.cache.len() as u64 >= m {
+            // Settings changed: the oldest entry goes.
+            self.cache.remove(0);
+        }
+        self.cache.push((key, Arc::clone(&f)));
+        f
+    }
+}
+
+/// The frame's pixels within the ROI (borrowed for the full sensor).
+fn crop<'a>(frame: &'a [u16], full_w: u32, cfg: &sfnc::Config) -> std::borrow::Cow<'a, [u16]> {
     let (x0, y0, w, h) = (
         cfg.offset_x as usize,
         cfg.offset_y as usize,
@@ -477,13 +530,13 @@ fn crop(frame: &[u16], full_w: u32, cfg: &sfnc::Config) -> Vec<u16> {
     );
     let fw = full_w as usize;
     if x0 == 0 && y0 == 0 && w == fw && frame.len() == w * h {
-        return frame.to_vec();
+        return frame.into();
     }
     let mut out = Vec::with_capacity(w * h);
     for y in y0..y0 + h {
         out.extend_from_slice(&frame[y * fw + x0..y * fw + x0 + w]);
     }
-    out
+    out.into()
 }
 
 /// Watches one camera's registers and feeds its stream endpoint until `stop`.
@@ -496,7 +549,7 @@ fn crop(frame: &[u16], full_w: u32, cfg: &sfnc::Config) -> Vec<u16> {
 /// ExposureActive output, every frame start strobes the other camera's Line0 after the cable's
 /// latency and jitter.
 fn producer(
-    sim: Arc<Simulator>,
+    mut frames: FrameSource,
     c: Camera,
     dev: Arc<Mutex<EmulatedDevice>>,
     opts: ServeOptions,
@@ -504,7 +557,7 @@ fn producer(
     mut wiring: Wiring,
     stop: Arc<AtomicBool>,
 ) {
-    let (full_w, _) = size_of(&sim, c);
+    let (full_w, _) = size_of(&frames.sim, c);
     let clock = Arc::clone(&wiring.clock);
     let mut active = false;
     let mut generation = 0u64;
@@ -657,7 +710,7 @@ fn producer(
             continue;
         }
         let gen = generation;
-        let full = sim.raw_frame_at(c, scene_frame, cfg.exposure_us, cfg.gain_db);
+        let full = frames.frame(c, scene_frame, cfg.exposure_us, cfg.gain_db);
         let pixels = crop(&full.data, full_w, &cfg);
         let ts = clock.device_ns(start);
         let transfers = match block_transfers(block_id, ts, cfg.format, cfg.width, cfg.height, &pixels, transfer_size)
@@ -712,9 +765,10 @@ fn producer(
     }
 }
 
-/// A running `hil-sim serve`: the USB/IP server and the producer threads.
-pub struct Served {
-    pub server: ServerHandle,
+/// The two running cameras: their emulated devices and producer threads (no server). Dropping it
+/// stops and joins the producers.
+pub struct Devices {
+    /// VIS and NIR, in that order.
     pub devices: Vec<(Camera, Arc<Mutex<EmulatedDevice>>)>,
     injections: Vec<(Camera, Arc<Mutex<Vec<Injection>>>)>,
     /// Each camera's trigger input (Line0), in `devices` order.
@@ -726,9 +780,10 @@ pub struct Served {
     producers: Vec<JoinHandle<()>>,
 }
 
-impl Served {
-    pub fn addr(&self) -> std::net::SocketAddr {
-        self.server.addr
+impl Devices {
+    /// Camera `c`'s emulated device.
+    pub fn device(&self, c: Camera) -> Option<&Arc<Mutex<EmulatedDevice>>> {
+        self.devices.iter().find(|(cam, _)| *cam == c).map(|(_, d)| d)
     }
 
     /// The stream faults injected so far into camera `c`'s blocks, in order.
@@ -742,16 +797,14 @@ impl Served {
 
     /// Camera `c`'s emulator counters (commands, injected BUSY and PENDING_ACKs).
     pub fn emulator_counters(&self, c: Camera) -> specfuse_u3v::emulator::EmulatorCounters {
-        self.devices
-            .iter()
-            .find(|(cam, _)| *cam == c)
-            .map(|(_, d)| d.lock().unwrap_or_else(|e| e.into_inner()).counters)
+        self.device(c)
+            .map(|d| d.lock().unwrap_or_else(|e| e.into_inner()).counters)
             .unwrap_or_default()
     }
 
     /// Unplugs camera `c` now and re-enumerates it (same serial) after `gone` (blocks meanwhile).
     pub fn unplug(&self, c: Camera, gone: Duration) {
-        let Some((_, dev)) = self.devices.iter().find(|(cam, _)| *cam == c) else {
+        let Some(dev) = self.device(c) else {
             return;
         };
         {
@@ -777,14 +830,9 @@ impl Served {
     pub fn clock(&self, c: Camera) -> DeviceClock {
         *self.clocks[self.index(c)]
     }
-
-    /// Stops the producers, then the server (its handle stops it when dropped).
-    pub fn stop(self) {
-        drop(self);
-    }
 }
 
-impl Drop for Served {
+impl Drop for Devices {
     fn drop(&mut self) {
         self.stop.store(true, Ordering::Relaxed);
         for p in self.producers.drain(..) {
@@ -793,19 +841,60 @@ impl Drop for Served {
     }
 }
 
-/// Starts both cameras on a USB/IP server bound to `listen` (port 0 picks a free port). Each camera's
-/// Line1 is wired to the other's Line0.
+/// A running `hil-sim serve`: the cameras ([`Devices`], whose methods it offers through `Deref`) on a
+/// USB/IP server.
+pub struct Served {
+    /// Declared first: dropped (producers stopped) before the server.
+    pub cameras: Devices,
+    pub server: ServerHandle,
+}
+
+impl std::ops::Deref for Served {
+    type Target = Devices;
+
+    fn deref(&self) -> &Devices {
+        &self.cameras
+    }
+}
+
+impl Served {
+    pub fn addr(&self) -> std::net::SocketAddr {
+        self.server.addr
+    }
+
+    /// Stops the producers, then the server (its handle stops it when dropped).
+    pub fn stop(self) {
+        drop(self);
+    }
+}
+
+/// Starts both cameras on a USB/IP server bound to `listen` (port 0 picks a free port), as bus ids
+/// [`VIS_BUSID`] and [`NIR_BUSID`]. Each camera's Line1 is wired to the other's Line0.
 pub fn start(sim: Simulator, listen: &str, opts: &ServeOptions) -> Result<Served> {
+    let cameras = start_devices(sim, opts)?;
+    let served = cameras
+        .devices
+        .iter()
+        .zip([VIS_BUSID, NIR_BUSID])
+        .enumerate()
+        .map(|(i, ((_, d), busid))| ServedDevice::new(busid, 1, 1 + i as u32, Arc::clone(d)))
+        .collect();
+    let server = UsbipServer::bind(listen, served)
+        .with_context(|| format!("binding {listen}"))?
+        .spawn()
+        .context("starting the USB/IP server")?;
+    Ok(Served { cameras, server })
+}
+
+/// Starts both cameras (VIS, NIR: emulated devices and their producers) without a server, for a host
+/// in the same process. Each camera's Line1 is wired to the other's Line0.
+pub fn start_devices(sim: Simulator, opts: &ServeOptions) -> Result<Devices> {
     let sim = Arc::new(sim);
     let world = std::time::Instant::now();
     let mut devices = Vec::new();
-    let mut served = Vec::new();
     let mut clocks = Vec::new();
     let mut factories = Vec::new();
-    for (i, (c, busid)) in [(Camera::Vis, VIS_BUSID), (Camera::Nir, NIR_BUSID)]
-        .into_iter()
-        .enumerate()
-    {
+    for (i, c) in [Camera::Vis, Camera::Nir].into_iter().enumerate() {
         let clock = Arc::new(DeviceClock {
             start: world,
             offset_ns: opts.sync.clock_offset_ns[i],
@@ -834,14 +923,8 @@ pub fn start(sim: Simulator, listen: &str, opts: &ServeOptions) -> Result<Served
                 pending_ack_ppm: ppm(pending),
             });
         }
-        let d = Arc::new(Mutex::new(dev));
-        served.push(ServedDevice::new(busid, 1, 1 + i as u32, Arc::clone(&d)));
-        devices.push((c, d));
+        devices.push((c, Arc::new(Mutex::new(dev))));
     }
-    let server = UsbipServer::bind(listen, served)
-        .with_context(|| format!("binding {listen}"))?
-        .spawn()
-        .context("starting the USB/IP server")?;
     let stop = Arc::new(AtomicBool::new(false));
     let lines: Vec<Arc<Mutex<TriggerLine>>> = devices.iter().map(|_| Arc::default()).collect();
     let mut injections = Vec::new();
@@ -849,7 +932,8 @@ pub fn start(sim: Simulator, listen: &str, opts: &ServeOptions) -> Result<Served
         .iter()
         .enumerate()
         .map(|(i, (c, d))| {
-            let (sim, d, s, o, c) = (Arc::clone(&sim), Arc::clone(d), Arc::clone(&stop), opts.clone(), *c);
+            let (d, s, o, c) = (Arc::clone(d), Arc::clone(&stop), opts.clone(), *c);
+            let frames = FrameSource::new(Arc::clone(&sim), opts.repeat_frames);
             let log = Arc::new(Mutex::new(Vec::new()));
             injections.push((c, Arc::clone(&log)));
             let plan = FaultPlan {
@@ -866,11 +950,10 @@ pub fn start(sim: Simulator, listen: &str, opts: &ServeOptions) -> Result<Served
                 sync: opts.sync,
                 jitter: Rng::new(&[opts.seed, i as u64, 0x7819_6E12]),
             };
-            thread::spawn(move || producer(sim, c, d, o, plan, wiring, s))
+            thread::spawn(move || producer(frames, c, d, o, plan, wiring, s))
         })
         .collect();
-    Ok(Served {
-        server,
+    Ok(Devices {
         devices,
         injections,
         lines,
@@ -899,6 +982,29 @@ pub fn serve_forever(sim: Simulator, listen: &str, opts: &ServeOptions) -> Resul
 #[cfg(test)]
 mod fault_tests {
     use super::*;
+
+    #[test]
+    fn repeat_frames_returns_the_cached_frame_for_k_at_least_m() {
+        let data = crate::data::locate(None).expect("shared/data");
+        let scene = crate::scene::Scene::resolve("colorchecker").unwrap();
+        let sim = Arc::new(Simulator::new(&scene, &data).unwrap());
+        let (e, g) = (crate::output::EXPOSURE_US, crate::output::GAIN_DB);
+        let mut f = FrameSource::new(Arc::clone(&sim), Some(1));
+        let first = f.frame(Camera::Nir, 0, e, g);
+        let later = f.frame(Camera::Nir, 5, e, g);
+        assert!(Arc::ptr_eq(&first, &later));
+        assert_eq!(f.renders, 1);
+        assert!(first.data == sim.raw_frame(Camera::Nir, 0).data);
+        // Other settings are another frame (rendered once, then cached in turn).
+        let short = f.frame(Camera::Nir, 3, 100.0, g);
+        assert!(!Arc::ptr_eq(&first, &short) && short.data != first.data);
+        assert!(Arc::ptr_eq(&short, &f.frame(Camera::Nir, 4, 100.0, g)));
+        assert_eq!(f.renders, 2);
+        // Without a repeat every frame is rendered.
+        let mut f = FrameSource::new(sim, None);
+        let (a, b) = (f.frame(Camera::Nir, 0, e, g), f.frame(Camera::Nir, 0, e, g));
+        assert!(!Arc::ptr_eq(&a, &b) && a.data == first.data && f.renders == 2);
+    }
 
     #[test]
     fn parses_every_fault_kind() {

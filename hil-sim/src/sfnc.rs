@@ -53,8 +53,8 @@ pub mod features {
     pub const ACQUISITION_MODE: u64 = BASE + 0x2C;
     /// `AcquisitionFrameCount` (RW): frames of a MultiFrame acquisition, >= 1.
     pub const ACQUISITION_FRAME_COUNT: u64 = BASE + 0x30;
-    /// `AcquisitionFrameRate` (RW, f64 Hz): free-running frame rate, 0.1..=60; the period is never
-    /// shorter than exposure + readout.
+    /// `AcquisitionFrameRate` (RW, f64 Hz): free-running frame rate, 0.1..=200 ([`super::FRAME_RATE_HZ`]);
+    /// the period is never shorter than exposure + readout.
     pub const ACQUISITION_FRAME_RATE: u64 = BASE + 0x38;
     /// `ExposureTime` (RW, f64 us): 10..=1_000_000.
     pub const EXPOSURE_TIME: u64 = BASE + 0x40;
@@ -103,8 +103,11 @@ pub mod features {
     pub(crate) const BLOCK_LEN: usize = 0x300;
 }
 
-/// Readout time per sensor row, ns (the period is at least exposure + rows x this).
-pub const ROW_TIME_NS: u64 = 9_000;
+/// Readout time per sensor row, ns (the period is at least exposure + rows x this): 1088 rows read
+/// out in 5.44 ms, about 180 full frames/s at a short exposure, as a USB3 xiSpec-class camera.
+pub const ROW_TIME_NS: u64 = 5_000;
+/// The `AcquisitionFrameRate` range, frames/s (min, max).
+pub const FRAME_RATE_HZ: (f64, f64) = (0.1, 200.0);
 /// Sensor temperature at power-on and its asymptote, degrees C, and the warm-up time constant, s.
 pub const TEMPERATURE_C: (f64, f64, f64) = (35.0, 43.0, 600.0);
 
@@ -168,7 +171,7 @@ pub struct Config {
 impl Config {
     /// The frame period: the frame rate's, or exposure + readout if that is longer, ns.
     pub fn period_ns(&self) -> u64 {
-        let rate = (1e9 / self.frame_rate_hz.max(0.1)).round() as u64;
+        let rate = (1e9 / self.frame_rate_hz.max(FRAME_RATE_HZ.0)).round() as u64;
         rate.max(self.busy_ns())
     }
 
@@ -234,7 +237,7 @@ pub fn factory_block(w: u32, h: u32, frame_rate_hz: f64) -> Vec<u8> {
     put(features::ACQUISITION_FRAME_COUNT, &1u32.to_le_bytes());
     put(
         features::ACQUISITION_FRAME_RATE,
-        &frame_rate_hz.clamp(0.1, 60.0).to_le_bytes(),
+        &frame_rate_hz.clamp(FRAME_RATE_HZ.0, FRAME_RATE_HZ.1).to_le_bytes(),
     );
     put(features::EXPOSURE_TIME, &crate::output::EXPOSURE_US.to_le_bytes());
     put(features::GAIN, &crate::output::GAIN_DB.to_le_bytes());
@@ -370,7 +373,9 @@ pub fn write_hook(clock: Arc<DeviceClock>, factory: Vec<u8>) -> WriteHook {
             PIXEL_FORMAT => in_range(v.is_some_and(|f| f == PixelFormat::MONO16.0 || f == PixelFormat::MONO10P.0)),
             ACQUISITION_MODE => in_range(v.is_some_and(|m| m <= 2)),
             ACQUISITION_FRAME_COUNT => in_range(v.is_some_and(|n| n >= 1)),
-            ACQUISITION_FRAME_RATE => in_range(f64_of(data).is_some_and(|f| (0.1..=60.0).contains(&f))),
+            ACQUISITION_FRAME_RATE => {
+                in_range(f64_of(data).is_some_and(|f| (FRAME_RATE_HZ.0..=FRAME_RATE_HZ.1).contains(&f)))
+            }
             EXPOSURE_TIME => in_range(f64_of(data).is_some_and(|t| (10.0..=1e6).contains(&t))),
             GAIN => in_range(f64_of(data).is_some_and(|g| (0.0..=24.0).contains(&g))),
             TRIGGER_SELECTOR => in_range(v == Some(0)),
@@ -519,7 +524,14 @@ pub fn genicam_xml(c: Camera) -> String {
         &[("Continuous", 0), ("SingleFrame", 1), ("MultiFrame", 2)],
     );
     x += &integer("AcquisitionFrameCount", ACQUISITION_FRAME_COUNT, "RW");
-    x += &float("AcquisitionFrameRate", ACQUISITION_FRAME_RATE, "RW", 0.1, 60.0, "Hz");
+    x += &float(
+        "AcquisitionFrameRate",
+        ACQUISITION_FRAME_RATE,
+        "RW",
+        FRAME_RATE_HZ.0,
+        FRAME_RATE_HZ.1,
+        "Hz",
+    );
     x += &command("AcquisitionStart", ACQUISITION_START);
     x += &command("AcquisitionStop", ACQUISITION_STOP);
     x += &integer("AcquisitionActive", ACQUISITION_ACTIVE, "RO");
@@ -578,6 +590,14 @@ mod tests {
         assert_eq!(write(&mut r, &mut h, EXPOSURE_TIME, &2500.0f64.to_le_bytes()), Ok(()));
         assert_eq!(config(&r).exposure_us, 2500.0);
         assert_eq!(
+            write(&mut r, &mut h, ACQUISITION_FRAME_RATE, &200.5f64.to_le_bytes()),
+            Err(Status::INVALID_PARAMETER)
+        );
+        assert_eq!(
+            write(&mut r, &mut h, ACQUISITION_FRAME_RATE, &200.0f64.to_le_bytes()),
+            Ok(())
+        );
+        assert_eq!(
             write(&mut r, &mut h, GAIN, &30.0f64.to_le_bytes()),
             Err(Status::INVALID_PARAMETER)
         );
@@ -600,13 +620,22 @@ mod tests {
         );
         assert_eq!(write(&mut r, &mut h, ACQUISITION_STOP, &1u32.to_le_bytes()), Ok(()));
         assert_eq!(write(&mut r, &mut h, WIDTH, &1024u32.to_le_bytes()), Ok(()));
-        // Exposure 2.5 ms + 1088 rows x 9 us readout (12.3 ms) at 90 frames/s (11.1 ms) is busy-limited.
+        // Exposure 2.5 ms + 1088 rows x 5 us readout (5.44 ms) = 7.94 ms: at 150 frames/s (6.67 ms) the
+        // period is busy-limited, at 90 frames/s (11.1 ms) rate-limited.
         let c = Config {
-            frame_rate_hz: 90.0,
+            frame_rate_hz: 150.0,
             ..config(&r)
         };
-        assert_eq!(c.busy_ns(), 2_500_000 + 1088 * ROW_TIME_NS);
-        assert_eq!(c.period_ns(), 12_292_000);
+        assert_eq!(c.busy_ns(), 7_940_000);
+        assert_eq!(c.period_ns(), 7_940_000);
+        assert_eq!(
+            Config {
+                frame_rate_hz: 90.0,
+                ..c
+            }
+            .period_ns(),
+            11_111_111
+        );
         assert_eq!(
             Config {
                 frame_rate_hz: 30.0,

@@ -1,4 +1,4 @@
-//! `cargo xtask <setup|demo|ci|bench>`: the project's habits as commands.
+//! `cargo xtask <setup|demo|ci|bench|bench-acquire|bench-nn|train>`: the project's habits as commands.
 //!
 //! - `setup`: the project-local Python venv (`.cache/venv`) with numpy and spectral for the
 //!   independent format checks in `../shared/tools`, and the onnxruntime wheel whose
@@ -8,6 +8,8 @@
 //! - `ci`: what `.ci/run` runs: format, lints, build, all tests, independent checks.
 //! - `bench`: per-stage milliseconds and frames/s at full sensor size (release build), then
 //!   the criterion demosaicing benchmark (`edge/core/benches/demosaic.rs`).
+//! - `bench-acquire`: acquisition throughput (pairs/s, MB/s, CPU per pair) of full-size pairs
+//!   from the emulated cameras, in-process and over USB/IP (release build).
 //! - `bench-nn`: the networks next to the classic methods and OpenCV SGBM, in one run
 //!   (held-out simulated scenes and pairs, Middlebury with tone curves), then the
 //!   pipeline with each disparity method.
@@ -222,6 +224,17 @@ fn bench() -> Result<()> {
     c.args(["bench", "-p", "specfuse-core", "--bench", "demosaic", "--"]);
     c.args(["--warm-up-time", "1", "--measurement-time", "3"]);
     run(c, "cargo bench -p specfuse-core --bench demosaic")
+}
+
+/// `specfuse-edge bench-acquire` on release builds (its `usbip-process` rows start the release
+/// `hil-sim serve` beside it).
+fn bench_acquire() -> Result<()> {
+    let mut c = cargo();
+    c.args(["build", "--release", "-p", "specfuse-edge", "-p", "hil-sim"]);
+    run(c, "cargo build --release -p specfuse-edge -p hil-sim")?;
+    let mut c = Command::new(bin("specfuse-edge", true));
+    c.arg("bench-acquire").args(std::env::args().skip(2));
+    run(c, "specfuse-edge bench-acquire")
 }
 
 /// The bench-only venv with OpenCV (SGBM reference): `.cache/bench-venv`.
@@ -462,8 +475,9 @@ fn main() -> Result<()> {
         "demo" => demo(),
         "ci" => ci(),
         "bench" => bench(),
+        "bench-acquire" => bench_acquire(),
         "bench-nn" => bench_nn(),
         "train" => train(&std::env::args().skip(2).collect::<Vec<_>>()),
-        _ => bail!("usage: cargo xtask <setup|demo|ci|bench|bench-nn|train MODEL>"),
+        _ => bail!("usage: cargo xtask <setup|demo|ci|bench|bench-acquire|bench-nn|train MODEL>"),
     }
 }

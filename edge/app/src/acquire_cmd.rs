@@ -1,10 +1,12 @@
 //! `specfuse-edge cameras list` and `specfuse-edge acquire`: USB3 Vision acquisition from the two
 //! cameras through the `specfuse_u3v` transport seam.
 //!
-//! Sources: `usbip://HOST:PORT` (a USB/IP server such as `hil-sim serve`; [`UsbipTransport`]) and
+//! Sources: `usbip://HOST:PORT` (a USB/IP server such as `hil-sim serve`; [`UsbipTransport`]),
 //! `usb` / `usb:SERIAL[,SERIAL]` (the cameras on this machine's USB bus, through libusb;
-//! [`RusbTransport`]). Both backends go through the same code from here on, as a boxed
-//! [`Transport`]; only opening and re-finding a camera differ per source.
+//! [`RusbTransport`]) and `inproc:SCENE[:SEED][:repeat=M]` (`hil-sim serve`'s two cameras started in
+//! this process, [`hil_sim::serve::start_devices`], reached through [`SharedDevice`] without a
+//! socket). Every backend goes through the same code from here on, as a boxed [`Transport`]; only
+//! opening and re-finding a camera differ per source.
 //!
 //! Per camera: open the device, read the ABRM identity and the SBRM limits through
 //! [`ControlClient`], fetch the GenICam XML from the manifest and look the SFNC features up by name
@@ -35,11 +37,14 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, AtomicI64, Ordering};
+use std::sync::{Arc, Mutex, Weak};
 use std::time::{Duration, Instant};
 
 use anyhow::{bail, Context, Result};
 use crossbeam_channel::{bounded, Receiver, Sender, TrySendError};
 use serde::Serialize;
+use specfuse_core::pipeline::Camera;
+use specfuse_u3v::emulator::SharedDevice;
 use specfuse_u3v::genicam_file;
 use specfuse_u3v::manifest::{self, FileType};
 use specfuse_u3v::pfnc::{self, PixelFormat};
@@ -60,6 +65,15 @@ pub enum Source {
     /// The U3V cameras on this machine's USB bus (libusb), all of them or only these serial numbers
     /// (comma-separated; the ABRM Serial_Number or the USB serial number string).
     Usb(Option<String>),
+    /// `hil-sim serve`'s two emulated cameras in this process (no USB/IP server): the scene (a
+    /// built-in name or a scene TOML file), its seed (default: the scene's) and
+    /// [`hil_sim::serve::ServeOptions::repeat_frames`]. Started on first use, stopped when the last
+    /// camera handle is gone; default serve options otherwise (30 frames/s, no faults).
+    InProcess {
+        scene: String,
+        seed: Option<u64>,
+        repeat_frames: Option<u64>,
+    },
 }
 
 impl Source {
@@ -79,10 +93,40 @@ impl Source {
             }
             return Ok(Self::Usb(Some(serials.to_string())));
         }
+        if let Some(rest) = s.strip_prefix("inproc:") {
+            let form = "inproc:SCENE[:SEED][:repeat=M], e.g. inproc:tissue:7 or inproc:colorchecker:repeat=1";
+            let mut parts = rest.split(':');
+            let scene = parts.next().unwrap_or_default().trim();
+            if scene.is_empty() {
+                bail!("--source {s:?}: inproc: needs a scene ({form})");
+            }
+            let (mut seed, mut repeat_frames) = (None, None);
+            for p in parts {
+                if let Some(m) = p.strip_prefix("repeat=") {
+                    match m.parse::<u64>() {
+                        Ok(m) if m >= 1 && repeat_frames.is_none() => repeat_frames = Some(m),
+                        _ => bail!("--source {s:?}: repeat=M needs one whole number M >= 1 ({form})"),
+                    }
+                } else if seed.is_none() && repeat_frames.is_none() {
+                    seed = Some(
+                        p.parse::<u64>()
+                            .map_err(|_| anyhow::anyhow!("--source {s:?}: {p:?} is not a seed ({form})"))?,
+                    );
+                } else {
+                    bail!("--source {s:?}: unexpected {p:?} ({form})");
+                }
+            }
+            return Ok(Self::InProcess {
+                scene: scene.to_string(),
+                seed,
+                repeat_frames,
+            });
+        }
         bail!(
             "--source {s:?}: expected usb (the USB3 Vision cameras on this machine's USB bus), usb:SERIAL[,SERIAL] \
-             (only those serial numbers) or usbip://HOST:PORT (a USB/IP server: emulated cameras from \
-             `hil-sim serve --listen 127.0.0.1:3240 --scene tissue`, then --source usbip://127.0.0.1:3240)"
+             (only those serial numbers), usbip://HOST:PORT (a USB/IP server: emulated cameras from \
+             `hil-sim serve --listen 127.0.0.1:3240 --scene tissue`, then --source usbip://127.0.0.1:3240) or \
+             inproc:SCENE[:SEED][:repeat=M] (the same emulated cameras in this process, no server)"
         )
     }
 
@@ -468,6 +512,13 @@ impl Assembler {
             self.counters.incomplete += 1;
             self.counters.resyncs += 1;
         }
+        self.abandon();
+    }
+
+    /// A new acquisition the host started on purpose (a restart): a block in progress is dropped
+    /// without counting it as incomplete (the device was not at fault).
+    pub fn abandon(&mut self) {
+        self.state = State::Idle;
         self.last_block_id = None;
         self.stray = false;
     }
@@ -642,6 +693,18 @@ impl CameraHandle {
         let busid = d.busid();
         let t = RusbTransport::open(d.bus, d.address).with_context(|| format!("opening USB device {busid}"))?;
         Self::with_transport(&busid, Box::new(t))
+    }
+
+    /// Opens camera `c` of an `inproc:` source's devices (its transport keeps them running).
+    fn open_in_process(devices: &Arc<hil_sim::serve::Devices>, c: Camera) -> Result<Self> {
+        let dev = devices
+            .device(c)
+            .with_context(|| format!("the in-process cameras have no {c:?} camera"))?;
+        let t = InProcessTransport {
+            device: SharedDevice::new(Arc::clone(dev)),
+            _devices: Arc::clone(devices),
+        };
+        Self::with_transport(in_process_busid(c), Box::new(t))
     }
 
     /// Reads identity, limits and the GenICam XML through an opened transport.
@@ -890,6 +953,84 @@ impl CameraHandle {
     }
 }
 
+/// The transport to one in-process camera: the shared device, and the devices' producers kept
+/// running while the handle lives.
+struct InProcessTransport {
+    device: SharedDevice,
+    _devices: Arc<hil_sim::serve::Devices>,
+}
+
+impl Transport for InProcessTransport {
+    fn control_out(&mut self, data: &[u8], timeout: Duration) -> Result<(), TransportError> {
+        self.device.control_out(data, timeout)
+    }
+
+    fn control_in(&mut self, buf: &mut [u8], timeout: Duration) -> Result<usize, TransportError> {
+        self.device.control_in(buf, timeout)
+    }
+
+    fn stream_submit(&mut self, buffer: Vec<u8>) -> Result<(), TransportError> {
+        self.device.stream_submit(buffer)
+    }
+
+    fn stream_reap(&mut self, timeout: Duration) -> Result<Completion, TransportError> {
+        self.device.stream_reap(timeout)
+    }
+
+    fn stream_cancel_all(&mut self) -> Vec<Vec<u8>> {
+        self.device.stream_cancel_all()
+    }
+
+    fn clear_halt(&mut self, endpoint: Endpoint) -> Result<(), TransportError> {
+        self.device.clear_halt(endpoint)
+    }
+}
+
+/// The running `inproc:` sources of this process, by source: alive while a camera handle (or a
+/// caller of [`in_process_devices`]) holds them.
+static IN_PROCESS: Mutex<Vec<(Source, Weak<hil_sim::serve::Devices>)>> = Mutex::new(Vec::new());
+
+/// The bus id an in-process camera reports (that of `hil-sim serve`).
+fn in_process_busid(c: Camera) -> &'static str {
+    match c {
+        Camera::Vis => hil_sim::serve::VIS_BUSID,
+        Camera::Nir => hil_sim::serve::NIR_BUSID,
+    }
+}
+
+/// The devices of an `inproc:` source: the running ones, else freshly started (the scene rendered
+/// from `shared/data`, [`hil_sim::serve::start_devices`]). Holding the result keeps them running
+/// (and their frame caches warm) between acquisitions.
+pub fn in_process_devices(source: &Source) -> Result<Arc<hil_sim::serve::Devices>> {
+    let Source::InProcess {
+        scene,
+        seed,
+        repeat_frames,
+    } = source
+    else {
+        bail!("{source:?} is not an inproc: source");
+    };
+    let mut running = IN_PROCESS.lock().unwrap_or_else(|e| e.into_inner());
+    running.retain(|(_, d)| d.strong_count() > 0);
+    if let Some(d) = running.iter().find(|(s, _)| s == source).and_then(|(_, d)| d.upgrade()) {
+        return Ok(d);
+    }
+    let data = hil_sim::data::locate(None)?;
+    let mut sc = hil_sim::scene::Scene::resolve(scene)?;
+    if let Some(s) = seed {
+        sc.seed = *s;
+    }
+    let sim = hil_sim::render::Simulator::new(&sc, &data)?;
+    let opts = hil_sim::serve::ServeOptions {
+        seed: sc.seed,
+        repeat_frames: *repeat_frames,
+        ..Default::default()
+    };
+    let d = Arc::new(hil_sim::serve::start_devices(sim, &opts).context("starting the in-process cameras")?);
+    running.push((source.clone(), Arc::downgrade(&d)));
+    Ok(d)
+}
+
 /// The U3V cameras on this machine's USB bus: libusb's enumeration (which fails with a pointer to the
 /// simulator where USB is not available).
 fn usb_devices() -> Result<Vec<RusbDeviceInfo>> {
@@ -904,6 +1045,13 @@ pub fn discover(source: &Source) -> Result<Vec<CameraHandle>> {
             u3v_devices(&list)
                 .into_iter()
                 .map(|d| CameraHandle::open(addr, &d.device.busid))
+                .collect()
+        }
+        Source::InProcess { .. } => {
+            let devices = in_process_devices(source)?;
+            [Camera::Vis, Camera::Nir]
+                .into_iter()
+                .map(|c| CameraHandle::open_in_process(&devices, c))
                 .collect()
         }
         Source::Usb(_) => {
@@ -961,8 +1109,9 @@ pub fn cameras_list(source: &str) -> Result<()> {
 pub enum CamerasCmd {
     /// List the USB3 Vision cameras of a source (bus id, role, vendor, model, serial).
     List {
-        /// `usb` / `usb:SERIAL[,SERIAL]` (cameras on this machine's USB bus) or `usbip://HOST:PORT`
-        /// (e.g. a `hil-sim serve`).
+        /// `usb` / `usb:SERIAL[,SERIAL]` (cameras on this machine's USB bus), `usbip://HOST:PORT`
+        /// (e.g. a `hil-sim serve`) or `inproc:SCENE[:SEED][:repeat=M]` (hil-sim's cameras in this
+        /// process).
         #[arg(long)]
         source: String,
     },
@@ -1059,8 +1208,8 @@ impl StreamArgs {
 /// `specfuse-edge acquire`: N frame pairs from the VIS and NIR cameras to `hil-sim render`'s layout.
 #[derive(Debug, clap::Args)]
 pub struct AcquireArgs {
-    /// `usb` / `usb:SERIAL[,SERIAL]` (cameras on this machine's USB bus) or `usbip://HOST:PORT`
-    /// (e.g. a `hil-sim serve`).
+    /// `usb` / `usb:SERIAL[,SERIAL]` (cameras on this machine's USB bus), `usbip://HOST:PORT`
+    /// (e.g. a `hil-sim serve`) or `inproc:SCENE[:SEED][:repeat=M]` (hil-sim's cameras in this process).
     #[arg(long)]
     pub source: String,
     #[arg(long, default_value_t = 2)]
@@ -1211,6 +1360,7 @@ fn reconnect(
     let addr = match source {
         Source::Usbip(addr) => addr.as_str(),
         Source::Usb(_) => return reconnect_usb(old, skip, deadline, stop),
+        Source::InProcess { .. } => return reconnect_in_process(source, old, deadline, stop),
     };
     loop {
         std::thread::sleep(Duration::from_millis(100));
@@ -1240,6 +1390,34 @@ fn reconnect(
         }
         if Instant::now() > deadline {
             bail!("{}: serial {} did not come back at {addr}", old.model, old.serial);
+        }
+    }
+}
+
+/// An in-process camera back from an unplug: the same device (the source's devices are still held by
+/// the rig's handles), opened again once it answers with the same serial.
+fn reconnect_in_process(source: &Source, old: &Identity, deadline: Instant, stop: &AtomicBool) -> Result<CameraHandle> {
+    let c = [Camera::Vis, Camera::Nir]
+        .into_iter()
+        .find(|&c| in_process_busid(c) == old.busid)
+        .with_context(|| format!("{}: bus id {} is no in-process camera", old.model, old.busid))?;
+    let devices = in_process_devices(source)?;
+    loop {
+        std::thread::sleep(Duration::from_millis(100));
+        if stop.load(Ordering::SeqCst) {
+            bail!(
+                "{}: stopped while waiting for serial {} to come back",
+                old.model,
+                old.serial
+            );
+        }
+        if let Ok(c) = CameraHandle::open_in_process(&devices, c) {
+            if c.identity.serial == old.serial {
+                return Ok(c);
+            }
+        }
+        if Instant::now() > deadline {
+            bail!("{}: serial {} did not come back in process", old.model, old.serial);
         }
     }
 }
@@ -1370,6 +1548,7 @@ fn stream_camera(
     let result = loop {
         if let Some((mut how, mut pool)) = resume.take() {
             pool.extend(cam.ctl.transport_mut().stream_cancel_all());
+            let mut reconnected = false;
             let r: Result<()> = loop {
                 match how {
                     Resume::Reconnect => {
@@ -1383,6 +1562,7 @@ fn stream_camera(
                             Ok(fresh) => {
                                 control.add(cam.ctl.counters);
                                 cam = fresh;
+                                reconnected = true;
                                 asm.counters.reconnects += 1;
                                 clock_stats.0 += clock.latches;
                                 clock.latches = 0;
@@ -1420,7 +1600,11 @@ fn stream_camera(
             last_latch = Instant::now();
             epoch += 1;
             last_block_ids.push(asm.last_block_id());
-            asm.reset();
+            if reconnected {
+                asm.reset();
+            } else {
+                asm.abandon();
+            }
             pool.resize_with(queue, || vec![0u8; buf_len]);
             pool.truncate(queue);
             let transport = cam.ctl.transport_mut();
@@ -1958,7 +2142,74 @@ mod tests {
         assert_eq!(two.serials(), Some(vec!["XIV-1", "XIN-2"]));
         assert!(Source::parse("usb:").is_err());
         let e = Source::parse("gige").unwrap_err().to_string();
-        assert!(e.contains("usbip://") && e.contains("usb:SERIAL"), "{e}");
+        assert!(
+            e.contains("usbip://") && e.contains("usb:SERIAL") && e.contains("inproc:SCENE"),
+            "{e}"
+        );
+        let inproc = |scene: &str, seed, repeat_frames| Source::InProcess {
+            scene: scene.into(),
+            seed,
+            repeat_frames,
+        };
+        assert_eq!(Source::parse("inproc:tissue").unwrap(), inproc("tissue", None, None));
+        assert_eq!(
+            Source::parse("inproc:tissue:7").unwrap(),
+            inproc("tissue", Some(7), None)
+        );
+        assert_eq!(
+            Source::parse("inproc:tissue:7:repeat=2").unwrap(),
+            inproc("tissue", Some(7), Some(2))
+        );
+        assert_eq!(
+            Source::parse("inproc:colorchecker:repeat=1").unwrap(),
+            inproc("colorchecker", None, Some(1))
+        );
+        for (bad, why) in [
+            ("inproc:", "needs a scene"),
+            ("inproc:tissue:x", "not a seed"),
+            ("inproc:tissue:repeat=0", "M >= 1"),
+            ("inproc:tissue:repeat=1:7", "unexpected"),
+        ] {
+            let e = Source::parse(bad).unwrap_err().to_string();
+            assert!(
+                e.contains(why) && e.contains("inproc:SCENE[:SEED][:repeat=M]"),
+                "{bad}: {e}"
+            );
+        }
+    }
+
+    #[test]
+    fn in_process_source_reconnects_after_an_unplug() {
+        // The slave unplugged once the first pair is through: it comes back (same device, same
+        // serial), is armed again and has the master restart, as over USB/IP.
+        let source = "inproc:colorchecker:9:repeat=1";
+        let devices = in_process_devices(&Source::parse(source).unwrap()).unwrap();
+        let opts = StreamArgs {
+            pixel_format: "Mono10p".into(),
+            max_transfer: 1 << 20,
+            queue: 8,
+            timeout_s: 30.0,
+            exposure_us: Some(100.0),
+            gain_db: None,
+            camera_fps: Some(30.0),
+            sync: Sync::Trigger,
+        }
+        // 30 frames at 30 frames/s: the master is still streaming when the slave is back.
+        .options(source, Some(30));
+        let mut unplugger = None;
+        let s = acquire_pairs(&opts, |p| {
+            if p.seq == 0 {
+                let d = Arc::clone(&devices);
+                unplugger = Some(std::thread::spawn(move || {
+                    d.unplug(Camera::Nir, Duration::from_millis(300))
+                }));
+            }
+            Ok(Flow::Continue)
+        })
+        .unwrap();
+        unplugger.unwrap().join().unwrap();
+        assert_eq!((s.nir.counters.reconnects, s.vis.counters.restarts), (1, 1), "{s:?}");
+        assert!(s.delivered >= 30, "{s:?}");
     }
 
     #[test]

@@ -477,7 +477,10 @@ fn stale_camera_references(settings: &(FrameSettings, FrameSettings), refs: &cra
         if let Some(m) = meta(s) {
             out.extend(crate::recording::stale_warnings_of(
                 &m,
-                &[(format!("{cam} dark"), dark.as_ref()), (format!("{cam} white"), white.as_ref())],
+                &[
+                    (format!("{cam} dark"), dark.as_ref()),
+                    (format!("{cam} white"), white.as_ref()),
+                ],
             ));
         }
     }

@@ -16,6 +16,7 @@ macro_rules! say {
         let _ = writeln!(std::io::stdout().lock(), $($arg)*);
     }};
 }
+mod acquire_bench;
 mod acquire_cmd;
 mod recording;
 
@@ -97,6 +98,9 @@ enum Cmd {
         #[command(flatten)]
         methods: nn_cmd::PipelineArgs,
     },
+    /// Acquisition throughput (pairs/s, MB/s, CPU per pair) of full-size pairs from the emulated
+    /// cameras over the in-process and USB/IP transports (a table on stdout).
+    BenchAcquire(acquire_bench::BenchAcquireArgs),
     /// Demosaic one raw mosaic (PGM) into an ENVI cube, bands sorted by wavelength.
     Demosaic {
         /// XIMEA sensor calibration file.
@@ -171,6 +175,7 @@ fn main() -> Result<()> {
             )
         }
         Cmd::Bench { frames, data, methods } => bench(frames, data.as_deref(), &methods),
+        Cmd::BenchAcquire(a) => acquire_bench::run(&a),
         Cmd::Calibrate(a) => calibrate_cmd::run(&a),
         Cmd::Cameras { what } => what.run(),
         Cmd::Acquire(a) => a.run(),

@@ -77,6 +77,46 @@ fn acquire_matches_render(pixel_format: &str, frames: u64) {
     assert!(stats["unpaired_vis"].as_array().unwrap().is_empty());
 }
 
+/// The in-process source (`inproc:SCENE:SEED`: hil-sim's cameras in the edge process, no socket) runs
+/// the same acquisition and is bit-exact with `hil-sim render` too.
+#[test]
+fn acquire_in_process_is_bit_exact_with_render() {
+    let (seed, frames) = (4243, 2);
+    let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("acquire_inproc");
+    let _ = std::fs::remove_dir_all(&out);
+    let source = format!("inproc:colorchecker:{seed}");
+    edge(&[
+        "acquire",
+        "--source",
+        &source,
+        "--frames",
+        &frames.to_string(),
+        "--out",
+        out.to_str().unwrap(),
+        "--timeout-s",
+        "20",
+    ]);
+    let reference = simulator(seed);
+    for k in 0..frames {
+        for (c, name) in [(Camera::Vis, "vis"), (Camera::Nir, "nir")] {
+            let f = reference.raw_frame(c, k);
+            let want = specfuse_proto::files::encode_pgm(f.width, f.height, 1023, &f.data);
+            let path = hil_sim::output::frame_dir(&out, k).join(format!("{name}_raw.pgm"));
+            let got = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
+            assert!(got == want, "{} differs from render's frame {k}", path.display());
+        }
+    }
+    let stats: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("stats.json")).unwrap()).unwrap();
+    assert_eq!(stats["source"], source.as_str());
+    assert_eq!(stats["pairs"].as_array().unwrap().len() as u64, frames, "{stats:#}");
+    for cam in ["vis", "nir"] {
+        for k in ["incomplete", "dropped", "resyncs", "reconnects"] {
+            assert_eq!(stats[cam]["counters"][k], 0, "{cam} {k}: {stats:#}");
+        }
+    }
+    assert!(stats["unpaired_vis"].as_array().unwrap().is_empty(), "{stats:#}");
+}
+
 #[test]
 fn acquire_mono10p_is_bit_exact_with_render() {
     acquire_matches_render("Mono10p", 2);

@@ -236,7 +236,10 @@ fn per_band_calibration_measures_a_simulated_chromatic_focal_shift() {
             worst * 100.0
         );
         let mean = truth.iter().sum::<f64>() / truth.len() as f64;
-        assert!(worst < 0.002 && (c * mean - 1.0).abs() < 0.003, "{name}: {got:?} vs {truth:?}");
+        assert!(
+            worst < 0.002 && (c * mean - 1.0).abs() < 0.003,
+            "{name}: {got:?} vs {truth:?}"
+        );
     }
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -512,3 +512,166 @@ impl Transport for EmulatedDevice {
         Ok(())
     }
 }
+
+#[cfg(feature = "std")]
+pub use shared::SharedDevice;
+
+#[cfg(feature = "std")]
+mod shared {
+    use std::sync::{Arc, Mutex, MutexGuard};
+    use std::time::Instant;
+
+    use super::*;
+
+    /// Longest sleep between two looks at the device while [`SharedDevice::stream_reap`] waits.
+    const MAX_POLL: Duration = Duration::from_micros(200);
+
+    /// The in-process transport to an [`EmulatedDevice`] that others share: a producer pushing stream
+    /// transfers and flipping faults (hil-sim), as with the USB/IP server, but without the socket.
+    /// Every call locks the device only for the operation itself; [`Transport::stream_reap`] waits
+    /// (short sleeps, 10 us doubling up to 200 us) with the lock released, so the producer can push
+    /// while the host waits.
+    #[derive(Debug, Clone)]
+    pub struct SharedDevice {
+        device: Arc<Mutex<EmulatedDevice>>,
+    }
+
+    impl SharedDevice {
+        pub fn new(device: Arc<Mutex<EmulatedDevice>>) -> Self {
+            Self { device }
+        }
+
+        /// The shared device.
+        pub fn device(&self) -> &Arc<Mutex<EmulatedDevice>> {
+            &self.device
+        }
+
+        fn lock(&self) -> MutexGuard<'_, EmulatedDevice> {
+            self.device.lock().unwrap_or_else(|e| e.into_inner())
+        }
+    }
+
+    impl Transport for SharedDevice {
+        fn control_out(&mut self, data: &[u8], timeout: Duration) -> Result<(), TransportError> {
+            self.lock().control_out(data, timeout)
+        }
+
+        /// The emulator answers a command while it takes it, so an acknowledge is there at once or
+        /// never: no waiting.
+        fn control_in(&mut self, buf: &mut [u8], timeout: Duration) -> Result<usize, TransportError> {
+            self.lock().control_in(buf, timeout)
+        }
+
+        fn stream_submit(&mut self, buffer: Vec<u8>) -> Result<(), TransportError> {
+            self.lock().stream_submit(buffer)
+        }
+
+        fn stream_reap(&mut self, timeout: Duration) -> Result<Completion, TransportError> {
+            let t0 = Instant::now();
+            let mut wait = Duration::from_micros(10);
+            loop {
+                match self.lock().stream_reap(Duration::ZERO) {
+                    Err(TransportError::Timeout { .. }) => {}
+                    r => return r,
+                }
+                let left = timeout.saturating_sub(t0.elapsed());
+                if left.is_zero() {
+                    return Err(TransportError::Timeout {
+                        endpoint: Endpoint::StreamIn,
+                    });
+                }
+                std::thread::sleep(wait.min(left));
+                wait = (wait * 2).min(MAX_POLL);
+            }
+        }
+
+        fn stream_cancel_all(&mut self) -> Vec<Vec<u8>> {
+            self.lock().stream_cancel_all()
+        }
+
+        fn clear_halt(&mut self, endpoint: Endpoint) -> Result<(), TransportError> {
+            self.lock().clear_halt(endpoint)
+        }
+    }
+
+    #[cfg(test)]
+    mod tests {
+        use super::*;
+        use crate::registers::{abrm, decode_string};
+        use crate::transport::ControlClient;
+
+        fn shared() -> Arc<Mutex<EmulatedDevice>> {
+            let id = DeviceIdentity {
+                manufacturer_name: "specfuse".into(),
+                model_name: "SF-VIS".into(),
+                family_name: "xiSpec-like".into(),
+                device_version: "1.0".into(),
+                manufacturer_info: "emulated".into(),
+                serial_number: "SF-VIS-0001".into(),
+                user_defined_name: "left".into(),
+            };
+            let d = EmulatedDevice::new(&id, b"<RegisterDescription/>".to_vec(), FileType::UncompressedXml).unwrap();
+            Arc::new(Mutex::new(d))
+        }
+
+        #[test]
+        fn control_goes_through_the_shared_device() {
+            let dev = shared();
+            let mut c = ControlClient::new(SharedDevice::new(Arc::clone(&dev)), Duration::from_millis(100));
+            let mut serial = [0u8; 64];
+            c.read_mem(abrm::SERIAL_NUMBER.offset, &mut serial).unwrap();
+            assert_eq!(decode_string(&serial, "Serial_Number").unwrap(), "SF-VIS-0001");
+            assert_eq!(dev.lock().unwrap().counters.commands, 1);
+        }
+
+        #[test]
+        fn reap_waits_unlocked_until_the_producer_pushes_or_the_timeout() {
+            let dev = shared();
+            let mut t = SharedDevice::new(Arc::clone(&dev));
+            assert_eq!(
+                t.stream_reap(Duration::from_millis(5)).unwrap_err(),
+                TransportError::NothingQueued {
+                    endpoint: Endpoint::StreamIn
+                }
+            );
+            t.stream_submit(vec![0u8; 16]).unwrap();
+            // Nothing to send: a timeout after (about) the timeout, the buffer stays queued.
+            let t0 = Instant::now();
+            assert_eq!(
+                t.stream_reap(Duration::from_millis(20)).unwrap_err(),
+                TransportError::Timeout {
+                    endpoint: Endpoint::StreamIn
+                }
+            );
+            let waited = t0.elapsed();
+            assert!(
+                waited >= Duration::from_millis(20) && waited < Duration::from_secs(2),
+                "{waited:?}"
+            );
+            // A producer pushes while the host waits: it must get the lock (the reap does not hold it).
+            let producer = {
+                let dev = Arc::clone(&dev);
+                std::thread::spawn(move || {
+                    std::thread::sleep(Duration::from_millis(30));
+                    dev.lock().unwrap().push_stream_transfer(vec![7u8; 10]);
+                })
+            };
+            let t0 = Instant::now();
+            let c = t.stream_reap(Duration::from_secs(5)).unwrap();
+            assert!(t0.elapsed() < Duration::from_secs(1), "{:?}", t0.elapsed());
+            producer.join().unwrap();
+            assert_eq!((c.len, c.buffer.len(), c.result), (10, 16, Ok(())));
+            assert_eq!(&c.buffer[..10], &[7u8; 10]);
+            // Faults flipped from outside are seen at once.
+            t.stream_submit(c.buffer).unwrap();
+            dev.lock().unwrap().faults.stream_stalled = true;
+            let c = t.stream_reap(Duration::from_secs(5)).unwrap();
+            assert!(matches!(c.result, Err(TransportError::Stall { .. })));
+            t.clear_halt(Endpoint::StreamIn).unwrap();
+            assert!(!dev.lock().unwrap().faults.stream_stalled);
+            dev.lock().unwrap().faults.disconnected = true;
+            assert_eq!(t.stream_submit(vec![0u8; 4]).unwrap_err(), TransportError::Disconnected);
+            assert_eq!(t.stream_cancel_all().len(), 0);
+        }
+    }
+}

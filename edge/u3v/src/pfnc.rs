@@ -268,7 +268,25 @@ pub fn mono_from_u16(
     if n == 0 {
         return Ok(need);
     }
-    if line_bytes == 0 {
+    if line_bytes == 0 && bits == 10 {
+        // Fast path: 4 pixels into 5 bytes (LSB first), the rest one by one.
+        let full = n / 4;
+        for (d, s) in dst[..full * 5].chunks_exact_mut(5).zip(src[..full * 4].chunks_exact(4)) {
+            let (a, b, c, e) = (s[0] & 0x3FF, s[1] & 0x3FF, s[2] & 0x3FF, s[3] & 0x3FF);
+            d[0] = a as u8;
+            d[1] = ((a >> 8) | (b << 2)) as u8;
+            d[2] = ((b >> 6) | (c << 4)) as u8;
+            d[3] = ((c >> 4) | (e << 6)) as u8;
+            d[4] = (e >> 2) as u8;
+        }
+        for i in full * 4..n {
+            put(dst, bits, i, src[i]);
+        }
+    } else if line_bytes == 0 && bits == 16 {
+        for (d, &v) in dst[..2 * n].chunks_exact_mut(2).zip(&src[..n]) {
+            d.copy_from_slice(&v.to_le_bytes());
+        }
+    } else if line_bytes == 0 {
         for (i, &v) in src[..n].iter().enumerate() {
             put(dst, bits, i, v);
         }

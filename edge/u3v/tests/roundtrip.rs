@@ -210,6 +210,20 @@ fn pixel_roundtrip_all_formats_and_padding() {
 }
 
 #[test]
+fn packing_drops_bits_above_the_format() {
+    // The 4-pixels-in-5-bytes fast path and the per-pixel tail both mask to 10 bits.
+    let wide: Vec<u16> = (0..13u16).map(|i| 0xFC00 | (i * 77)).collect();
+    let masked: Vec<u16> = wide.iter().map(|v| v & 0x3FF).collect();
+    let (mut a, mut b) = (vec![0u8; 17], vec![0u8; 17]);
+    pfnc::mono_from_u16(&wide, PixelFormat::MONO10P, 13, 1, 0, &mut a).unwrap();
+    pfnc::mono_from_u16(&masked, PixelFormat::MONO10P, 13, 1, 0, &mut b).unwrap();
+    assert_eq!(a, b);
+    let mut back = vec![0u16; 13];
+    pfnc::u16_from_mono(&a, PixelFormat::MONO10P, 13, 1, 0, &mut back).unwrap();
+    assert_eq!(back, masked);
+}
+
+#[test]
 fn stream_roundtrips() {
     let info = ImageInfo {
         timestamp: 42,
