@@ -67,7 +67,8 @@ enum Cmd {
         #[arg(long)]
         data: Option<PathBuf>,
         /// Inject a fault, repeatable: e.g. drop-payload:p=0.05, trailer-status:discarded:p=0.02,
-        /// stall:at=block5, disconnect:at=block8, pending-ack:p=0.1, busy:p=0.05 (seeded by --seed).
+        /// stall:at=block5, disconnect:at=block8, lose-strobe:at=block3, pending-ack:p=0.1,
+        /// busy:p=0.05, invalid-address:p=0.02 (seeded by --seed).
         #[arg(long = "fault", value_parser = parse_fault_arg)]
         faults: Vec<hil_sim::serve::FaultSpec>,
         /// Power-on frame rate of both cameras (AcquisitionFrameRate), frames/s (0.1 to 200).

@@ -39,7 +39,7 @@
 //! wait until the host has read everything queued, so they fall between blocks; both discard block N
 //! (a stall halts the endpoint until CLEAR_FEATURE(ENDPOINT_HALT); a disconnect drops the link, and
 //! 0.5 s later the camera re-enumerates with the same serial, acquisition stopped and stream disabled).
-//! Control faults (pending-ack, busy) are drawn per GenCP command by the emulator
+//! Control faults (pending-ack, busy, invalid-address) are drawn per GenCP command by the emulator
 //! ([`specfuse_u3v::emulator::RandomControlFaults`]). Every injection is recorded ([`Injection`],
 //! [`Served::injections`]; control ones in the device's `EmulatorCounters`).
 
@@ -128,6 +128,8 @@ pub enum FaultKind {
     PendingAck,
     /// A command answered BUSY, not executed.
     Busy,
+    /// A command answered INVALID_ADDRESS, not executed.
+    InvalidAddress,
     /// The device unplugs before the block and re-enumerates 0.5 s later.
     Disconnect,
     /// The block's strobe (Line1, ExposureActive) never reaches the other camera's trigger input
@@ -157,7 +159,7 @@ pub struct FaultSpec {
 /// (per command: `p=` only).
 pub fn parse_fault(spec: &str) -> Result<FaultSpec> {
     const KINDS: &str = "drop-payload, truncate-payload, lose-leader, dup-leader, trailer-status:discarded|overrun, \
-                         stall, disconnect, lose-strobe (p=F or at=blockN), pending-ack, busy (p=F)";
+                         stall, disconnect, lose-strobe (p=F or at=blockN), pending-ack, busy, invalid-address (p=F)";
     let bad = |why: String| anyhow::anyhow!("--fault {spec:?}: {why} (kinds: {KINDS}; e.g. drop-payload:p=0.05)");
     let parts: Vec<&str> = spec.trim().split(':').collect();
     let (name, arg, trig) = match parts.as_slice() {
@@ -178,6 +180,7 @@ pub fn parse_fault(spec: &str) -> Result<FaultSpec> {
         ("lose-strobe", None) => FaultKind::LoseStrobe,
         ("pending-ack", None) => FaultKind::PendingAck,
         ("busy", None) => FaultKind::Busy,
+        ("invalid-address", None) => FaultKind::InvalidAddress,
         (n, Some(a)) if !n.is_empty() => return Err(bad(format!("{n} takes no argument, got {a:?}"))),
         (n, _) => return Err(bad(format!("unknown fault kind {n:?}"))),
     };
@@ -192,7 +195,10 @@ pub fn parse_fault(spec: &str) -> Result<FaultSpec> {
         if n == 0 {
             return Err(bad("block ids start at 1".into()));
         }
-        if matches!(kind, FaultKind::PendingAck | FaultKind::Busy) {
+        if matches!(
+            kind,
+            FaultKind::PendingAck | FaultKind::Busy | FaultKind::InvalidAddress
+        ) {
             return Err(bad("pending-ack and busy are drawn per command: use p=F".into()));
         }
         Trigger::AtBlock(n)
@@ -226,7 +232,10 @@ impl FaultPlan {
         let mut chance = None;
         for (i, f) in self.specs.iter().enumerate() {
             match f.trigger {
-                _ if matches!(f.kind, FaultKind::PendingAck | FaultKind::Busy) => {}
+                _ if matches!(
+                    f.kind,
+                    FaultKind::PendingAck | FaultKind::Busy | FaultKind::InvalidAddress
+                ) => {}
                 Trigger::Chance(p) => {
                     if self.rng.uniform() < p && chance.is_none() {
                         chance = Some(f.kind);
@@ -404,7 +413,12 @@ fn apply_block_fault(kind: FaultKind, t: &mut Vec<Vec<u8>>, block_id: u64, heigh
             let last = t.len() - 1;
             t[last] = trailer_bytes(block_id, status, valid as u64, height)?;
         }
-        FaultKind::Stall | FaultKind::Disconnect | FaultKind::PendingAck | FaultKind::Busy | FaultKind::LoseStrobe => {}
+        FaultKind::Stall
+        | FaultKind::Disconnect
+        | FaultKind::PendingAck
+        | FaultKind::Busy
+        | FaultKind::InvalidAddress
+        | FaultKind::LoseStrobe => {}
     }
     Ok(())
 }
@@ -914,13 +928,18 @@ pub fn start_devices(sim: Simulator, opts: &ServeOptions) -> Result<Devices> {
                 })
                 .fold(0.0, f64::max)
         };
-        let (busy, pending) = (chance(FaultKind::Busy), chance(FaultKind::PendingAck));
-        if busy > 0.0 || pending > 0.0 {
+        let (busy, pending, invalid) = (
+            chance(FaultKind::Busy),
+            chance(FaultKind::PendingAck),
+            chance(FaultKind::InvalidAddress),
+        );
+        if busy > 0.0 || pending > 0.0 || invalid > 0.0 {
             dev.faults.pending_timeout_ms = 200;
             dev.faults.random = Some(RandomControlFaults {
                 state: Rng::new(&[opts.seed, i as u64, 0xC0_47_20_15]).next_u64(),
                 busy_ppm: ppm(busy),
                 pending_ack_ppm: ppm(pending),
+                invalid_address_ppm: ppm(invalid),
             });
         }
         devices.push((c, Arc::new(Mutex::new(dev))));
@@ -1036,6 +1055,7 @@ mod fault_tests {
         );
         assert_eq!(f("pending-ack:p=0.1").kind, FaultKind::PendingAck);
         assert_eq!(f("busy:p=0.05").kind, FaultKind::Busy);
+        assert_eq!(f("invalid-address:p=0.05").kind, FaultKind::InvalidAddress);
         assert_eq!(f("disconnect:at=block8").kind, FaultKind::Disconnect);
     }
 

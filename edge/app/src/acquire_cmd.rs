@@ -436,6 +436,9 @@ pub struct ControlStats {
     pub stale_acks: u64,
     /// Commands answered BUSY and sent again.
     pub busy_retries: u64,
+    /// Commands answered INVALID_ADDRESS (for a register the device's XML or the bootstrap map
+    /// names) and sent again.
+    pub invalid_address_retries: u64,
 }
 
 impl ControlStats {
@@ -444,6 +447,7 @@ impl ControlStats {
         self.pending_acks += c.pending_acks;
         self.stale_acks += c.stale_acks;
         self.busy_retries += c.busy_retries;
+        self.invalid_address_retries += c.invalid_address_retries;
     }
 }
 
@@ -671,6 +675,9 @@ pub struct CameraHandle {
 }
 
 const CONTROL_TIMEOUT: Duration = Duration::from_secs(2);
+/// A GenCP command answered INVALID_ADDRESS is sent again up to this many times (the edge only
+/// addresses registers the device itself describes).
+const INVALID_ADDRESS_RETRIES: u32 = 4;
 /// A GenCP command answered BUSY is sent again up to this many times.
 const BUSY_RETRIES: u32 = 32;
 
@@ -711,6 +718,7 @@ impl CameraHandle {
     fn with_transport(busid: &str, t: BoxedTransport) -> Result<Self> {
         let mut ctl = ControlClient::new(t, CONTROL_TIMEOUT);
         ctl.set_busy_retries(BUSY_RETRIES);
+        ctl.set_invalid_address_retries(INVALID_ADDRESS_RETRIES);
         let sbrm_address = ctl
             .read_u64(abrm::SBRM_ADDRESS.offset)
             .context("reading SBRM_Address")?;

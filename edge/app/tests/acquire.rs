@@ -222,6 +222,7 @@ fn acquire_under_faults_counts_them_and_stays_bit_exact() {
         "disconnect:at=block6",
         "pending-ack:p=0.1",
         "busy:p=0.05",
+        "invalid-address:p=0.03",
     ];
     let served = hil_sim::serve::start(
         simulator(seed),
@@ -269,7 +270,15 @@ fn acquire_under_faults_counts_them_and_stays_bit_exact() {
             Some(e.injected_pending_acks),
             "{cam}: {e:?} {stats:#}"
         );
-        assert!(e.injected_busy > 0 && e.injected_pending_acks > 0, "{cam}: {e:?}");
+        assert_eq!(
+            ctl["invalid_address_retries"].as_u64(),
+            Some(e.injected_invalid_address),
+            "{cam}: {e:?} {stats:#}"
+        );
+        assert!(
+            e.injected_busy > 0 && e.injected_pending_acks > 0 && e.injected_invalid_address > 0,
+            "{cam}: {e:?}"
+        );
         eprintln!("{cam}: counters {got} control {ctl} last_block_ids {last:?} injected {inj:?} emulator {e:?}");
     }
     served.stop();

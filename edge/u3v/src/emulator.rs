@@ -145,6 +145,9 @@ pub struct RandomControlFaults {
     pub state: u64,
     pub busy_ppm: u32,
     pub pending_ack_ppm: u32,
+    /// Commands answered INVALID_ADDRESS, not executed (as a command whose address a bit error
+    /// corrupted on the way would be).
+    pub invalid_address_ppm: u32,
 }
 
 impl RandomControlFaults {
@@ -166,6 +169,8 @@ pub struct EmulatorCounters {
     pub malformed_commands: u64,
     /// BUSY answers injected by [`Faults::random`].
     pub injected_busy: u64,
+    /// INVALID_ADDRESS answers injected by [`Faults::random`].
+    pub injected_invalid_address: u64,
     /// PENDING_ACKs injected by [`Faults::random`].
     pub injected_pending_acks: u64,
 }
@@ -408,10 +413,13 @@ impl Transport for EmulatedDevice {
         self.counters.commands += 1;
         let mut extra_pending = 0;
         if let Some(r) = self.faults.random.as_mut() {
-            let (busy, pending) = (r.busy_ppm, r.pending_ack_ppm);
+            let (busy, pending, invalid) = (r.busy_ppm, r.pending_ack_ppm, r.invalid_address_ppm);
             if self.faults.next_status.is_none() && r.draw_ppm(busy) {
                 self.faults.next_status = Some(Status::BUSY);
                 self.counters.injected_busy += 1;
+            } else if self.faults.next_status.is_none() && r.draw_ppm(invalid) {
+                self.faults.next_status = Some(Status::INVALID_ADDRESS);
+                self.counters.injected_invalid_address += 1;
             } else if r.draw_ppm(pending) {
                 extra_pending = 1;
                 self.counters.injected_pending_acks += 1;

@@ -149,6 +149,9 @@ pub struct ControlCounters {
     pub stale_acks: u64,
     /// Commands answered BUSY and sent again (see [`ControlClient::set_busy_retries`]).
     pub busy_retries: u64,
+    /// Commands answered INVALID_ADDRESS and sent again (see
+    /// [`ControlClient::set_invalid_address_retries`]).
+    pub invalid_address_retries: u64,
 }
 
 /// GenCP register access over a [`Transport`]: request ids, PENDING_ACK handling, and splitting long
@@ -161,6 +164,7 @@ pub struct ControlClient<T> {
     max_write: u16,
     ack_buf: Vec<u8>,
     busy_retries: u32,
+    invalid_address_retries: u32,
     pub counters: ControlCounters,
 }
 
@@ -178,6 +182,7 @@ impl<T: Transport> ControlClient<T> {
             max_write: 0,
             ack_buf: Vec::new(),
             busy_retries: 0,
+            invalid_address_retries: 0,
             counters: ControlCounters::default(),
         };
         c.set_limits(1024, 1024);
@@ -195,6 +200,15 @@ impl<T: Transport> ControlClient<T> {
     /// default) returns the BUSY status to the caller.
     pub fn set_busy_retries(&mut self, n: u32) {
         self.busy_retries = n;
+    }
+
+    /// A command answered INVALID_ADDRESS is sent again (new request id) up to `n` times; 0 (the
+    /// default) returns the status at once. For addresses the caller knows to be valid (bootstrap
+    /// registers, the device's own XML): on a noisy link a corrupted command gets this answer, and
+    /// the same command sent again succeeds; a device that keeps answering it really lacks the
+    /// register, and the caller gets the status after the retries.
+    pub fn set_invalid_address_retries(&mut self, n: u32) {
+        self.invalid_address_retries = n;
     }
 
     pub fn set_response_timeout(&mut self, t: Duration) {
@@ -268,7 +282,7 @@ impl<T: Transport> ControlClient<T> {
         mut on_ack: impl FnMut(Ack<'_>) -> Result<(), ControlError>,
     ) -> Result<(), ControlError> {
         let mut cmd = *cmd;
-        let mut tries = 0u32;
+        let (mut tries, mut invalid_tries) = (0u32, 0u32);
         loop {
             match self.transact_once(&cmd, address, &mut on_ack) {
                 Err(ControlError::Status { status, .. }) if status == Status::BUSY && tries < self.busy_retries => {
@@ -276,6 +290,13 @@ impl<T: Transport> ControlClient<T> {
                     self.counters.busy_retries += 1;
                     #[cfg(feature = "std")]
                     std::thread::sleep(Duration::from_millis(1));
+                    cmd.request_id = self.ids.next_id();
+                }
+                Err(ControlError::Status { status, .. })
+                    if status == Status::INVALID_ADDRESS && invalid_tries < self.invalid_address_retries =>
+                {
+                    invalid_tries += 1;
+                    self.counters.invalid_address_retries += 1;
                     cmd.request_id = self.ids.next_id();
                 }
                 r => return r,

@@ -205,6 +205,7 @@ fn random_control_faults_are_counted_and_busy_is_retried() {
         state: 12345,
         busy_ppm: 100_000,
         pending_ack_ppm: 200_000,
+        invalid_address_ppm: 0,
     });
     let mut c = client(d);
     // Without retries a BUSY comes back to the caller; with them, every read succeeds.
@@ -226,4 +227,37 @@ fn random_control_faults_are_counted_and_busy_is_retried() {
     assert_eq!(c.counters.busy_retries + busy_seen, e.injected_busy);
     assert_eq!(c.counters.pending_acks, e.injected_pending_acks);
     assert_eq!(c.counters.commands, e.commands);
+}
+
+#[test]
+fn injected_invalid_address_is_retried_then_reported() {
+    let mut d = device();
+    d.faults.random = Some(specfuse_u3v::emulator::RandomControlFaults {
+        state: 777,
+        busy_ppm: 0,
+        pending_ack_ppm: 0,
+        invalid_address_ppm: 150_000,
+    });
+    let mut c = client(d);
+    let mut seen = 0;
+    for _ in 0..100 {
+        match c.read_u32(abrm::GENCP_VERSION.offset) {
+            Ok(_) => {}
+            Err(ControlError::Status { status, .. }) if status == Status::INVALID_ADDRESS => seen += 1,
+            Err(e) => panic!("{e}"),
+        }
+    }
+    assert!(seen > 0, "without retries the status reaches the caller");
+    c.set_invalid_address_retries(8);
+    for _ in 0..300 {
+        c.read_u32(abrm::GENCP_VERSION.offset).unwrap();
+    }
+    let e = c.transport_mut().counters;
+    assert_eq!(c.counters.invalid_address_retries + seen, e.injected_invalid_address);
+    // A register the device really lacks still fails, after the retries.
+    let err = c.read_u32(0x7FFF_0000).unwrap_err();
+    assert!(
+        matches!(err, ControlError::Status { status, .. } if status == Status::INVALID_ADDRESS),
+        "{err}"
+    );
 }
