@@ -289,7 +289,7 @@ fn bench_nn() -> Result<()> {
             }
         }
     }
-    let heldout = w.join("stereo_heldout");
+    let heldout = w.join("stereo_heldout_min");
     if !heldout.join("disp.npy").exists() {
         let mut c = Command::new(&sim);
         c.args([
@@ -305,6 +305,11 @@ fn bench_nn() -> Result<()> {
             "--seed",
             "77",
             "--tone-curves",
+            // As the training sets: the right crop starts where the smallest disparity of the
+            // crop becomes 0, so the disparities are positive (the Middlebury convention every
+            // method searches in).
+            "--right-offset",
+            "min",
             "--out",
         ])
         .arg(&heldout);
