@@ -344,6 +344,10 @@ impl Runtime {
             .with_optimization_level(GraphOptimizationLevel::Level3)
             .map_err(|e| model_err(e.to_string()))?
             .with_intra_threads(self.intra_threads())
+            .map_err(|e| model_err(e.to_string()))?
+            // The pipeline runs its own stages between network calls on the same cores: idle
+            // intra-op threads must not spin-wait for the next call on them.
+            .with_intra_op_spinning(false)
             .map_err(|e| model_err(e.to_string()))?;
         let mut b = match self.config.provider {
             Provider::Cpu => b,
