@@ -889,6 +889,41 @@ impl CameraHandle {
         (get("ExposureTime"), get("Gain"), get("DeviceTemperature"))
     }
 
+    /// Stores the current configuration in UserSet1 and makes it the set loaded at power-on.
+    pub fn save_user_set(&mut self) -> Result<()> {
+        self.set_enum("UserSetSelector", "UserSet1")?;
+        self.command("UserSetSave")
+            .with_context(|| format!("{}: UserSetSave", self.identity.model))?;
+        self.set_enum("UserSetDefault", "UserSet1")
+    }
+
+    /// "\texposure E us\tgain G dB\tT C\ttrigger M" for what the camera reports (empty parts left out).
+    pub fn settings_summary(&mut self) -> String {
+        let (e, g, t) = self.acquisition_meta();
+        let mut out = String::new();
+        if let Some(e) = e {
+            out += &format!("\texposure {e} us");
+        }
+        if let Some(g) = g {
+            out += &format!("\tgain {g} dB");
+        }
+        if let Some(t) = t {
+            out += &format!("\t{t:.1} C");
+        }
+        if self.features.has("TriggerMode") {
+            if let Ok(v) = self.read_feature("TriggerMode") {
+                let name = self
+                    .features
+                    .enums
+                    .get("TriggerMode")
+                    .and_then(|m| m.iter().find(|(_, &x)| x == v).map(|(n, _)| n.clone()))
+                    .unwrap_or_else(|| v.to_string());
+                out += &format!("\ttrigger {name}");
+            }
+        }
+        out
+    }
+
     /// The free-running frame period the camera reports (AcquisitionFrameRate), ns.
     pub fn frame_period_ns(&mut self) -> Option<u64> {
         if !self.features.has("AcquisitionFrameRate") {
@@ -1094,19 +1129,55 @@ pub fn discover(source: &Source) -> Result<Vec<CameraHandle>> {
 
 /// `specfuse-edge cameras list`.
 pub fn cameras_list(source: &str) -> Result<()> {
-    let cams = discover(&Source::parse(source)?)?;
+    let mut cams = discover(&Source::parse(source)?)?;
     if cams.is_empty() {
         say!("no USB3 Vision cameras at {source}");
     }
-    for c in &cams {
+    for c in &mut cams {
+        let settings = c.settings_summary();
         let i = &c.identity;
         say!(
-            "{}\t{:?}\t{}\t{}\tserial {}",
+            "{}\t{:?}\t{}\t{}\tserial {}{}",
             i.busid,
             i.role(),
             i.vendor,
             i.model,
-            i.serial
+            i.serial,
+            settings
+        );
+    }
+    Ok(())
+}
+
+/// `specfuse-edge cameras configure`: the rig's settings on every camera of `source` (by role, as
+/// `acquire` applies them), and with `save` stored in UserSet1, which the camera loads at power-on.
+pub fn cameras_configure(source: &str, settings: &CameraSettings, save: bool) -> Result<()> {
+    let mut cams = discover(&Source::parse(source)?)?;
+    if cams.is_empty() {
+        bail!("no USB3 Vision cameras at {source}");
+    }
+    for c in &mut cams {
+        let Some(role) = c.identity.role() else {
+            eprintln!(
+                "specfuse-edge: {}: neither VIS nor NIR, left as it is",
+                c.identity.model
+            );
+            continue;
+        };
+        c.configure(role, settings)?;
+        if save {
+            c.save_user_set()?;
+        }
+        let summary = c.settings_summary();
+        say!(
+            "{}\t{role:?}\tserial {}{summary}{}",
+            c.identity.busid,
+            c.identity.serial,
+            if save {
+                "\tsaved to UserSet1 (loaded at power-on)"
+            } else {
+                ""
+            }
         );
     }
     Ok(())
@@ -1115,7 +1186,20 @@ pub fn cameras_list(source: &str) -> Result<()> {
 /// `specfuse-edge cameras ...`.
 #[derive(Debug, clap::Subcommand)]
 pub enum CamerasCmd {
-    /// List the USB3 Vision cameras of a source (bus id, role, vendor, model, serial).
+    /// Apply the rig's settings (exposure, gain, frame rate, trigger wiring by role) to the
+    /// cameras of a source; with --save store them in UserSet1 and make it the power-on set.
+    Configure {
+        /// As for `cameras list`.
+        #[arg(long)]
+        source: String,
+        #[command(flatten)]
+        stream: StreamArgs,
+        /// Save into UserSet1 and set UserSetDefault to it.
+        #[arg(long)]
+        save: bool,
+    },
+    /// List the USB3 Vision cameras of a source (bus id, role, vendor, model, serial, and the
+    /// exposure, gain, temperature and trigger mode where the camera reports them).
     List {
         /// `usb` / `usb:SERIAL[,SERIAL]` (cameras on this machine's USB bus), `usbip://HOST:PORT`
         /// (e.g. a `hil-sim serve`) or `inproc:SCENE[:SEED][:repeat=M]` (hil-sim's cameras in this
@@ -1129,6 +1213,9 @@ impl CamerasCmd {
     pub fn run(&self) -> Result<()> {
         match self {
             Self::List { source } => cameras_list(source),
+            Self::Configure { source, stream, save } => {
+                cameras_configure(source, &stream.options(source, None).camera, *save)
+            }
         }
     }
 }

@@ -136,6 +136,59 @@ fn cameras_list_finds_vis_and_nir() {
     served.stop();
 }
 
+/// `cameras configure --save` flashes the settings into the cameras' UserSet1: after an unplug the
+/// cameras come back with them (exposure, and the NIR camera's trigger mode), and frames acquired
+/// without any settings given are the scene at that exposure.
+#[test]
+fn configured_settings_survive_a_power_cycle_in_the_user_set() {
+    let seed = 31;
+    let served =
+        hil_sim::serve::start(simulator(seed), "127.0.0.1:0", &hil_sim::serve::ServeOptions::default()).unwrap();
+    let source = format!("usbip://{}", served.addr());
+    let out = edge(&[
+        "cameras",
+        "configure",
+        "--source",
+        &source,
+        "--exposure-us",
+        "4000",
+        "--save",
+    ]);
+    assert_eq!(out.matches("saved to UserSet1").count(), 2, "{out}");
+    for c in [Camera::Vis, Camera::Nir] {
+        served.unplug(c, std::time::Duration::from_millis(100));
+    }
+    let list = edge(&["cameras", "list", "--source", &source]);
+    let line = |role: &str| list.lines().find(|l| l.contains(role)).unwrap_or_default().to_string();
+    assert!(
+        line("Some(Vis)").contains("exposure 4000 us") && line("Some(Vis)").contains("trigger Off"),
+        "{list}"
+    );
+    assert!(
+        line("Some(Nir)").contains("exposure 4000 us") && line("Some(Nir)").contains("trigger On"),
+        "{list}"
+    );
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("acquire_user_set");
+    let _ = std::fs::remove_dir_all(&dir);
+    edge(&[
+        "acquire",
+        "--source",
+        &source,
+        "--frames",
+        "1",
+        "--out",
+        dir.to_str().unwrap(),
+    ]);
+    served.stop();
+    let reference = simulator(seed);
+    for (c, name) in [(Camera::Vis, "vis"), (Camera::Nir, "nir")] {
+        let f = reference.raw_frame_at(c, 0, 4000.0, 0.0);
+        let want = specfuse_proto::files::encode_pgm(f.width, f.height, 1023, &f.data);
+        let got = std::fs::read(hil_sim::output::frame_dir(&dir, 0).join(format!("{name}_raw.pgm"))).unwrap();
+        assert!(got == want, "{name}: not the scene at 4 ms");
+    }
+}
+
 #[test]
 fn usb_source_without_usb_fails_clearly() {
     // The rusb path: where libusb cannot start (no /dev/bus/usb, as on CI containers) the edge fails with
