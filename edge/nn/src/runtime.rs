@@ -341,7 +341,9 @@ impl Runtime {
         }
         let b = Session::builder(&self.loaded.env).map_err(|e| model_err(e.to_string()))?;
         let b = b
-            .with_optimization_level(GraphOptimizationLevel::Level3)
+            // ORT_ENABLE_ALL (ort's `Level3` is ORT_ENABLE_LAYOUT): the CNN demosaicing ran 25-30 %
+            // faster with it, outputs bit-identical.
+            .with_optimization_level(GraphOptimizationLevel::All)
             .map_err(|e| model_err(e.to_string()))?
             .with_intra_threads(self.intra_threads())
             .map_err(|e| model_err(e.to_string()))?
