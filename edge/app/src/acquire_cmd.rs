@@ -315,6 +315,9 @@ pub struct Rig {
     t0: Instant,
     /// Set by the slave after it re-armed; the master restarts and clears it.
     restart_master: AtomicBool,
+    /// Set by the slave while it is reconnecting (cleared after `restart_master` is set): the master
+    /// does not end its acquisition meanwhile, since the frames it takes then have no partner.
+    slave_away: AtomicBool,
     /// Set by the master when it has finished its last block (host ns of that frame + 1, 0: not yet).
     master_done: AtomicI64,
     /// Set to end every camera's stream (the sink said stop, it failed, or a camera failed): each
@@ -331,6 +334,7 @@ impl Rig {
             busids,
             t0: Instant::now(),
             restart_master: AtomicBool::new(false),
+            slave_away: AtomicBool::new(false),
             master_done: AtomicI64::new(0),
             stop: AtomicBool::new(false),
             tolerance_ns: 16_666_667,
@@ -1647,6 +1651,9 @@ fn stream_camera(
             let r: Result<()> = loop {
                 match how {
                     Resume::Reconnect => {
+                        if slave {
+                            rig.slave_away.store(true, Ordering::SeqCst);
+                        }
                         match reconnect(
                             &source,
                             &cam.identity,
@@ -1688,8 +1695,10 @@ fn stream_camera(
                 break Err(e);
             }
             if slave {
-                // Armed again: the master restarts so that the acquisition's frames come again.
+                // Armed again: the master restarts so that the acquisition's frames come again
+                // (set before `slave_away` is cleared, so the master never sees neither).
                 rig.restart_master.store(true, Ordering::SeqCst);
+                rig.slave_away.store(false, Ordering::SeqCst);
             }
             latch(&mut cam, rig, &mut clock, &mut settings);
             last_latch = Instant::now();
@@ -1838,7 +1847,12 @@ fn stream_camera(
             Err(TransportError::Disconnected) => {}
             Err(e) => break Err(e.into()),
         }
-        if !slave && ended.is_some_and(|b| b >= last_block) {
+        // The master keeps streaming past its last block while the slave is away or has asked
+        // for a restart (the restart at the top of the loop then takes it back to frame 0).
+        let slave_pending = opts.camera.sync == Sync::Trigger
+            && role == Role::Vis
+            && (rig.slave_away.load(Ordering::SeqCst) || rig.restart_master.load(Ordering::SeqCst));
+        if !slave && !slave_pending && ended.is_some_and(|b| b >= last_block) {
             if role == Role::Vis {
                 rig.master_done.store(last_host_ns.max(0) + 1, Ordering::SeqCst);
             }
