@@ -1898,13 +1898,14 @@ fn copy_run_files(from: &Path, out: &Path) -> Result<usize> {
     Ok(n)
 }
 
-/// One VIS/NIR pair handed to an [`acquire_pairs`] sink: the same (epoch, block id) from both cameras.
+/// One VIS/NIR pair handed to an [`acquire_pairs`] sink: a VIS frame and the NIR frame nearest to it in
+/// host time (the same trigger).
 #[derive(Debug)]
 pub struct PairedFrame {
     /// Pairs handed to the sink before this one (0, 1, 2, ...; a frame acquired again after a
     /// reconnect is a new pair).
     pub seq: u64,
-    /// Frame index within the acquisition (`block_id - 1`), epoch, block id and both timestamps.
+    /// Frame index within the master's acquisition (`block_id - 1`), both block ids, epochs and timestamps.
     pub pair: Pair,
     pub vis: Frame,
     pub nir: Frame,
