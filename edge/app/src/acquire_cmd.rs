@@ -388,7 +388,7 @@ impl ClockMap {
         Some(l.host_ns + ((device as f64 - l.device as f64) / self.rate()).round() as i64)
     }
 
-    /// A new connection: the device clock may have been reset.
+    /// A new connection: the device clock may have been reset (the latch counters carry on).
     fn reset(&mut self) {
         (self.first, self.last) = (None, None);
     }
@@ -1445,10 +1445,11 @@ pub struct AcquireStats {
     pub seconds: f64,
 }
 
-/// Re-opens the camera with `serial` after an unplug, until `deadline`: USB/IP, its old bus id first,
-/// then every U3V device of the source but the rig's other cameras (`skip`, never opened from here);
-/// USB, a fresh enumeration (the address changes on every plug), devices whose USB serial string
-/// matches first, the rig's other cameras skipped (a camera already open elsewhere refuses the claim).
+/// Re-opens the camera with `serial` after an unplug, until `deadline`, trying every 100 ms:
+/// USB/IP, its old bus id first, then every U3V device of the source but the rig's other cameras
+/// (`skip`, never opened from here); USB, a fresh enumeration (the address changes on every plug),
+/// devices whose USB serial string matches first, the rig's other cameras skipped (a camera already
+/// open elsewhere refuses the claim); in process, the same device once it answers again.
 fn reconnect(
     source: &Source,
     old: &Identity,
@@ -1456,10 +1457,57 @@ fn reconnect(
     deadline: Instant,
     stop: &AtomicBool,
 ) -> Result<CameraHandle> {
-    let addr = match source {
-        Source::Usbip(addr) => addr.as_str(),
-        Source::Usb(_) => return reconnect_usb(old, skip, deadline, stop),
-        Source::InProcess { .. } => return reconnect_in_process(source, old, deadline, stop),
+    // The devices an in-process source holds, and which of them this camera is.
+    let in_process = match source {
+        Source::InProcess { .. } => {
+            let c = [Camera::Vis, Camera::Nir]
+                .into_iter()
+                .find(|&c| in_process_busid(c) == old.busid)
+                .with_context(|| format!("{}: bus id {} is no in-process camera", old.model, old.busid))?;
+            Some((in_process_devices(source)?, c))
+        }
+        _ => None,
+    };
+    // The first camera that answers with the old serial, trying them in order (each opened only
+    // until one matches).
+    let same = |c: &CameraHandle| c.identity.serial == old.serial;
+    let find = || -> Option<CameraHandle> {
+        match source {
+            Source::Usbip(addr) => {
+                let others = || {
+                    list_devices(addr.as_str())
+                        .map(|list| {
+                            u3v_devices(&list)
+                                .into_iter()
+                                .map(|d| d.device.busid.clone())
+                                .filter(|b| *b != old.busid && !skip.contains(b))
+                                .collect::<Vec<_>>()
+                        })
+                        .unwrap_or_default()
+                };
+                std::iter::once(old.busid.clone())
+                    .chain(std::iter::once(()).flat_map(|()| others()))
+                    .filter_map(|b| CameraHandle::open(addr, &b).ok())
+                    .find(same)
+            }
+            Source::Usb(_) => {
+                let mut list = rusb_transport::list_devices().unwrap_or_default();
+                list.sort_by_key(|d| d.serial.as_deref().map(str::trim) != Some(old.serial.as_str()));
+                list.iter()
+                    .filter(|d| !skip.contains(&d.busid()))
+                    .filter_map(|d| CameraHandle::open_usb(d).ok())
+                    .find(same)
+            }
+            Source::InProcess { .. } => in_process
+                .as_ref()
+                .and_then(|(devices, c)| CameraHandle::open_in_process(devices, *c).ok())
+                .filter(same),
+        }
+    };
+    let place = match source {
+        Source::Usbip(addr) => format!("at {addr}"),
+        Source::Usb(_) => "on this machine's USB bus".to_string(),
+        Source::InProcess { .. } => "in process".to_string(),
     };
     loop {
         std::thread::sleep(Duration::from_millis(100));
@@ -1470,86 +1518,11 @@ fn reconnect(
                 old.serial
             );
         }
-        if let Ok(c) = CameraHandle::open(addr, &old.busid) {
-            if c.identity.serial == old.serial {
-                return Ok(c);
-            }
-        }
-        if let Ok(list) = list_devices(addr) {
-            for d in u3v_devices(&list) {
-                if d.device.busid == old.busid || skip.contains(&d.device.busid) {
-                    continue;
-                }
-                if let Ok(c) = CameraHandle::open(addr, &d.device.busid) {
-                    if c.identity.serial == old.serial {
-                        return Ok(c);
-                    }
-                }
-            }
+        if let Some(c) = find() {
+            return Ok(c);
         }
         if Instant::now() > deadline {
-            bail!("{}: serial {} did not come back at {addr}", old.model, old.serial);
-        }
-    }
-}
-
-/// An in-process camera back from an unplug: the same device (the source's devices are still held by
-/// the rig's handles), opened again once it answers with the same serial.
-fn reconnect_in_process(source: &Source, old: &Identity, deadline: Instant, stop: &AtomicBool) -> Result<CameraHandle> {
-    let c = [Camera::Vis, Camera::Nir]
-        .into_iter()
-        .find(|&c| in_process_busid(c) == old.busid)
-        .with_context(|| format!("{}: bus id {} is no in-process camera", old.model, old.busid))?;
-    let devices = in_process_devices(source)?;
-    loop {
-        std::thread::sleep(Duration::from_millis(100));
-        if stop.load(Ordering::SeqCst) {
-            bail!(
-                "{}: stopped while waiting for serial {} to come back",
-                old.model,
-                old.serial
-            );
-        }
-        if let Ok(c) = CameraHandle::open_in_process(&devices, c) {
-            if c.identity.serial == old.serial {
-                return Ok(c);
-            }
-        }
-        if Instant::now() > deadline {
-            bail!("{}: serial {} did not come back in process", old.model, old.serial);
-        }
-    }
-}
-
-fn reconnect_usb(old: &Identity, skip: &[String], deadline: Instant, stop: &AtomicBool) -> Result<CameraHandle> {
-    loop {
-        std::thread::sleep(Duration::from_millis(100));
-        if stop.load(Ordering::SeqCst) {
-            bail!(
-                "{}: stopped while waiting for serial {} to come back",
-                old.model,
-                old.serial
-            );
-        }
-        if let Ok(mut list) = rusb_transport::list_devices() {
-            list.sort_by_key(|d| d.serial.as_deref().map(str::trim) != Some(old.serial.as_str()));
-            for d in list {
-                if skip.contains(&d.busid()) {
-                    continue;
-                }
-                if let Ok(c) = CameraHandle::open_usb(&d) {
-                    if c.identity.serial == old.serial {
-                        return Ok(c);
-                    }
-                }
-            }
-        }
-        if Instant::now() > deadline {
-            bail!(
-                "{}: serial {} did not come back on this machine's USB bus",
-                old.model,
-                old.serial
-            );
+            bail!("{}: serial {} did not come back {place}", old.model, old.serial);
         }
     }
 }
@@ -1623,7 +1596,6 @@ fn stream_camera(
     let mut settings = FrameSettings::default();
     latch(&mut cam, rig, &mut clock, &mut settings);
     let mut last_latch = Instant::now();
-    let mut clock_stats = (0u64, 0u64, 0f64);
     let buf_len = t.payload_transfer_size.max(t.leader_size).max(t.trailer_size) as usize;
     let queue = opts.queue.max(2);
     let transport = cam.ctl.transport_mut();
@@ -1666,8 +1638,6 @@ fn stream_camera(
                                 cam = fresh;
                                 reconnected = true;
                                 asm.counters.reconnects += 1;
-                                clock_stats.0 += clock.latches;
-                                clock.latches = 0;
                                 clock.reset();
                             }
                             Err(e) => break Err(e),
@@ -1861,9 +1831,6 @@ fn stream_camera(
     };
     cam.stop();
     control.add(cam.ctl.counters);
-    clock_stats.0 += clock.latches;
-    clock_stats.1 = clock_stats.1.max(clock.max_round_trip_ns);
-    clock_stats.2 = (clock.rate() - 1.0) * 1e6;
     result?;
     Ok(CameraStats {
         identity: cam.identity.clone(),
@@ -1877,9 +1844,9 @@ fn stream_camera(
         height,
         pixel_format: format.name().unwrap_or("?").to_string(),
         clock: ClockStats {
-            latches: clock_stats.0,
-            drift_ppm: clock_stats.2,
-            max_latch_round_trip_us: clock_stats.1 as f64 / 1e3,
+            latches: clock.latches,
+            drift_ppm: (clock.rate() - 1.0) * 1e6,
+            max_latch_round_trip_us: clock.max_round_trip_ns as f64 / 1e3,
         },
     })
 }
