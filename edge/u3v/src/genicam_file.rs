@@ -179,26 +179,60 @@ impl Entry<'_> {
     }
 }
 
-fn central_entry<'a>(r: &mut Reader<'a>) -> Result<Entry<'a>, Error> {
-    let sig = r.u32()?;
-    if sig != SIG_CENTRAL {
+/// The fields a central directory entry and a local file header share, from "version needed to
+/// extract" to "extra field length" (the central entry has "version made by" before them).
+struct HeaderFields {
+    flags: u16,
+    method: u16,
+    crc: u32,
+    compressed: u32,
+    uncompressed: u32,
+    name_len: usize,
+    extra_len: usize,
+}
+
+/// Reads a header's signature, which must be `sig`.
+fn signature(r: &mut Reader<'_>, sig: u32, what: &'static str) -> Result<(), Error> {
+    let found = r.u32()?;
+    if found != sig {
         return Err(Error::BadPrefix {
-            what: WHAT_CENTRAL,
-            expected: SIG_CENTRAL,
-            found: sig,
+            what,
+            expected: sig,
+            found,
         });
     }
-    let _made_by = r.u16()?;
+    Ok(())
+}
+
+fn header_fields(r: &mut Reader<'_>) -> Result<HeaderFields, Error> {
     let _needed = r.u16()?;
     let flags = r.u16()?;
     let method = r.u16()?;
     let _time = r.u16()?;
     let _date = r.u16()?;
-    let crc = r.u32()?;
-    let compressed = r.u32()?;
-    let uncompressed = r.u32()?;
-    let name_len = r.u16()? as usize;
-    let extra_len = r.u16()? as usize;
+    Ok(HeaderFields {
+        flags,
+        method,
+        crc: r.u32()?,
+        compressed: r.u32()?,
+        uncompressed: r.u32()?,
+        name_len: r.u16()? as usize,
+        extra_len: r.u16()? as usize,
+    })
+}
+
+fn central_entry<'a>(r: &mut Reader<'a>) -> Result<Entry<'a>, Error> {
+    signature(r, SIG_CENTRAL, WHAT_CENTRAL)?;
+    let _made_by = r.u16()?;
+    let HeaderFields {
+        flags,
+        method,
+        crc,
+        compressed,
+        uncompressed,
+        name_len,
+        extra_len,
+    } = header_fields(r)?;
     let comment_len = r.u16()? as usize;
     let _disk = r.u16()?;
     let _internal = r.u16()?;
@@ -290,24 +324,16 @@ fn extract(zip: &[u8], base: usize, e: &Entry<'_>) -> Result<Vec<u8>, Error> {
     }
     let local = base.checked_add(e.local_offset as usize).and_then(|at| zip.get(at..));
     let mut r = Reader::new(local.unwrap_or(&[]), WHAT_LOCAL);
-    let sig = r.u32()?;
-    if sig != SIG_LOCAL {
-        return Err(Error::BadPrefix {
-            what: WHAT_LOCAL,
-            expected: SIG_LOCAL,
-            found: sig,
-        });
-    }
-    let _needed = r.u16()?;
-    let flags = r.u16()?;
-    let local_method = r.u16()?;
-    let _time = r.u16()?;
-    let _date = r.u16()?;
-    let crc = r.u32()?;
-    let compressed = r.u32()?;
-    let uncompressed = r.u32()?;
-    let name_len = r.u16()? as usize;
-    let extra_len = r.u16()? as usize;
+    signature(&mut r, SIG_LOCAL, WHAT_LOCAL)?;
+    let HeaderFields {
+        flags,
+        method: local_method,
+        crc,
+        compressed,
+        uncompressed,
+        name_len,
+        extra_len,
+    } = header_fields(&mut r)?;
     let name = r.take(name_len)?;
     let _extra = r.take(extra_len)?;
     if name != e.name {
