@@ -234,3 +234,16 @@ pub fn spawn_live_edge(
     });
     Ok((edge, addr))
 }
+
+/// Runs `c` and panics with its output unless it succeeds (`what` names it); returns its stderr,
+/// where the edge writes its warnings.
+pub fn run_ok(c: &mut Command, what: &str) -> String {
+    let out = c.output().unwrap_or_else(|e| panic!("{what}: {e}"));
+    assert!(
+        out.status.success(),
+        "{what} failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}

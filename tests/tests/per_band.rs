@@ -8,23 +8,13 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use specfuse_e2e::{bin, score_frame, TOLERANCES};
+use specfuse_e2e::{bin, run_ok as ok, score_frame, TOLERANCES};
 
 fn work(name: &str) -> PathBuf {
     let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
     let _ = std::fs::remove_dir_all(&d);
     std::fs::create_dir_all(&d).unwrap();
     d
-}
-
-fn ok(c: &mut Command, what: &str) {
-    let out = c.output().unwrap_or_else(|e| panic!("{what}: {e}"));
-    assert!(
-        out.status.success(),
-        "{what} failed:\n{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
 }
 
 #[test]

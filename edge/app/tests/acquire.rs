@@ -7,21 +7,12 @@
 //! workspace's `hil-sim` binary, `$SPECFUSE_BIN_DIR` or the test's profile folder) serves 2 frames.
 
 mod common;
-use common::edge;
+use common::{assert_raw_frames, bin_dir, edge, simulator, KillOnDrop};
 
 use std::path::Path;
 use std::process::Command;
 
-use hil_sim::render::Simulator;
-use hil_sim::scene::Scene;
 use specfuse_core::pipeline::Camera;
-
-fn simulator(seed: u64) -> Simulator {
-    let data = hil_sim::data::locate(None).expect("shared/data");
-    let mut scene = Scene::resolve("colorchecker").unwrap();
-    scene.seed = seed;
-    Simulator::new(&scene, &data).unwrap()
-}
 
 fn acquire_matches_render(pixel_format: &str, frames: u64) {
     let seed = 4242;
@@ -47,13 +38,7 @@ fn acquire_matches_render(pixel_format: &str, frames: u64) {
 
     let reference = simulator(seed);
     for k in 0..frames {
-        for (c, name) in [(Camera::Vis, "vis"), (Camera::Nir, "nir")] {
-            let f = reference.raw_frame(c, k);
-            let want = specfuse_proto::files::encode_pgm(f.width, f.height, 1023, &f.data);
-            let path = hil_sim::output::frame_dir(&out, k).join(format!("{name}_raw.pgm"));
-            let got = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-            assert!(got == want, "{} differs from render's frame {k}", path.display());
-        }
+        assert_raw_frames(&out, k, |c| reference.raw_frame(c, k));
     }
     let stats: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("stats.json")).unwrap()).unwrap();
     assert_eq!(stats["pairs"].as_array().unwrap().len() as u64, frames, "{stats:#}");
@@ -98,13 +83,7 @@ fn acquire_in_process_is_bit_exact_with_render() {
     ]);
     let reference = simulator(seed);
     for k in 0..frames {
-        for (c, name) in [(Camera::Vis, "vis"), (Camera::Nir, "nir")] {
-            let f = reference.raw_frame(c, k);
-            let want = specfuse_proto::files::encode_pgm(f.width, f.height, 1023, &f.data);
-            let path = hil_sim::output::frame_dir(&out, k).join(format!("{name}_raw.pgm"));
-            let got = std::fs::read(&path).unwrap_or_else(|e| panic!("{}: {e}", path.display()));
-            assert!(got == want, "{} differs from render's frame {k}", path.display());
-        }
+        assert_raw_frames(&out, k, |c| reference.raw_frame(c, k));
     }
     let stats: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("stats.json")).unwrap()).unwrap();
     assert_eq!(stats["source"], source.as_str());
@@ -181,12 +160,8 @@ fn configured_settings_survive_a_power_cycle_in_the_user_set() {
     ]);
     served.stop();
     let reference = simulator(seed);
-    for (c, name) in [(Camera::Vis, "vis"), (Camera::Nir, "nir")] {
-        let f = reference.raw_frame_at(c, 0, 4000.0, 0.0);
-        let want = specfuse_proto::files::encode_pgm(f.width, f.height, 1023, &f.data);
-        let got = std::fs::read(hil_sim::output::frame_dir(&dir, 0).join(format!("{name}_raw.pgm"))).unwrap();
-        assert!(got == want, "{name}: not the scene at 4 ms");
-    }
+    // The scene at 4 ms.
+    assert_raw_frames(&dir, 0, |c| reference.raw_frame_at(c, 0, 4000.0, 0.0));
 }
 
 #[test]
@@ -348,33 +323,9 @@ fn acquire_under_faults_counts_them_and_stays_bit_exact() {
             continue;
         }
         written += 1;
-        for (c, name) in [(Camera::Vis, "vis"), (Camera::Nir, "nir")] {
-            let f = reference.raw_frame(c, k);
-            let want = specfuse_proto::files::encode_pgm(f.width, f.height, 1023, &f.data);
-            let got = std::fs::read(dir.join(format!("{name}_raw.pgm"))).unwrap();
-            assert!(got == want, "frame {k} {name} differs from render");
-        }
+        assert_raw_frames(&out, k, |c| reference.raw_frame(c, k));
     }
     assert_eq!(written, pairs.len(), "{stats:#}");
-}
-
-/// The workspace's binaries: `$SPECFUSE_BIN_DIR`, else the profile folder the tests run from.
-fn bin_dir() -> std::path::PathBuf {
-    if let Some(d) = std::env::var_os("SPECFUSE_BIN_DIR") {
-        return d.into();
-    }
-    let exe = std::env::current_exe().unwrap();
-    exe.parent().and_then(Path::parent).unwrap().to_path_buf()
-}
-
-/// Kills the simulator process however the test ends.
-struct Child(std::process::Child);
-
-impl Drop for Child {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
 }
 
 #[test]
@@ -387,7 +338,7 @@ fn acquire_from_a_separate_hil_sim_process() {
         sim.display()
     );
     let seed = 4242;
-    let mut child = Child(
+    let mut child = KillOnDrop(
         Command::new(&sim)
             .args(["serve", "--listen", "127.0.0.1:0", "--scene", "colorchecker", "--seed"])
             .arg(seed.to_string())
@@ -421,12 +372,7 @@ fn acquire_from_a_separate_hil_sim_process() {
     drop(child);
     let reference = simulator(seed);
     for k in 0..2 {
-        for (c, name) in [(Camera::Vis, "vis"), (Camera::Nir, "nir")] {
-            let f = reference.raw_frame(c, k);
-            let want = specfuse_proto::files::encode_pgm(f.width, f.height, 1023, &f.data);
-            let got = std::fs::read(hil_sim::output::frame_dir(&out, k).join(format!("{name}_raw.pgm"))).unwrap();
-            assert!(got == want, "frame {k} {name} differs from render");
-        }
+        assert_raw_frames(&out, k, |c| reference.raw_frame(c, k));
     }
     let stats: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("stats.json")).unwrap()).unwrap();
     assert_eq!(stats["pairs"].as_array().unwrap().len(), 2, "{stats:#}");
@@ -499,12 +445,7 @@ fn unplugged_mid_stream(unplugged: Camera, seed: u64) {
     assert!(pairs.iter().all(|p| p["epoch"] == 1), "{stats:#}");
     let reference = simulator(seed);
     for k in 0..frames {
-        for (c, name) in [(Camera::Vis, "vis"), (Camera::Nir, "nir")] {
-            let f = reference.raw_frame(c, k);
-            let want = specfuse_proto::files::encode_pgm(f.width, f.height, 1023, &f.data);
-            let got = std::fs::read(hil_sim::output::frame_dir(&out, k).join(format!("{name}_raw.pgm"))).unwrap();
-            assert!(got == want, "frame {k} {name} differs from render");
-        }
+        assert_raw_frames(&out, k, |c| reference.raw_frame(c, k));
     }
 }
 
@@ -568,12 +509,7 @@ fn lost_strobe_shifts_block_ids_and_pairing_follows_time() {
     }
     let reference = simulator(seed);
     for &k in &frames_paired {
-        for (c, name) in [(Camera::Vis, "vis"), (Camera::Nir, "nir")] {
-            let f = reference.raw_frame(c, k);
-            let want = specfuse_proto::files::encode_pgm(f.width, f.height, 1023, &f.data);
-            let got = std::fs::read(hil_sim::output::frame_dir(&out, k).join(format!("{name}_raw.pgm"))).unwrap();
-            assert!(got == want, "frame {k} {name} differs from render");
-        }
+        assert_raw_frames(&out, k, |c| reference.raw_frame(c, k));
         // The frame's sidecar carries the camera's settings.
         let meta = specfuse_core::reference::FrameMeta::from_toml(
             &std::fs::read_to_string(hil_sim::output::frame_dir(&out, k).join("nir_raw.toml")).unwrap(),

@@ -4,35 +4,15 @@
 //! delivers frames 0..N bit-exact with `hil-sim render`.
 
 mod common;
-use common::edge;
+use common::{assert_raw_frames, bin_dir, edge, simulator, KillOnDrop};
 
 use std::io::BufRead as _;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
-use specfuse_core::pipeline::Camera;
-
-/// The workspace's binaries: `$SPECFUSE_BIN_DIR`, else the profile folder the tests run from.
-fn bin_dir() -> PathBuf {
-    if let Some(d) = std::env::var_os("SPECFUSE_BIN_DIR") {
-        return d.into();
-    }
-    let exe = std::env::current_exe().unwrap();
-    exe.parent().and_then(Path::parent).unwrap().to_path_buf()
-}
-
-struct Server(std::process::Child);
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.0.kill();
-        let _ = self.0.wait();
-    }
-}
-
 /// `hil-sim serve` on `port`, once it listens.
-fn serve(port: u16, seed: u64) -> Server {
+fn serve(port: u16, seed: u64) -> KillOnDrop {
     let sim = bin_dir().join(format!("hil-sim{}", std::env::consts::EXE_SUFFIX));
     assert!(
         sim.exists(),
@@ -57,7 +37,7 @@ fn serve(port: u16, seed: u64) -> Server {
         .read_line(&mut line)
         .unwrap();
     assert!(line.starts_with("hil-sim serve: listening on "), "{line:?}");
-    Server(child)
+    KillOnDrop(child)
 }
 
 #[test]
@@ -105,16 +85,8 @@ fn simulator_killed_and_restarted_mid_stream() {
     }
     let pairs = stats["pairs"].as_array().unwrap();
     assert_eq!(pairs.len() as u64, frames, "{stats:#}");
-    let data = hil_sim::data::locate(None).expect("shared/data");
-    let mut scene = hil_sim::scene::Scene::resolve("colorchecker").unwrap();
-    scene.seed = seed;
-    let reference = hil_sim::render::Simulator::new(&scene, &data).unwrap();
+    let reference = simulator(seed);
     for k in 0..frames {
-        for (c, name) in [(Camera::Vis, "vis"), (Camera::Nir, "nir")] {
-            let f = reference.raw_frame(c, k);
-            let want = specfuse_proto::files::encode_pgm(f.width, f.height, 1023, &f.data);
-            let got = std::fs::read(out.join(format!("frame_{k:06}")).join(format!("{name}_raw.pgm"))).unwrap();
-            assert!(got == want, "frame {k} {name} differs from render");
-        }
+        assert_raw_frames(&out, k, |c| reference.raw_frame(c, k));
     }
 }
