@@ -237,6 +237,55 @@ fn bench_acquire() -> Result<()> {
     run(c, "specfuse-edge bench-acquire")
 }
 
+/// `specfuse-edge calibrate` on OpenCV's sample stereo set, then OpenCV's calibrateCamera
+/// on OpenCV's corners (several cornerSubPix windows, the SB detector) and on ours, one
+/// table per camera (README.md, Calibration).
+fn bench_calib() -> Result<()> {
+    let mut c = cargo();
+    c.args(["build", "--release", "-p", "specfuse-edge"]);
+    run(c, "cargo build --release -p specfuse-edge")?;
+    let py = bench_venv()?;
+    let set = root().join("../shared/data/calibration/opencv-stereo-9x6");
+    if !set.is_dir() {
+        bail!(
+            "{} is missing: bench-calib needs ../shared beside the repository",
+            set.display()
+        );
+    }
+    let w = root().join(".cache/bench/calib");
+    std::fs::create_dir_all(&w)?;
+    let glob = |side: &str| set.join(format!("{side}*.jpg")).to_string_lossy().into_owned();
+    let report = w.join("report.json");
+    let mut c = Command::new(bin("specfuse-edge", true));
+    c.args(["calibrate", "--left", &glob("left"), "--right", &glob("right")]);
+    c.args(["--board", "9x6", "--square-mm", "25", "--fix-aspect", "--out"]);
+    c.arg(w.join("calib.toml")).arg("--report").arg(&report);
+    run(c, "specfuse-edge calibrate (OpenCV sample set)")?;
+    // left_intrinsics.yml beside the set: OpenCV's published fx for the left camera.
+    for (side, reference) in [("left", Some("535.92")), ("right", None)] {
+        let mut c = Command::new(&py);
+        c.arg(root().join("xtask/tools/opencv_calibration.py"));
+        c.args([
+            "--images",
+            &glob(side),
+            "--cols",
+            "9",
+            "--rows",
+            "6",
+            "--square-mm",
+            "25",
+            "--side",
+            side,
+        ]);
+        c.arg("--report").arg(&report);
+        if let Some(r) = reference {
+            c.args(["--reference", r]);
+        }
+        run(c, &format!("opencv_calibration.py {side}"))?;
+    }
+    Ok(())
+}
+
 /// The bench-only venv with OpenCV (SGBM reference): `.cache/bench-venv`.
 fn bench_venv() -> Result<PathBuf> {
     venv("bench-venv", "models/tools/requirements-bench.txt", "cv2, numpy")
@@ -482,7 +531,8 @@ fn main() -> Result<()> {
         "bench" => bench(),
         "bench-acquire" => bench_acquire(),
         "bench-nn" => bench_nn(),
+        "bench-calib" => bench_calib(),
         "train" => train(&std::env::args().skip(2).collect::<Vec<_>>()),
-        _ => bail!("usage: cargo xtask <setup|demo|ci|bench|bench-acquire|bench-nn|train MODEL>"),
+        _ => bail!("usage: cargo xtask <setup|demo|ci|bench|bench-acquire|bench-nn|bench-calib|train MODEL>"),
     }
 }

@@ -711,19 +711,28 @@ pub fn run(a: &CalibrateArgs) -> Result<()> {
         views: v,
     };
     let mut s = stereo::calibrate(&board, &cv(&lv, ls), &cv(&rv, rs), &a.id, &sopt)?;
+    // A view's image by its file name, or by its folder and file name where file names
+    // repeat (a run's frame_NNNNNN/vis_raw.pgm).
     let name = |paths: &[PathBuf], j: usize| {
-        paths[j]
-            .file_name()
-            .map(|f| f.to_string_lossy().into_owned())
-            .unwrap_or_default()
+        let file = |p: &Path| {
+            p.file_name()
+                .map(|f| f.to_string_lossy().into_owned())
+                .unwrap_or_default()
+        };
+        let f = file(&paths[j]);
+        if paths.iter().filter(|p| file(p) == f).count() > 1 {
+            if let Some(parent) = paths[j].parent().map(file).filter(|d| !d.is_empty()) {
+                return format!("{parent}/{f}");
+            }
+        }
+        f
     };
     let cam = |c: &specfuse_core::calib::CameraModel,
                m: &specfuse_core::calibrate::mono::MonoCalibration,
                paths: &[PathBuf],
                views: &[Option<Corners>]| {
-        let names: Vec<String> = (0..views.len())
-            .filter(|&j| views[j].is_some())
-            .map(|j| name(paths, j))
+        let used: Vec<(String, &Corners)> = (0..views.len())
+            .filter_map(|j| views[j].as_ref().map(|c| (name(paths, j), c)))
             .collect();
         json!({
             "rms_px": m.rms_px,
@@ -735,8 +744,11 @@ pub fn run(a: &CalibrateArgs) -> Result<()> {
                 "std_dev": { "fx": m.std_dev[0], "fy": m.std_dev[1], "cx": m.std_dev[2], "cy": m.std_dev[3],
                              "k1": m.std_dev[4], "k2": m.std_dev[5], "p1": m.std_dev[6], "p2": m.std_dev[7], "k3": m.std_dev[8] },
             },
-            "views": m.views.iter().zip(&names).map(|(v, n)| json!({
+            // Corners in board order (row-major from the origin corner), pixel centres at
+            // integer coordinates as in OpenCV: other tools can calibrate on exactly these.
+            "views": m.views.iter().zip(&used).map(|(v, (n, c))| json!({
                 "image": n, "rms_px": v.rms_px, "max_px": v.max_px, "outlier": v.outlier,
+                "corners_px": c.iter().map(|p| [p.x, p.y]).collect::<Vec<_>>(),
             })).collect::<Vec<_>>(),
         })
     };

@@ -81,6 +81,31 @@ fn calibrate_cli_on_raw_mosaics_with_per_band_matches_the_truth() {
     for (side, tr, e) in [("left", &truth.vis, &est.vis), ("right", &truth.nir, &est.nir)] {
         let j = &r[side];
         assert_eq!(j["views_used"], FRAMES, "{side}");
+        // Every view's corners in report.json, in board order, against the simulator's true
+        // corners of that frame (corners_true.csv, same pixel-centre convention).
+        let col = if side == "left" { 1 } else { 3 };
+        let (mut se, mut worst, mut n) = (0.0f64, 0.0f64, 0);
+        for (k, v) in j["views"].as_array().unwrap().iter().enumerate() {
+            assert_eq!(
+                v["image"],
+                format!("frame_{k:06}/{}_raw.pgm", if side == "left" { "vis" } else { "nir" })
+            );
+            let c = v["corners_px"].as_array().unwrap();
+            let truth = std::fs::read_to_string(dir.join(format!("frame_{k:06}/corners_true.csv"))).unwrap();
+            let truth: Vec<Vec<f64>> = truth
+                .lines()
+                .skip(1)
+                .map(|l| l.split(',').map(|x| x.parse().unwrap()).collect())
+                .collect();
+            assert_eq!(c.len(), truth.len(), "{side} {}", v["image"]);
+            for (p, t) in c.iter().zip(&truth) {
+                let e = (f(&p[0]) - t[col]).hypot(f(&p[1]) - t[col + 1]);
+                (se, worst, n) = (se + e * e, worst.max(e), n + 1);
+            }
+        }
+        let rms = (se / n as f64).sqrt();
+        println!("{side}: report corners vs truth: rms {rms:.3} px, worst {worst:.3} px");
+        assert!(rms < 0.15 && worst < 0.5, "{side}: corners rms {rms} worst {worst}");
         assert!(f(&j["rms_px"]) < 0.2, "{side} rms {}", j["rms_px"]);
         for (k, t) in [("fx", tr.fx), ("fy", tr.fy)] {
             assert!(rel(f(&j[k]), t).abs() < 0.3, "{side} {k} {} vs true {t}", j[k]);

@@ -27,9 +27,10 @@ pub struct DetectOptions {
     pub max_working_size: usize,
     /// Gaussian scales (working-image pixels) tried in order for the saddle response.
     pub sigmas: Vec<f32>,
-    /// Largest half-window of the sub-pixel refinement (OpenCV's sample uses 11); the
-    /// half-window is also limited to 0.32 of the local corner spacing (larger windows
-    /// were pulled 1-1.5 px on foreshortened views of the OpenCV sample, as OpenCV's 11x11 is).
+    /// Largest half-window of the sub-pixel refinement (OpenCV's sample uses 11: winSize
+    /// (11, 11), a 23x23 window); the half-window is also limited to 0.32 of the local
+    /// corner spacing (larger windows were pulled 1-1.5 px on foreshortened views of the
+    /// OpenCV sample, as OpenCV's (11, 11) is; README.md, Calibration).
     pub max_half_window: usize,
     /// Sub-pixel iterations and the stop threshold on the update (pixels).
     pub subpix_iterations: usize,

@@ -608,12 +608,22 @@ mod tests {
         let ocv_rms = (se / n as f64).sqrt();
         eprintln!("  OpenCV's intrinsics on our corners: rms {ocv_rms:.4} px");
         // Measured: rms 0.179 px, fx 533.06 (-0.53 %). Our solver on our corners reproduces
-        // OpenCV 4's calibrateCamera on the same corners to the digit; the fx gap comes from
-        // OpenCV's corners (1-6 px off at a few corners of left02/07/09/13 with its 11x11
-        // subpixel window; elsewhere both agree to 0.03 px), so RMS is held to "no worse than
-        // OpenCV" and fx to 0.6 %, and OpenCV's camera must explain our corners.
+        // OpenCV's calibrateCamera on the same corners to the digit; the fx gap comes from
+        // OpenCV's corners (1-6 px off at a few corners of left02/07/09/13 with the sample's
+        // cornerSubPix winSize (11, 11), a 23x23 window on squares as narrow as 22 px;
+        // elsewhere both agree to 0.03 px). `cargo xtask bench-calib`: OpenCV 5.0 on its own
+        // corners gives fx 532.24-533.12 with every other window (0, 3, 5, 7, 9) and 532.64
+        // with findChessboardCornersSB, 536.10 with (11, 11). So RMS is held to "no worse
+        // than OpenCV", fx to 0.6 % of the published value and to 0.2 % of OpenCV's with
+        // winSize (7, 7) (532.93 px, RMS 0.183: the closest to ours), and OpenCV's camera
+        // must explain our corners.
         assert!(cal.rms_px <= 0.39259 * 1.05, "rms {} vs OpenCV 0.3926", cal.rms_px);
         assert!((c.fx / 535.9157 - 1.0).abs() < 0.006, "fx {} vs OpenCV 535.92", c.fx);
+        assert!(
+            (c.fx / 532.93 - 1.0).abs() < 0.002,
+            "fx {} vs OpenCV winSize (7, 7) 532.93",
+            c.fx
+        );
         assert!(ocv_rms < 0.2, "OpenCV's camera on our corners: {ocv_rms}");
         assert_eq!(c.fx, c.fy);
     }
