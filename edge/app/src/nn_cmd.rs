@@ -213,8 +213,27 @@ impl PipelineArgs {
             } else {
                 rt
             };
-            let v = CnnDemosaicer::for_sensor(&rt, vis)?;
-            let n = CnnDemosaicer::for_sensor(&rt, nir)?;
+            let mut v = CnnDemosaicer::for_sensor(&rt, vis)?;
+            let mut n = CnnDemosaicer::for_sensor(&rt, nir)?;
+            // Video: ONNX Runtime plans and allocates for the frame size on the first calls,
+            // which take 1.5-2x the steady-state time; do that now, both views side by side
+            // as the pipeline runs them, rather than on the first frames.
+            let t = std::time::Instant::now();
+            let (a, b) = std::thread::scope(|s| {
+                let a = s.spawn(|| v.warm_up(vis.filter_area.width, vis.filter_area.height));
+                let b = n.warm_up(nir.filter_area.width, nir.filter_area.height);
+                (a.join(), b)
+            });
+            a.map_err(|_| anyhow::anyhow!("the VIS demosaicing CNN's warm-up thread panicked"))??;
+            b?;
+            eprintln!(
+                "specfuse-edge: demosaicing CNNs warmed up for {}x{} and {}x{} in {:.1} s",
+                vis.filter_area.width,
+                vis.filter_area.height,
+                nir.filter_area.width,
+                nir.filter_area.height,
+                t.elapsed().as_secs_f64()
+            );
             eprintln!(
                 "specfuse-edge: demosaicing CNNs {} and {}",
                 v.model().path().display(),

@@ -43,7 +43,6 @@ pub struct CnnDemosaicer {
     /// four residual blocks and the interpolation base).
     margin: usize,
     input: Vec<f32>,
-    output: Vec<f32>,
 }
 
 impl std::fmt::Debug for CnnDemosaicer {
@@ -81,7 +80,6 @@ impl CnnDemosaicer {
             tile: 0,
             margin: 12 * n,
             input: Vec::new(),
-            output: Vec::new(),
         };
         let probe = vec![0.5f32; 4 * n * n];
         let mut cube = Cube::new(2 * n, 2 * n, n * n);
@@ -167,6 +165,25 @@ impl CnnDemosaicer {
         let iy1 = (y1 + m).min(height);
         let (iw, ih) = (ix1 - ix0, iy1 - iy0);
         let (pw, ph) = (iw.div_ceil(n) * n, ih.div_ceil(n) * n);
+        let nb = n * n;
+        let shape = [[1, nb, ph, pw]];
+        // A whole image of whole periods with every sample finite (the usual full frame)
+        // goes to ONNX Runtime as it is, and the output bands are copied straight into
+        // `dst`: one copy of the cube, no per-pixel work.
+        if (x0, y0, x1, y1) == (0, 0, width, height) && (pw, ph) == (width, height) && src.iter().all(|v| v.is_finite())
+        {
+            let input = Input {
+                name: "mosaic",
+                shape: [1, 1, ph, pw],
+                data: src,
+            };
+            let plane = pw * ph;
+            return self.model.run_with(&[input], &shape, |_, out| {
+                for b in 0..nb {
+                    dst.band_mut(b).copy_from_slice(&out[b * plane..(b + 1) * plane]);
+                }
+            });
+        }
         self.input.resize(pw * ph, 0.0);
         for y in 0..ph {
             // Rows past the image repeat the last whole period above them.
@@ -178,28 +195,38 @@ impl CnnDemosaicer {
                 *o = if v.is_finite() { v } else { 0.0 };
             }
         }
-        let nb = n * n;
-        self.output.resize(nb * pw * ph, 0.0);
         let input = Input {
             name: "mosaic",
             shape: [1, 1, ph, pw],
             data: &self.input,
         };
-        self.model.run(&[input], &mut [([1, nb, ph, pw], &mut self.output)])?;
-        for b in 0..nb {
-            let plane = &self.output[b * pw * ph..(b + 1) * pw * ph];
-            let out = dst.band_mut(b);
-            for y in y0..y1 {
-                let ry = (y - iy0) * pw;
-                for x in x0..x1 {
-                    let i = y * width + x;
-                    out[i] = if src[i].is_finite() {
-                        plane[ry + x - ix0]
-                    } else {
-                        f32::NAN
-                    };
+        self.model.run_with(&[input], &shape, |_, output| {
+            for b in 0..nb {
+                let plane = &output[b * pw * ph..(b + 1) * pw * ph];
+                let out = dst.band_mut(b);
+                for y in y0..y1 {
+                    let ry = (y - iy0) * pw;
+                    let (src_row, out_row) = (
+                        &src[y * width + x0..y * width + x1],
+                        &mut out[y * width + x0..y * width + x1],
+                    );
+                    let net_row = &plane[ry + x0 - ix0..ry + x1 - ix0];
+                    for ((o, &v), &s) in out_row.iter_mut().zip(net_row).zip(src_row) {
+                        *o = if s.is_finite() { v } else { f32::NAN };
+                    }
                 }
             }
+        })
+    }
+
+    /// Runs the network twice on a `width x height` mosaic so that ONNX Runtime has
+    /// planned and allocated its memory for that size before the first real frame (the
+    /// first two full-size calls take 1.5-2x the steady-state time).
+    pub fn warm_up(&mut self, width: usize, height: usize) -> Result<(), NnError> {
+        let probe = vec![0.5f32; width * height];
+        let mut cube = Cube::new(width, height, self.bands());
+        for _ in 0..2 {
+            self.run(&probe, width, height, &mut cube)?;
         }
         Ok(())
     }

@@ -81,6 +81,25 @@ impl Model {
     /// Runs the model; output `k` must have shape `outputs[k].0` and is copied into
     /// `outputs[k].1`.
     pub fn run(&mut self, inputs: &[Input<'_>], outputs: &mut [([usize; 4], &mut [f32])]) -> Result<(), NnError> {
+        let shapes: Vec<[usize; 4]> = outputs.iter().map(|o| o.0).collect();
+        if let Some((shape, dst)) = outputs.iter().find(|(s, d)| s.iter().product::<usize>() != d.len()) {
+            return Err(NnError::Run {
+                model: self.name.clone(),
+                message: format!("a buffer of {} values for an output of shape {shape:?}", dst.len()),
+            });
+        }
+        self.run_with(inputs, &shapes, |k, data| outputs[k].1.copy_from_slice(data))
+    }
+
+    /// Runs the model and hands each output `k` (which must have shape `shapes[k]`) to
+    /// `take(k, data)` while ONNX Runtime still holds it, so the caller copies it once,
+    /// straight to where it belongs.
+    pub fn run_with(
+        &mut self,
+        inputs: &[Input<'_>],
+        shapes: &[[usize; 4]],
+        mut take: impl FnMut(usize, &[f32]),
+    ) -> Result<(), NnError> {
         let run_err = |m: String| NnError::Run {
             model: self.name.clone(),
             message: m,
@@ -103,19 +122,19 @@ impl Model {
             model: self.name.clone(),
             message: e.to_string(),
         })?;
-        for (k, (shape, dst)) in outputs.iter_mut().enumerate() {
+        for (k, shape) in shapes.iter().enumerate() {
             let (got_shape, data) = result[k].try_extract_tensor::<f32>().map_err(|e| NnError::Run {
                 model: self.name.clone(),
                 message: format!("output {k}: {e}"),
             })?;
             let got: Vec<usize> = got_shape.iter().map(|&d| d.max(0) as usize).collect();
-            if got != shape.as_slice() || data.len() != dst.len() {
+            if got != shape.as_slice() || data.len() != shape.iter().product::<usize>() {
                 return Err(NnError::Run {
                     model: self.name.clone(),
                     message: format!("output {k} has shape {got:?}, expected {shape:?}"),
                 });
             }
-            dst.copy_from_slice(data);
+            take(k, data);
         }
         Ok(())
     }

@@ -103,37 +103,44 @@ fn tiled_cnn_demosaicing_equals_whole_image_demosaicing() {
     let Some(rt) = runtime() else { return };
     for (name, n) in [("demosaic_vis16", 4usize), ("demosaic_nir25", 5)] {
         let path = models().join(name).join("model.onnx");
-        // A textured mosaic whose size is not a multiple of the tile (nor, for 5x5, of 8).
-        let (w, h) = (23 * n + 3, 17 * n + 1);
-        let src: Vec<f32> = (0..w * h)
-            .map(|i| {
-                let (x, y) = ((i % w) as f32, (i / w) as f32);
-                0.4 + 0.3 * (0.21 * x).sin() * (0.17 * y).cos() + 0.05 * ((i * 7919) % 13) as f32 / 13.0
-            })
-            .collect();
-        let mut whole = CnnDemosaicer::load(&rt, name, &path, n).unwrap();
-        let mut a = Cube::new(w, h, n * n);
-        whole.run(&src, w, h, &mut a).unwrap();
-        let mut tiled = CnnDemosaicer::load(&rt, name, &path, n)
-            .unwrap()
-            .with_tiles(8 * n, 12 * n);
-        let mut b = Cube::new(w, h, n * n);
-        tiled.run(&src, w, h, &mut b).unwrap();
-        let max = a
-            .data
-            .iter()
-            .zip(&b.data)
-            .map(|(x, y)| (x - y).abs())
-            .fold(0.0f32, f32::max);
-        assert!(a.data.iter().all(|v| v.is_finite()));
-        assert!(max < 1e-4, "{name}: tiled differs from whole by {max}");
-        // A NaN sample (saturation) gives NaN in every band at its pixel only.
-        let mut bad = src.clone();
-        bad[5 * w + 7] = f32::NAN;
-        whole.run(&bad, w, h, &mut b).unwrap();
-        for k in 0..n * n {
-            assert!(b.band(k)[5 * w + 7].is_nan());
-            assert!(b.band(k)[5 * w + 8].is_finite());
+        // A textured mosaic whose size is not a multiple of the tile (nor, for 5x5, of 8),
+        // padded to whole periods; and one of whole periods, which goes to ONNX Runtime
+        // without a copy when every sample is finite.
+        for (w, h) in [(23 * n + 3, 17 * n + 1), (24 * n, 16 * n)] {
+            let src: Vec<f32> = (0..w * h)
+                .map(|i| {
+                    let (x, y) = ((i % w) as f32, (i / w) as f32);
+                    0.4 + 0.3 * (0.21 * x).sin() * (0.17 * y).cos() + 0.05 * ((i * 7919) % 13) as f32 / 13.0
+                })
+                .collect();
+            let mut whole = CnnDemosaicer::load(&rt, name, &path, n).unwrap();
+            let mut a = Cube::new(w, h, n * n);
+            whole.run(&src, w, h, &mut a).unwrap();
+            let mut tiled = CnnDemosaicer::load(&rt, name, &path, n)
+                .unwrap()
+                .with_tiles(8 * n, 12 * n);
+            let mut b = Cube::new(w, h, n * n);
+            tiled.run(&src, w, h, &mut b).unwrap();
+            let max = a
+                .data
+                .iter()
+                .zip(&b.data)
+                .map(|(x, y)| (x - y).abs())
+                .fold(0.0f32, f32::max);
+            assert!(a.data.iter().all(|v| v.is_finite()));
+            assert!(max < 1e-4, "{name}: tiled differs from whole by {max}");
+            // A NaN sample (saturation) gives NaN in every band at its pixel only.
+            let mut bad = src.clone();
+            bad[5 * w + 7] = f32::NAN;
+            whole.run(&bad, w, h, &mut b).unwrap();
+            for k in 0..n * n {
+                assert!(b.band(k)[5 * w + 7].is_nan());
+                assert!(b.band(k)[5 * w + 8].is_finite());
+            }
+            // Away from the NaN's neighbourhood (it enters as 0) the output is unchanged.
+            for k in 0..n * n {
+                assert!((b.band(k)[(h - 1) * w + w - 1] - a.band(k)[(h - 1) * w + w - 1]).abs() < 1e-5);
+            }
         }
     }
 }
