@@ -92,6 +92,8 @@ pub fn calibration_of(vis: &RigCamera, nir: &RigCamera, id: &str) -> RigCalibrat
         },
         vis_band_focal_scales: Vec::new(),
         nir_band_focal_scales: Vec::new(),
+        vis_band_dist: Vec::new(),
+        nir_band_dist: Vec::new(),
     }
 }
 

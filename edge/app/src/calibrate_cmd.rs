@@ -66,6 +66,14 @@ pub struct CalibrateArgs {
     /// calibration) instead of holding the broadband camera's poses of the same exposures.
     #[arg(long)]
     per_band_free_poses: bool,
+    /// Per-band: also write each band's own radial distortion (k1, k2; k3 unless --no-k3)
+    /// into calib.toml (`vis_band_dist` / `nir_band_dist`), so the pipeline registers
+    /// every band through its own distortion as well as its focal length. For wide lenses
+    /// whose distortion changes with wavelength; on long lenses the per-band k1, k2 are
+    /// barely observable and applying them adds their estimation noise (report.json
+    /// `per_band` lists them either way).
+    #[arg(long, requires = "per_band")]
+    per_band_distortion: bool,
     /// Inner corners, COLSxROWS (e.g. 9x6).
     #[arg(long)]
     board: String,
@@ -767,25 +775,30 @@ pub fn run(a: &CalibrateArgs) -> Result<()> {
     }
     // The pipeline registers each band with its focal length over the camera's (calib.toml
     // `vis_band_focal_scales` / `nir_band_focal_scales`), when every band of that side fitted.
-    for (side, scales) in [
-        ("left", &mut s.rig.vis_band_focal_scales),
-        ("right", &mut s.rig.nir_band_focal_scales),
+    for (side, scales, dists) in [
+        ("left", &mut s.rig.vis_band_focal_scales, &mut s.rig.vis_band_dist),
+        ("right", &mut s.rig.nir_band_focal_scales, &mut s.rig.nir_band_dist),
     ] {
         let mut bands: Vec<&BandResult> = per_band.iter().filter(|b| b.side == side).collect();
         if bands.is_empty() {
             continue;
         }
         bands.sort_by_key(|b| b.band);
-        let fitted: Option<Vec<f64>> = bands
+        let fitted: Option<Vec<(f64, [f64; 5])>> = bands
             .iter()
             .enumerate()
             .map(|(i, b)| {
                 let m = b.fit.as_ref().ok().filter(|_| b.band == i)?;
-                Some(m.camera.fx / b.broadband_fx)
+                Some((m.camera.fx / b.broadband_fx, m.camera.dist))
             })
             .collect();
         match fitted {
-            Some(v) => *scales = v,
+            Some(v) => {
+                *scales = v.iter().map(|b| b.0).collect();
+                if a.per_band_distortion {
+                    *dists = v.iter().map(|b| b.1).collect();
+                }
+            }
             None => eprintln!(
                 "calibrate: not every {side} band calibrated: {} gets no per-band focal scales (the pipeline will not \
                  register that camera's bands)",

@@ -20,6 +20,7 @@ use hil_sim::render::Simulator;
 use hil_sim::scene::Scene;
 use serde_json::Value;
 use specfuse_core::calib::RigCalibration;
+use specfuse_core::rectify::BandRegistration;
 
 const FRAMES: u64 = 6;
 
@@ -69,7 +70,20 @@ fn calibrate_cli_on_raw_mosaics_with_per_band_matches_the_truth() {
     ];
     let mut args: Vec<String> = common.iter().map(|a| a.to_string()).collect();
     let run = s(dir.clone());
-    args.extend(["--run", &run, "--per-band", "both", "--out", &out, "--report", &report].map(String::from));
+    args.extend(
+        [
+            "--run",
+            &run,
+            "--per-band",
+            "both",
+            "--per-band-distortion",
+            "--out",
+            &out,
+            "--report",
+            &report,
+        ]
+        .map(String::from),
+    );
     let stdout = edge(&args.iter().map(String::as_str).collect::<Vec<_>>());
     println!("{stdout}");
     assert!(stdout.contains("per-band (left") && stdout.contains("per-band (right"));
@@ -145,6 +159,45 @@ fn calibrate_cli_on_raw_mosaics_with_per_band_matches_the_truth() {
             assert!((f(&b["f_mm"]) / (0.5 * (fx + fy)) - f(&b["fx_mm"]) / fx).abs() < 1e-9);
         }
         println!("{side}: worst per-band focal length vs broadband {worst:.3} %");
+    }
+    // --per-band-distortion: every band's own distortion in calib.toml, tangential terms
+    // held at the camera's. The simulated lens does not change with wavelength, so every
+    // band's registration (focal scale and distortion together) should be the identity:
+    // how far it moves the image corners is its estimation noise, here beside the focal
+    // scales' alone.
+    for (name, scales, dists, cam) in [
+        ("vis", &est.vis_band_focal_scales, &est.vis_band_dist, &est.vis),
+        ("nir", &est.nir_band_focal_scales, &est.nir_band_dist, &est.nir),
+    ] {
+        assert_eq!(dists.len(), if name == "vis" { 16 } else { 25 }, "{name}");
+        for d in dists.iter() {
+            assert_eq!(
+                (d[2], d[3]),
+                (cam.dist[2], cam.dist[3]),
+                "{name}: tangential terms are the camera's"
+            );
+        }
+        let corners = [(0.0, 0.0), (cam.width as f64 - 1.0, cam.height as f64 - 1.0)];
+        let worst = |reg: &BandRegistration| {
+            let mut w: f64 = 0.0;
+            for b in 0..scales.len() {
+                for &(x, y) in &corners {
+                    let (bx, by) = reg.band_point(b, x, y);
+                    w = w.max((bx - x).hypot(by - y));
+                }
+            }
+            w
+        };
+        let with = worst(&BandRegistration::new(cam, scales, dists));
+        let without = worst(&BandRegistration::new(cam, scales, &[]));
+        println!(
+            "{name}: band registration moves the image corners by at most {with:.3} px with per-band distortion, \
+             {without:.3} px with focal scales alone (truth: 0)"
+        );
+        // Measured: VIS 3.5 / 1.2 px, NIR 5.5 / 0.9 px, i.e. on this 9.5 deg lens the per-band k1, k2 of six
+        // views add noise rather than remove error (why the option is off by default).
+        assert!(without < 1.5, "{name}: {without}");
+        assert!(with < 8.0, "{name}: {with}");
     }
 
     // The same frames named file by file with explicit sensors and references give the

@@ -110,12 +110,21 @@ pub struct RigCalibration {
     /// Per band of the VIS mosaic (sensor band index order), its focal length over the camera's:
     /// the lens's chromatic magnification from per-band calibration (`calibrate --per-band`). The
     /// pipeline registers each band to the camera's model with it
-    /// ([`crate::rectify::register_bands`]). Empty: every band 1.
+    /// ([`crate::rectify::BandRegistration`]). Empty: every band 1.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub vis_band_focal_scales: Vec<f64>,
     /// The same for the NIR mosaic.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub nir_band_focal_scales: Vec<f64>,
+    /// Per band of the VIS mosaic, its own lens distortion `[k1, k2, p1, p2, k3]` (the
+    /// principal point and tangential terms are the camera's), from `calibrate --per-band
+    /// --per-band-distortion`; one entry per `vis_band_focal_scales` entry. Empty: every band
+    /// has the camera's distortion.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub vis_band_dist: Vec<[f64; 5]>,
+    /// The same for the NIR mosaic.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub nir_band_dist: Vec<[f64; 5]>,
 }
 
 /// Error loading a rig calibration.
@@ -167,6 +176,30 @@ impl RigCalibration {
                     what: format!(
                         "{bad} is not a plausible focal-length ratio (0.8..1.25); re-run `calibrate --per-band`"
                     ),
+                });
+            }
+        }
+        for (field, dists, scales) in [
+            ("vis_band_dist", &self.vis_band_dist, &self.vis_band_focal_scales),
+            ("nir_band_dist", &self.nir_band_dist, &self.nir_band_focal_scales),
+        ] {
+            if dists.is_empty() {
+                continue;
+            }
+            if dists.len() != scales.len() {
+                return Err(CalibError::Field {
+                    field,
+                    what: format!(
+                        "{} bands, but the focal scales have {}: one distortion per band scale; re-run `calibrate --per-band`",
+                        dists.len(),
+                        scales.len()
+                    ),
+                });
+            }
+            if let Some(bad) = dists.iter().find(|d| !d.iter().all(|c| c.is_finite() && c.abs() < 1e3)) {
+                return Err(CalibError::Field {
+                    field,
+                    what: format!("{bad:?} is not a usable distortion (finite, |c| < 1000)"),
                 });
             }
         }
@@ -241,12 +274,23 @@ mod tests {
             },
             vis_band_focal_scales: vec![0.99, 1.0, 1.01],
             nir_band_focal_scales: Vec::new(),
+            vis_band_dist: Vec::new(),
+            nir_band_dist: Vec::new(),
         };
         let back = RigCalibration::from_toml(&rig.to_toml()).unwrap();
         let mut bad = rig.clone();
         bad.vis_band_focal_scales[1] = f64::NAN;
         assert!(format!("{}", bad.validate().unwrap_err()).contains("vis_band_focal_scales"));
         assert_eq!(back, rig);
+        // Per-band distortion: one per band scale, finite; it round-trips.
+        let mut with_dist = rig.clone();
+        with_dist.vis_band_dist = vec![[-0.1, 0.02, 0.0, 0.0, 0.0]; 3];
+        assert_eq!(RigCalibration::from_toml(&with_dist.to_toml()).unwrap(), with_dist);
+        let mut bad = with_dist.clone();
+        bad.vis_band_dist.pop();
+        assert!(format!("{}", bad.validate().unwrap_err()).contains("vis_band_dist"));
+        bad.vis_band_dist = vec![[f64::INFINITY, 0.0, 0.0, 0.0, 0.0]; 3];
+        assert!(format!("{}", bad.validate().unwrap_err()).contains("vis_band_dist"));
         let mut bad = rig.clone();
         bad.stereo.rotation_nir_from_vis[0][0] = 2.0;
         assert!(bad

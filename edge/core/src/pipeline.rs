@@ -2,7 +2,7 @@
 //! correspondence out, all on the NIR camera's sensor grid (its active area).
 //!
 //! Stages: reflectance (dark/white references) -> demosaicing -> per-band registration (when the
-//! calibration has band focal scales, [`crate::rectify::register_bands`]) -> grey images ->
+//! calibration has band focal scales, [`crate::rectify::BandRegistration`]) -> grey images ->
 //! rectification of the grey images -> coarse-to-fine cross-spectral disparity in both
 //! directions (left-right check) ->
 //! NIR-to-VIS correspondence -> warp of the VIS cube into the NIR view -> occlusion test ->
@@ -13,7 +13,7 @@ use std::time::Instant;
 use crate::calib::RigCalibration;
 use crate::disparity::{ClassicDisparity, DisparityField, DisparityMethod, DisparityParams};
 use crate::image::{Cube, Plane};
-use crate::rectify::{remap_bilinear, Rectification};
+use crate::rectify::{remap_bilinear, BandRegistration, Rectification};
 use crate::sensor::SensorCalibration;
 
 /// Errors that stop a frame or a pipeline from being built; each names what to fix.
@@ -196,9 +196,8 @@ struct View {
     method: crate::demosaic::DemosaicMethod,
     /// Replaces `method` when set (`Pipeline::with_demosaic`).
     external: Option<Box<dyn crate::demosaic::MosaicDemosaic>>,
-    /// Per-band focal-length scales and the principal point they are about (empty: none).
-    band_scales: Vec<f64>,
-    centre: (f64, f64),
+    /// Per-band registration to the camera's broadband model (per-band calibration).
+    bands: crate::rectify::BandRegistration,
     scratch: Vec<f32>,
 }
 
@@ -228,8 +227,7 @@ impl View {
             demosaicer: Default::default(),
             method,
             external: None,
-            band_scales: Vec::new(),
-            centre: (0.0, 0.0),
+            bands: Default::default(),
             scratch: Vec::new(),
         }
     }
@@ -265,9 +263,8 @@ impl View {
                 .run(self.method, &self.refl, w, h, pw, ph, &mut self.cube),
         }
         timings.lap("demosaic", &mut t);
-        if self.band_scales.iter().any(|&s| s != 1.0) {
-            let (cx, cy) = self.centre;
-            crate::rectify::register_bands(&mut self.cube, &self.band_scales, cx, cy, &mut self.scratch);
+        if !self.bands.is_identity() {
+            self.bands.apply(&mut self.cube, &mut self.scratch);
             timings.lap("band registration", &mut t);
         }
         grey_from_cube(&self.cube, &mut self.grey);
@@ -382,14 +379,16 @@ impl Pipeline {
                 nir_rect_of_raw.push([r.x as f32, r.y as f32]);
             }
         }
-        for (name, scales, sensor) in [
-            ("vis_band_focal_scales", &rig.vis_band_focal_scales, &vis),
-            ("nir_band_focal_scales", &rig.nir_band_focal_scales, &nir),
+        for (name, n, sensor) in [
+            ("vis_band_focal_scales", rig.vis_band_focal_scales.len(), &vis),
+            ("nir_band_focal_scales", rig.nir_band_focal_scales.len(), &nir),
+            ("vis_band_dist", rig.vis_band_dist.len(), &vis),
+            ("nir_band_dist", rig.nir_band_dist.len(), &nir),
         ] {
-            if !scales.is_empty() && scales.len() != sensor.pattern_len() {
+            if n != 0 && n != sensor.pattern_len() {
                 return Err(PipelineError::Config(format!(
                     "calibration {name} has {} bands, sensor {} has {}: was it calibrated with this sensor file?",
-                    scales.len(),
+                    n,
                     sensor.sensor_id,
                     sensor.pattern_len()
                 )));
@@ -425,8 +424,8 @@ impl Pipeline {
             config.demosaic,
             nir_white_exposure_us,
         );
-        (vis_view.band_scales, vis_view.centre) = (rig.vis_band_focal_scales.clone(), (rig.vis.cx, rig.vis.cy));
-        (nir_view.band_scales, nir_view.centre) = (rig.nir_band_focal_scales.clone(), (rig.nir.cx, rig.nir.cy));
+        vis_view.bands = BandRegistration::new(&rig.vis, &rig.vis_band_focal_scales, &rig.vis_band_dist);
+        nir_view.bands = BandRegistration::new(&rig.nir, &rig.nir_band_focal_scales, &rig.nir_band_dist);
         Ok(Pipeline {
             vis: vis_view,
             nir: nir_view,

@@ -115,27 +115,154 @@ impl Rectification {
     }
 }
 
-/// Registers every band of `cube` to its camera's broadband model. Band `b`'s lens has a focal
-/// length `scales[b]` times the camera's (chromatic magnification, measured by per-band
-/// calibration with the principal point `(cx, cy)` fixed), so the band sees at pixel `x` what the
-/// broadband camera sees at `c + (x - c) / s`; after registration, pixel `p` of every band shows what
-/// the broadband camera sees at `p`: `band(c + (p - c) s)`, bilinear, NaN where that falls outside
-/// the sensor. Bands with scale 1 (and all bands, when `scales` is empty) are left as they are.
-/// `scratch` holds one band while it is resampled.
-pub fn register_bands(cube: &mut crate::image::Cube, scales: &[f64], cx: f64, cy: f64, scratch: &mut Vec<f32>) {
-    let (w, h) = (cube.width, cube.height);
-    for (b, &s) in scales.iter().enumerate().take(cube.bands) {
-        if s == 1.0 {
-            continue;
+/// How each band of a camera's mosaic is registered to the camera's broadband model
+/// (per-band calibration, `calibrate --per-band`): band `b`'s lens has a focal length
+/// `scales[b]` times the camera's (chromatic magnification) and, optionally, its own radial
+/// distortion `dists[b]` (`[k1, k2, p1, p2, k3]`; the principal point and the tangential
+/// terms are the camera's, as the per-band fit holds them).
+///
+/// The map from a broadband pixel to where band `b` sees the same scene point is radial
+/// about the principal point `c`: `band(c + (p - c) q_b(r))`, `r` the broadband pixel's
+/// normalised distorted radius. With scales only, `q_b = s_b`. With distortion, `q_b(r) =
+/// s_b r_u R_b(r_u) / r` where `r_u` undistorts `r` through the camera's radial model `R`
+/// (`r_u R(r_u) = r`) and `R_b` is the band's; it is tabulated per band over the image's
+/// radii (1024 samples, linear interpolation). The tangential terms, shared by both
+/// models, are left out of `q` (their difference is `(q - 1)` times a displacement of a
+/// tenth of a pixel at most for measurement lenses).
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct BandRegistration {
+    cx: f64,
+    cy: f64,
+    fx: f64,
+    fy: f64,
+    bands: Vec<BandMap>,
+}
+
+#[derive(Clone, Debug, PartialEq)]
+enum BandMap {
+    /// Left as it is.
+    Identity,
+    /// `q = s`.
+    Scale(f64),
+    /// `q(r)` at `r = k * step`, `k = 0..table.len()`.
+    Radial { step: f64, table: Vec<f64> },
+}
+
+const RADIAL_SAMPLES: usize = 1024;
+
+impl BandRegistration {
+    /// For `camera`'s bands: `scales` (empty: none) and `dists` (band `b`'s distortion;
+    /// a band without an entry has the camera's).
+    pub fn new(camera: &CameraModel, scales: &[f64], dists: &[[f64; 5]]) -> BandRegistration {
+        let (w, h) = (camera.width as f64, camera.height as f64);
+        // The largest normalised distorted radius of the image (its farthest corner), with
+        // a margin for samples that land just outside.
+        let r_max = [(0.0, 0.0), (w, 0.0), (0.0, h), (w, h)]
+            .iter()
+            .map(|&(x, y)| ((x - camera.cx) / camera.fx).hypot((y - camera.cy) / camera.fy))
+            .fold(0.0f64, f64::max)
+            * 1.05
+            + 1e-9;
+        let radial = |d: &[f64; 5], r: f64| {
+            let r2 = r * r;
+            r * (1.0 + r2 * (d[0] + r2 * (d[1] + r2 * d[4])))
+        };
+        let bands = scales
+            .iter()
+            .enumerate()
+            .map(|(b, &s)| {
+                let own = dists
+                    .get(b)
+                    .filter(|d| (d[0], d[1], d[4]) != (camera.dist[0], camera.dist[1], camera.dist[4]));
+                match own {
+                    None if s == 1.0 => BandMap::Identity,
+                    None => BandMap::Scale(s),
+                    Some(db) => {
+                        let step = r_max / (RADIAL_SAMPLES - 1) as f64;
+                        let table = (0..RADIAL_SAMPLES)
+                            .map(|k| {
+                                let r = k as f64 * step;
+                                if k == 0 {
+                                    return s;
+                                }
+                                // Newton on r_u R(r_u) = r from r_u = r.
+                                let mut ru = r;
+                                for _ in 0..30 {
+                                    let [k1, k2, _, _, k3] = camera.dist;
+                                    let u2 = ru * ru;
+                                    let slope = 1.0 + u2 * (3.0 * k1 + u2 * (5.0 * k2 + u2 * 7.0 * k3));
+                                    let dru = (radial(&camera.dist, ru) - r) / slope;
+                                    ru -= dru;
+                                    if dru.abs() < 1e-15 {
+                                        break;
+                                    }
+                                }
+                                s * radial(db, ru) / r
+                            })
+                            .collect();
+                        BandMap::Radial { step, table }
+                    }
+                }
+            })
+            .collect();
+        BandRegistration {
+            cx: camera.cx,
+            cy: camera.cy,
+            fx: camera.fx,
+            fy: camera.fy,
+            bands,
         }
-        let band = cube.band_mut(b);
-        scratch.clear();
-        scratch.extend_from_slice(band);
-        for (y, row) in band.chunks_exact_mut(w).enumerate() {
-            let sy = cy + (y as f64 - cy) * s;
-            for (x, o) in row.iter_mut().enumerate() {
-                let sx = cx + (x as f64 - cx) * s;
-                *o = crate::image::sample_bilinear(scratch, w, h, sx, sy).unwrap_or(f32::NAN);
+    }
+
+    /// True when no band needs resampling.
+    pub fn is_identity(&self) -> bool {
+        self.bands.iter().all(|b| *b == BandMap::Identity)
+    }
+
+    /// Band `b`'s radial factor at broadband pixel offset `(dx, dy)` from the principal point.
+    fn factor(&self, b: usize, dx: f64, dy: f64) -> f64 {
+        match &self.bands[b] {
+            BandMap::Identity => 1.0,
+            BandMap::Scale(s) => *s,
+            BandMap::Radial { step, table } => {
+                let t = (dx / self.fx).hypot(dy / self.fy) / step;
+                let k = (t as usize).min(table.len() - 2);
+                let f = (t - k as f64).min(1.0);
+                table[k] + f * (table[k + 1] - table[k])
+            }
+        }
+    }
+
+    /// Where band `b` sees what the broadband camera sees at pixel `(x, y)`.
+    pub fn band_point(&self, b: usize, x: f64, y: f64) -> (f64, f64) {
+        if b >= self.bands.len() {
+            return (x, y);
+        }
+        let (dx, dy) = (x - self.cx, y - self.cy);
+        let q = self.factor(b, dx, dy);
+        (self.cx + dx * q, self.cy + dy * q)
+    }
+
+    /// Registers every band of `cube`: after it, pixel `p` of every band shows what the
+    /// broadband camera sees at `p` (bilinear; NaN where the band's point falls outside
+    /// the sensor). `scratch` holds one band while it is resampled.
+    pub fn apply(&self, cube: &mut crate::image::Cube, scratch: &mut Vec<f32>) {
+        let (w, h) = (cube.width, cube.height);
+        let (cx, cy) = (self.cx, self.cy);
+        for b in 0..self.bands.len().min(cube.bands) {
+            if self.bands[b] == BandMap::Identity {
+                continue;
+            }
+            let band = cube.band_mut(b);
+            scratch.clear();
+            scratch.extend_from_slice(band);
+            for (y, row) in band.chunks_exact_mut(w).enumerate() {
+                let dy = y as f64 - cy;
+                for (x, o) in row.iter_mut().enumerate() {
+                    let dx = x as f64 - cx;
+                    let q = self.factor(b, dx, dy);
+                    *o = crate::image::sample_bilinear(scratch, w, h, cx + dx * q, cy + dy * q).unwrap_or(f32::NAN);
+                }
             }
         }
     }
@@ -182,6 +309,8 @@ mod tests {
             },
             vis_band_focal_scales: Vec::new(),
             nir_band_focal_scales: Vec::new(),
+            vis_band_dist: Vec::new(),
+            nir_band_dist: Vec::new(),
         }
     }
 
@@ -201,7 +330,16 @@ mod tests {
         }
         let before = cube.band(0).to_vec();
         let mut scratch = Vec::new();
-        register_bands(&mut cube, &[1.0, s], cx, cy, &mut scratch);
+        let cam = CameraModel {
+            width: w,
+            height: h,
+            fx: 100.0,
+            fy: 100.0,
+            cx,
+            cy,
+            dist: [0.0; 5],
+        };
+        BandRegistration::new(&cam, &[1.0, s], &[]).apply(&mut cube, &mut scratch);
         assert_eq!(cube.band(0), &before[..]);
         let mut inside = 0;
         for y in 0..h {
@@ -218,6 +356,71 @@ mod tests {
             }
         }
         assert!(inside > w * h * 9 / 10);
+    }
+
+    /// A wide lens whose distortion changes with wavelength: band 1 has its own focal
+    /// length and k1, k2. The scene is a smooth function of the viewing ray, so the truth of
+    /// every band after registration is that function through the broadband model.
+    #[test]
+    fn band_registration_undoes_a_per_band_distortion() {
+        let (w, h) = (320usize, 240usize);
+        let cam = CameraModel {
+            width: w,
+            height: h,
+            fx: 260.0,
+            fy: 262.0,
+            cx: 161.3,
+            cy: 118.7,
+            dist: [-0.28, 0.09, 0.0, 0.0, -0.01],
+        };
+        let s = 1.012;
+        let band_dist = [-0.24, 0.05, 0.0, 0.0, -0.01];
+        let band_cam = CameraModel {
+            fx: cam.fx * s,
+            fy: cam.fy * s,
+            dist: band_dist,
+            ..cam.clone()
+        };
+        let scene = |u: Vector2<f64>| (0.5 + 0.4 * (9.0 * u.x).sin() * (7.0 * u.y).cos()) as f32;
+        let ray = |c: &CameraModel, x: usize, y: usize| {
+            c.undistort(Vector2::new((x as f64 - c.cx) / c.fx, (y as f64 - c.cy) / c.fy))
+        };
+        let mut cube = crate::image::Cube::new(w, h, 2);
+        for y in 0..h {
+            for x in 0..w {
+                cube.band_mut(0)[y * w + x] = scene(ray(&cam, x, y));
+                cube.band_mut(1)[y * w + x] = scene(ray(&band_cam, x, y));
+            }
+        }
+        let truth = cube.band(0).to_vec();
+        let err = |reg: &BandRegistration| {
+            let mut c = cube.clone();
+            reg.apply(&mut c, &mut Vec::new());
+            assert_eq!(c.band(0), &truth[..], "band 0 has the camera's model: untouched");
+            let (mut se, mut n, mut worst) = (0.0f64, 0, 0.0f64);
+            for (v, t) in c.band(1).iter().zip(&truth) {
+                if v.is_finite() {
+                    let e = (v - t) as f64;
+                    (se, n, worst) = (se + e * e, n + 1, worst.max(e.abs()));
+                }
+            }
+            assert!(n > w * h * 8 / 10, "{n} of {} pixels registered", w * h);
+            ((se / n as f64).sqrt(), worst)
+        };
+        let (rms_scale, _) = err(&BandRegistration::new(&cam, &[1.0, s], &[]));
+        let (rms, worst) = err(&BandRegistration::new(&cam, &[1.0, s], &[cam.dist, band_dist]));
+        // Bilinear resampling of the smooth scene is the only error left with the band's
+        // distortion; the magnification alone leaves the distortion's misregistration.
+        eprintln!("per-band distortion: rms {rms:.2e} worst {worst:.2e}; scale only rms {rms_scale:.2e}");
+        assert!(rms < 2e-4 && worst < 1e-3, "rms {rms} worst {worst}");
+        assert!(
+            rms_scale > 20.0 * rms,
+            "scale only {rms_scale} vs with distortion {rms}"
+        );
+        // A band whose distortion is the camera's is a pure scale, to the bit.
+        let a = BandRegistration::new(&cam, &[1.0, s], &[cam.dist, cam.dist]);
+        assert_eq!(a, BandRegistration::new(&cam, &[1.0, s], &[]));
+        assert!(BandRegistration::new(&cam, &[1.0, 1.0], &[cam.dist, cam.dist]).is_identity());
     }
 
     #[test]

@@ -356,6 +356,8 @@ pub fn calibrate(
         },
         vis_band_focal_scales: Vec::new(),
         nir_band_focal_scales: Vec::new(),
+        vis_band_dist: Vec::new(),
+        nir_band_dist: Vec::new(),
     };
     let pairs: Vec<CornerPair> = used
         .iter()
