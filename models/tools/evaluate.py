@@ -152,7 +152,8 @@ def eval_demosaic(name: str, onnx_path: str, dirs: list[str]) -> dict:
         "metrics": res,
         "notes": "PSNR peak 1.0 per image over all bands, averaged; SSIM Gaussian 11x11 sigma 1.5 per band on the "
         "valid region, averaged; SAM mean over pixels, degrees. Truth is the noise-free band-integrated cube; the "
-        "mosaic carries the simulator's noise, so the network also denoises. PPID is computed by the Rust side.",
+        "mosaics carry the simulator's noise at their folder's scale (meta.json noise.scale: 1, 0.3 or 0 for "
+        "noise-free), so the network also denoises. PPID is computed by the Rust side.",
         "eval_s": round(time.time() - t0, 1),
     }
 
