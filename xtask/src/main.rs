@@ -473,7 +473,7 @@ fn train(args: &[String]) -> Result<()> {
     let (sets, eval_only, minutes, seed): (&[&str], &[&str], f64, u32) = match model.as_str() {
         "demosaic_vis16" => (&["demosaic_vis", "demosaic_vis_n03", "demosaic_vis_n0"], &[], 12.0, 1),
         "demosaic_nir25" => (&["demosaic_nir", "demosaic_nir_n03", "demosaic_nir_n0"], &[], 12.0, 2),
-        "stereonet" => (stereo, &["stereo_s8"], 15.0, 3),
+        "stereonet" => (stereo, &["stereo_s8"], 25.0, 3),
         "raft_gray" => (stereo, &["stereo_s8"], 6.0, 4),
         _ => bail!(usage),
     };
