@@ -16,7 +16,9 @@
 //! median time per pair. `--save DIR` writes each pair's grey inputs (8-bit PNG, as the
 //! methods saw them) so external references (OpenCV SGBM, `models/tools/sgbm.py`) run on
 //! the same images; `--score NAME=DIR` adds the PFMs `DIR/<pair>.pfm` of such a reference
-//! to the table.
+//! to the table. `--lr-check PX` adds each method with a left-right consistency check.
+//! A second table scores every row on the same pixels (the known pixels where every row
+//! has a value), so sparse and dense methods' accuracy compare directly.
 
 use std::path::{Path, PathBuf};
 use std::time::Instant;
@@ -28,7 +30,7 @@ use specfuse_core::image::{Cube, Plane};
 use specfuse_nn::stereo::DisparityNet;
 use specfuse_proto::files::{read_npy, read_pfm};
 
-use crate::nn_cmd::{classic_middlebury, DisparityChoice, NnArgs};
+use crate::nn_cmd::{classic_middlebury, classic_middlebury_checked, DisparityChoice, NnArgs};
 
 #[derive(clap::Args, Debug)]
 pub struct EvalDisparityArgs {
@@ -55,6 +57,10 @@ pub struct EvalDisparityArgs {
     /// Score a reference's PFMs: NAME=DIR with DIR/<pair>.pfm.
     #[arg(long)]
     pub score: Vec<String>,
+    /// Also score every method with a left-right consistency check of PX pixels (the
+    /// right view's disparity from the mirrored pair; inconsistent pixels dropped).
+    #[arg(long, value_name = "PX")]
+    pub lr_check: Option<f32>,
     #[command(flatten)]
     pub nn: NnArgs,
 }
@@ -329,6 +335,7 @@ pub fn run(a: &EvalDisparityArgs) -> Result<()> {
     println!("specfuse-edge eval disparity: EPE over pixels with a value; bad-N over all known pixels (missing = bad); median ms per pair (session set-up excluded)");
     println!("| data | method | EPE px | bad-1 % | bad-2 % | bad-3 % | density % | ms/pair |");
     println!("|---|---|---:|---:|---:|---:|---:|---:|");
+    let mut common = Vec::new();
     for (label, pairs) in &sets {
         if let Some(s) = &a.save {
             std::fs::create_dir_all(s).with_context(|| format!("creating {}", s.display()))?;
@@ -339,29 +346,48 @@ pub fn run(a: &EvalDisparityArgs) -> Result<()> {
                 std::fs::write(s.join(format!("{stem}.maxdisp")), format!("{}\n", p.max_disp))?;
             }
         }
+        // Every row's estimates, kept for the comparison on common pixels.
+        let mut rows: Vec<(String, Vec<Vec<f32>>)> = Vec::new();
+        let checks: Vec<Option<f32>> = std::iter::once(None).chain(a.lr_check.map(Some)).collect();
         for m in &methods {
-            let mut score = Score::default();
-            for p in pairs {
-                let t = Instant::now();
-                let est = match m {
-                    DisparityChoice::Classic => classic_middlebury(&p.left, &p.right, p.max_disp),
-                    _ => {
-                        let net = &mut nets.iter_mut().find(|(k, _)| k == m).expect("loaded").1;
-                        net.disparity_middlebury(&p.left, &p.right, p.max_disp)?
-                    }
+            for check in &checks {
+                let name = match check {
+                    None => m.name().to_string(),
+                    Some(px) => format!("{} + left-right check {px} px", m.name()),
                 };
-                score.ms.push(t.elapsed().as_secs_f64() * 1e3);
-                score.add(&est.data, &p.gt);
-                if sets.len() == 1 && pairs.len() <= 8 {
-                    let mut one = Score::default();
-                    one.add(&est.data, &p.gt);
-                    eprintln!("  {} {}: {}", p.name, m.name(), one.row());
+                let mut score = Score::default();
+                let mut ests = Vec::new();
+                for p in pairs {
+                    let t = Instant::now();
+                    let est = match (m, check) {
+                        (DisparityChoice::Classic, None) => classic_middlebury(&p.left, &p.right, p.max_disp),
+                        (DisparityChoice::Classic, Some(px)) => {
+                            classic_middlebury_checked(&p.left, &p.right, p.max_disp, *px)
+                        }
+                        (_, check) => {
+                            let net = &mut nets.iter_mut().find(|(k, _)| k == m).expect("loaded").1;
+                            match check {
+                                None => net.disparity_middlebury(&p.left, &p.right, p.max_disp)?,
+                                Some(px) => net.disparity_middlebury_checked(&p.left, &p.right, p.max_disp, *px)?,
+                            }
+                        }
+                    };
+                    score.ms.push(t.elapsed().as_secs_f64() * 1e3);
+                    score.add(&est.data, &p.gt);
+                    if sets.len() == 1 && pairs.len() <= 8 {
+                        let mut one = Score::default();
+                        one.add(&est.data, &p.gt);
+                        eprintln!("  {} {name}: {}", p.name, one.row());
+                    }
+                    ests.push(est.data);
                 }
+                println!("| {label} | {name} | {} |", score.row());
+                rows.push((name, ests));
             }
-            println!("| {label} | {} | {} |", m.name(), score.row());
         }
         for (name, dir) in &refs {
             let mut score = Score::default();
+            let mut ests = Vec::new();
             for p in pairs {
                 let path = dir.join(format!("{}.pfm", file_stem(&p.name)));
                 let pfm = read_pfm(&path).with_context(|| format!("reading {}", path.display()))?;
@@ -376,8 +402,50 @@ pub fn run(a: &EvalDisparityArgs) -> Result<()> {
                     );
                 }
                 score.add(&pfm.data, &p.gt);
+                ests.push(pfm.data);
             }
             println!("| {label} | {name} | {} |", score.row());
+            rows.push((name.clone(), ests));
+        }
+        common.push((label.clone(), pairs, rows));
+    }
+    if common.iter().any(|(_, _, rows)| rows.len() > 1) {
+        println!();
+        println!("On the same pixels: EPE and bad-N over the known pixels where every row above has a value");
+        println!("| data | method | EPE px | bad-1 % | bad-2 % | bad-3 % | share of known % |");
+        println!("|---|---|---:|---:|---:|---:|---:|");
+        for (label, pairs, rows) in &common {
+            let masks: Vec<Vec<bool>> = (0..pairs.len())
+                .map(|k| {
+                    (0..pairs[k].gt.len())
+                        .map(|i| rows.iter().all(|(_, e)| e[k][i].is_finite()))
+                        .collect()
+                })
+                .collect();
+            let known: usize = pairs
+                .iter()
+                .map(|p| p.gt.iter().filter(|g| g.is_finite()).count())
+                .sum();
+            for (name, ests) in rows {
+                let mut score = Score::default();
+                for (k, p) in pairs.iter().enumerate() {
+                    let gt: Vec<f32> =
+                        p.gt.iter()
+                            .zip(&masks[k])
+                            .map(|(&g, &m)| if m { g } else { f32::NAN })
+                            .collect();
+                    score.add(&ests[k], &gt);
+                }
+                let pct = |n: usize| 100.0 * n as f64 / score.known.max(1) as f64;
+                println!(
+                    "| {label} | {name} | {:.2} | {:.1} | {:.1} | {:.1} | {:.1} |",
+                    score.err_sum / score.err_n.max(1) as f64,
+                    pct(score.bad[0]),
+                    pct(score.bad[1]),
+                    pct(score.bad[2]),
+                    100.0 * score.known as f64 / known.max(1) as f64
+                );
+            }
         }
     }
     Ok(())

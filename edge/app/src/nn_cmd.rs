@@ -291,6 +291,11 @@ pub struct DisparityCmd {
     /// `x_right = x_left - d`, +inf where invalid).
     #[arg(long)]
     pub out: PathBuf,
+    /// Left-right consistency check: also estimate the right view's disparity and mark
+    /// left pixels whose match disagrees by more than PX pixels invalid (occlusions,
+    /// mismatches).
+    #[arg(long, value_name = "PX")]
+    pub lr_check: Option<f32>,
     #[command(flatten)]
     pub nn: NnArgs,
 }
@@ -322,14 +327,25 @@ impl DisparityCmd {
         if !(max_disp > 0.0 && max_disp.is_finite()) {
             bail!("--max-disp {max_disp} must be positive");
         }
+        if let Some(px) = self.lr_check {
+            if !(px >= 0.0 && px.is_finite()) {
+                bail!("--lr-check {px} must be a non-negative number of pixels");
+            }
+        }
         let t = Instant::now();
         let d = match self.method.net() {
-            None => classic_middlebury(&left, &right, max_disp),
+            None => match self.lr_check {
+                None => classic_middlebury(&left, &right, max_disp),
+                Some(px) => classic_middlebury_checked(&left, &right, max_disp, px),
+            },
             Some(kind) => {
                 let rt = self.nn.start()?;
                 let mut net = DisparityNet::new(&rt, kind)?;
                 let t = Instant::now();
-                let d = net.disparity_middlebury(&left, &right, max_disp)?;
+                let d = match self.lr_check {
+                    None => net.disparity_middlebury(&left, &right, max_disp)?,
+                    Some(px) => net.disparity_middlebury_checked(&left, &right, max_disp, px)?,
+                };
                 eprintln!(
                     "specfuse-edge: {} inference {:.0} ms (session set-up excluded)",
                     kind.method_name(),
@@ -385,6 +401,23 @@ pub fn classic_middlebury(left: &Plane, right: &Plane, max_disp: f64) -> Plane {
         }
     }
     out
+}
+
+/// [`classic_middlebury`] with a left-right consistency check: the right view's
+/// disparity is the same search on the mirrored pair with the right view as reference.
+pub fn classic_middlebury_checked(left: &Plane, right: &Plane, max_disp: f64, max_diff: f32) -> Plane {
+    let dl = classic_middlebury(left, right, max_disp);
+    let dr = mirrored(&classic_middlebury(&mirrored(right), &mirrored(left), max_disp));
+    specfuse_core::disparity::left_right_consistent(&dl, &dr, max_diff)
+}
+
+/// The plane mirrored left to right.
+fn mirrored(p: &Plane) -> Plane {
+    let mut m = p.clone();
+    for (dst, src) in m.data.chunks_mut(p.width).zip(p.data.chunks(p.width)) {
+        dst.iter_mut().zip(src.iter().rev()).for_each(|(d, s)| *d = *s);
+    }
+    m
 }
 
 #[cfg(test)]

@@ -567,6 +567,32 @@ impl DisparityField {
     }
 }
 
+/// Left-right consistency check of two dense maps in the Middlebury convention: `left`
+/// holds the left view's disparity (`x_right = x - d`), `right` the right view's
+/// (`x_left = x + d`), both positive. A left pixel keeps its value only if the right
+/// view's disparity at the nearest pixel it maps to agrees within `max_diff` pixels;
+/// pixels that map outside the right image, disagree (occlusions, mismatches) or are
+/// not finite become NaN.
+pub fn left_right_consistent(left: &Plane, right: &Plane, max_diff: f32) -> Plane {
+    assert_eq!((left.width, left.height), (right.width, right.height));
+    let w = left.width;
+    let mut out = left.clone();
+    for y in 0..left.height {
+        for x in 0..w {
+            let d = left.data[y * w + x];
+            let xr = (x as f32 - d).round();
+            let ok = d.is_finite() && xr >= 0.0 && xr <= (w - 1) as f32 && {
+                let dr = right.data[y * w + xr as usize];
+                dr.is_finite() && (d - dr).abs() <= max_diff
+            };
+            if !ok {
+                out.data[y * w + x] = f32::NAN;
+            }
+        }
+    }
+    out
+}
+
 /// Computes the disparity field of a rectified pair (`nir` is the reference view).
 pub fn disparity_coarse_to_fine(nir: &Plane, vis: &Plane, p: &DisparityParams) -> DisparityField {
     assert_eq!((nir.width, nir.height), (vis.width, vis.height));
@@ -630,6 +656,36 @@ pub fn disparity_coarse_to_fine(nir: &Plane, vis: &Plane, p: &DisparityParams) -
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn left_right_check_keeps_consistent_pixels_and_drops_occlusions() {
+        // A background at d = 2 with a foreground strip at d = 6 over the left view's
+        // columns 10..16 (the right view's 4..10). The left view's background columns
+        // 6..10 map into the strip (hidden from the right camera: occluded) and its first
+        // two columns fall outside the right image; every other pixel is consistent.
+        let (w, h) = (32, 3);
+        let mut left = Plane::new(w, h);
+        let mut right = Plane::new(w, h);
+        for y in 0..h {
+            for x in 0..w {
+                left.data[y * w + x] = if (10..16).contains(&x) { 6.0 } else { 2.0 };
+                right.data[y * w + x] = if (4..10).contains(&x) { 6.0 } else { 2.0 };
+            }
+        }
+        // A mismatch: one left pixel off by 1.5 px fails a 1 px check.
+        left.data[w + 25] = 3.5;
+        let c = left_right_consistent(&left, &right, 1.0);
+        for y in 0..h {
+            for x in 0..w {
+                let v = c.data[y * w + x];
+                let valid = x >= 2 && !(6..10).contains(&x) && (y, x) != (1, 25);
+                assert_eq!(v.is_finite(), valid, "({x}, {y}): {v}");
+                if valid {
+                    assert_eq!(v, left.data[y * w + x]);
+                }
+            }
+        }
+    }
 
     /// A smooth random-looking texture (sum of sines), sampled at continuous coordinates.
     fn texture(x: f64, y: f64) -> f32 {

@@ -203,6 +203,25 @@ impl DisparityNet {
         Ok(d)
     }
 
+    /// [`Self::disparity_middlebury`] with a left-right consistency check: the right
+    /// view's disparity comes from a second call on the mirrored pair (right as the
+    /// reference), and left pixels whose match disagrees by more than `max_diff` pixels
+    /// (occlusions, mismatches) become NaN
+    /// ([`specfuse_core::disparity::left_right_consistent`]).
+    pub fn disparity_middlebury_checked(
+        &mut self,
+        left: &Plane,
+        right: &Plane,
+        max_disp: f64,
+        max_diff: f32,
+    ) -> Result<Plane, NnError> {
+        check_pair(left, right)?;
+        let range = (0.0, max_disp.max(1.0));
+        let (dl, _) = self.coarse_to_fine(left, right, 1, range, None, false)?;
+        let (dr, _) = self.coarse_to_fine(right, left, 1, range, None, true)?;
+        Ok(specfuse_core::disparity::left_right_consistent(&dl, &dr, max_diff))
+    }
+
     /// Runs at reduction `scale` of `reference`/`other`, optionally mirrored, over the
     /// interval `range` (input pixels of the full-size images) from the warm start `warm`
     /// (a low-grid field of this size from the previous call) or a coarse pass. Returns the
