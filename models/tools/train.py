@@ -223,6 +223,34 @@ def stereo_task(a, model):
 # --------------------------------------------------------------------------------------
 
 
+def load_init(model: torch.nn.Module, path: str) -> None:
+    """Starts from the weights of a checkpoint (train.py's .pt) or of an exported model
+    (.onnx: its initialisers carry the state-dict names), e.g. to fine-tune a committed
+    model. Every weight of the model must come from the source with its shape: an export
+    that folded a weight into another constant (the demosaicing CNNs' transposed
+    convolutions) cannot seed training; use its train.py checkpoint."""
+    if path.endswith(".onnx"):
+        import onnx
+        from onnx import numpy_helper
+
+        src = {i.name: torch.from_numpy(numpy_helper.to_array(i).copy()) for i in onnx.load(path).graph.initializer}
+        # An ONNX file also holds constants that are not weights: only the model's names count.
+        src = {k: v for k, v in src.items() if k in model.state_dict()}
+    else:
+        src = torch.load(path, map_location="cpu", weights_only=False)["model"]
+    own = model.state_dict()
+    missing = [k for k in own if k not in src]
+    extra = [k for k in src if k not in own]
+    bad = [k for k in src if k in own and tuple(src[k].shape) != tuple(own[k].shape)]
+    if missing or extra or bad:
+        raise SystemExit(
+            f"train: {path} does not hold this model's weights (missing {missing[:5]}, unexpected {extra[:5]}, "
+            f"other shapes {bad[:5]}): start from a train.py checkpoint of the same architecture"
+        )
+    model.load_state_dict(src)
+    print(f"train: initialised {len(src)} tensors from {path}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("model", choices=sorted(nets.MODELS))
@@ -246,7 +274,7 @@ def main() -> None:
         "2-core machine: fair when other jobs share the machine",
     )
     ap.add_argument("--max-wall-minutes", type=float, default=None, help="with --clock cpu: stop at this wall time")
-    ap.add_argument("--init-ckpt", default=None, help="start from these weights")
+    ap.add_argument("--init-ckpt", default=None, help="start from these weights (train.py checkpoint or exported .onnx)")
     ap.add_argument("--log-s", type=float, default=30.0)
     ap.add_argument("--val-s", type=float, default=None, help="validation interval (default 60 s, stereo 150 s)")
     a = ap.parse_args()
@@ -264,7 +292,7 @@ def main() -> None:
 
     model = nets.make(a.model)
     if a.init_ckpt:
-        model.load_state_dict(torch.load(a.init_ckpt, map_location="cpu", weights_only=False)["model"])
+        load_init(model, a.init_ckpt)
     model.train()
     print(f"train {a.model}: {nets.n_params(model)} parameters, {machine()}, seed {a.seed}, budget {a.minutes} min")
     next_batch, step_loss, validate, info = (demosaic_task if demosaic else stereo_task)(a, model)

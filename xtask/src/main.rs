@@ -396,7 +396,7 @@ fn bench_nn() -> Result<()> {
         c.arg(root().join("models/tools/sgbm.py")).arg(&save);
         run(c, &format!("OpenCV SGBM on the {label} pairs"))?;
         let mut c = Command::new(&edge);
-        c.args(["eval", "disparity", "--methods", "classic,stereonet,raft"])
+        c.args(["eval", "disparity", "--methods", "classic,stereonet,raft", "--lr-check", "1"])
             .args(&data_args)
             .arg("--score")
             .arg(format!("sgbm={}", save.display()));
