@@ -2,9 +2,10 @@
 //! stereonet`, ONNX Runtime from the setup cache) on `hil-sim render` frames, scored
 //! against the simulator's ground truth with the same tolerances as the classic path.
 //! Frame 0 starts the disparity network from the classic coarse levels, frame 1 from
-//! frame 0's field (warm start). (The ColorChecker scene, whose large flat patches the
-//! network was not trained to bridge, is not within these tolerances with stereonet yet:
-//! README, Networks.)
+//! frame 0's field (warm start, re-anchored to the coarse levels). (The ColorChecker
+//! scene, whose large flat patches the network was not trained to bridge, is not within
+//! these tolerances with stereonet yet, valid 0.59 against 0.60 on its first frame:
+//! README, Networks; its frames must not drift from the first one, though.)
 
 use std::process::Command;
 
@@ -12,12 +13,16 @@ use specfuse_e2e::{bin, bin_dir, score_frame, TOLERANCES};
 
 const FRAMES: u64 = 2;
 
-fn run_scene(scene: &str, methods: &[&str]) {
-    let work = bin_dir().join("e2e-nn").join(format!("{scene}-{}", methods.join("-")));
+/// Renders `frames` frames of `scene`, runs `process` with `methods` on them and returns
+/// each frame's score against the ground truth.
+fn process_scene(scene: &str, methods: &[&str], frames: u64) -> Vec<specfuse_e2e::FrameScore> {
+    let work = bin_dir()
+        .join("e2e-nn")
+        .join(format!("{scene}-{frames}-{}", methods.join("-")));
     let _ = std::fs::remove_dir_all(&work);
     let truth = work.join("truth");
     let st = Command::new(bin("hil-sim"))
-        .args(["render", "--scene", scene, "--frames", &FRAMES.to_string(), "--out"])
+        .args(["render", "--scene", scene, "--frames", &frames.to_string(), "--out"])
         .arg(&truth)
         .status()
         .expect("run hil-sim");
@@ -43,15 +48,42 @@ fn run_scene(scene: &str, methods: &[&str]) {
         log.contains("ONNX Runtime 1.") && log.contains("execution provider CPU"),
         "{log}"
     );
+    (0..frames)
+        .map(|k| {
+            let s = score_frame(&truth, &out, k).expect("read results and ground truth");
+            println!("networks {scene} {methods:?} frame {k}: {s}");
+            s
+        })
+        .collect()
+}
+
+fn run_scene(scene: &str, methods: &[&str]) {
     let mut failures = Vec::new();
-    for k in 0..FRAMES {
-        let s = score_frame(&truth, &out, k).expect("read results and ground truth");
-        println!("networks {scene} {methods:?} frame {k}: {s}");
+    for (k, s) in process_scene(scene, methods, FRAMES).iter().enumerate() {
         for m in s.misses(&TOLERANCES) {
             failures.push(format!("{scene} frame {k}: {m}"));
         }
     }
     assert!(failures.is_empty(), "tolerances missed:\n{}", failures.join("\n"));
+}
+
+/// Over consecutive frames the warm start must not carry errors forward: without the
+/// re-anchoring to the coarse classic search the ColorChecker's flat patches drifted
+/// (valid 0.59 -> 0.50 -> 0.46, EPE 0.71 -> 1.00 -> 1.18 px); with it the later frames
+/// stay within a few hundredths of the first (a cold start).
+#[test]
+fn stereonet_warm_start_does_not_drift_on_flat_patches() {
+    let s = process_scene("colorchecker", &["--disparity", "stereonet"], 3);
+    for (k, f) in s.iter().enumerate().skip(1) {
+        assert!(
+            f.valid >= s[0].valid - 0.02 && f.epe_px <= s[0].epe_px + 0.15,
+            "frame {k} drifted from frame 0: valid {:.3} vs {:.3}, EPE {:.3} vs {:.3} px",
+            f.valid,
+            s[0].valid,
+            f.epe_px,
+            s[0].epe_px
+        );
+    }
 }
 
 #[test]

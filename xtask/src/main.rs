@@ -396,10 +396,17 @@ fn bench_nn() -> Result<()> {
         c.arg(root().join("models/tools/sgbm.py")).arg(&save);
         run(c, &format!("OpenCV SGBM on the {label} pairs"))?;
         let mut c = Command::new(&edge);
-        c.args(["eval", "disparity", "--methods", "classic,stereonet,raft", "--lr-check", "1"])
-            .args(&data_args)
-            .arg("--score")
-            .arg(format!("sgbm={}", save.display()));
+        c.args([
+            "eval",
+            "disparity",
+            "--methods",
+            "classic,stereonet,raft",
+            "--lr-check",
+            "1",
+        ])
+        .args(&data_args)
+        .arg("--score")
+        .arg(format!("sgbm={}", save.display()));
         run(c, &format!("eval disparity ({label})"))?;
     }
     for method in ["classic", "stereonet"] {

@@ -17,8 +17,11 @@
 //! The networks run at a reduced size (`scale`, default 2: 1088x2048 -> 544x1024) and
 //! search +-64 input pixels around their initial disparity. In the pipeline the initial
 //! disparity is the previous frame's low-resolution output when there is one (warm
-//! start); otherwise (first frame, `--no-warm-start`) the classic coarse-to-fine search
-//! over the working range stopped at 1/8 resolution. On plain pairs
+//! start), re-anchored to the classic coarse-to-fine search over the working range
+//! stopped at 1/8 resolution: a cell further than [`REANCHOR_PX`] from a coarse match
+//! restarts from it (the network keeps what it is given where the views are flat, so
+//! without the anchor errors accumulate from frame to frame); the first frame and
+//! `--no-warm-start` start from the coarse search alone. On plain pairs
 //! ([`DisparityNet::disparity_middlebury`]) it is a network pass at a further reduced
 //! size, initialised at the middle of the interval, where the interval is wider than the
 //! search. The result is upsampled by the pipeline's bilinear lookup
@@ -36,6 +39,13 @@ use crate::runtime::{NnError, Runtime};
 /// cost volume spans +-16 at quarter resolution); the coarse pass keeps the interval
 /// within 75% of it.
 pub const SEARCH_RADIUS_PX: f64 = 64.0;
+
+/// A warm-started cell further than this (full-size pixels) from the coarse classic
+/// search restarts from the latter ([`NetDisparity`]). Over 3 frames of `hil-sim render`
+/// the warm start alone drifted (ColorChecker valid 0.59 -> 0.50 -> 0.46, EPE 0.71 -> 1.18
+/// px); with 3 px it held valid 0.58-0.59 at EPE up to 0.85 px; with 1 px valid 0.59-0.60 and
+/// EPE 0.71-0.77 px (tissue 0.91 and 0.49-0.52 px on every frame).
+pub const REANCHOR_PX: f64 = 1.0;
 
 /// Which network.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -400,7 +410,8 @@ fn mask_unknown(out: &mut Plane, reference: &Plane, scale: usize) {
 }
 
 /// A network as the pipeline's [`DisparityMethod`]: runs at `1/scale` of the rectified
-/// size (a power of two), warm-started from its own previous output.
+/// size (a power of two), warm-started from its own previous output re-anchored to the
+/// coarse classic search ([`REANCHOR_PX`]).
 pub struct NetDisparity {
     net: DisparityNet,
     scale: usize,
@@ -443,14 +454,25 @@ impl DisparityMethod for NetDisparity {
         params: &DisparityParams,
     ) -> Result<DisparityField, String> {
         check_pair(reference, other).map_err(|e| e.to_string())?;
-        let cold;
-        let warm = match (self.warm_start, self.warm.as_ref()) {
-            (true, Some(w)) => Some(w),
-            _ => {
-                cold = self.cold_start(reference, other, params);
-                Some(&cold)
+        let init = match (self.warm_start, self.warm.take()) {
+            (true, Some(mut warm)) => {
+                // Re-anchoring: cells the warm field has carried away from the coarse
+                // classic search (textureless regions keep whatever they start from, so
+                // errors would accumulate over a video) restart from it.
+                let coarse = self.coarse_init(reference, other, params);
+                if (warm.width, warm.height) == (coarse.width, coarse.height) {
+                    let tol = (REANCHOR_PX / self.scale as f64) as f32;
+                    for (w, c) in warm.data.iter_mut().zip(&coarse.data) {
+                        if c.is_finite() && (*w - *c).abs() > tol {
+                            *w = *c;
+                        }
+                    }
+                }
+                warm
             }
+            _ => self.cold_start(reference, other, params),
         };
+        let warm = Some(&init);
         let (d, low) = self
             .net
             .coarse_to_fine(
@@ -477,6 +499,26 @@ impl NetDisparity {
     /// levels are what costs), sampled on the network's low grid in its (mirrored,
     /// reduced) pixels; unknown cells take the median of the known ones.
     fn cold_start(&self, reference: &Plane, other: &Plane, params: &DisparityParams) -> Plane {
+        let mut init = self.coarse_init(reference, other, params);
+        let mut known: Vec<f32> = init.data.iter().copied().filter(|v| v.is_finite()).collect();
+        let fill = if known.is_empty() {
+            (0.5 * (params.min_disparity + params.max_disparity) / self.scale as f64) as f32
+        } else {
+            let mid = known.len() / 2;
+            *known.select_nth_unstable_by(mid, f32::total_cmp).1
+        };
+        for v in &mut init.data {
+            if !v.is_finite() {
+                *v = fill;
+            }
+        }
+        init
+    }
+
+    /// The classic coarse-to-fine search over the whole working range stopped at 1/8
+    /// resolution, on the network's low grid in its (mirrored, reduced) pixels; NaN where
+    /// the search found nothing.
+    fn coarse_init(&self, reference: &Plane, other: &Plane, params: &DisparityParams) -> Plane {
         let coarse = DisparityParams {
             finest_level: params.finest_level.max(3).min(params.coarsest_level),
             finest_passes: 1,
@@ -501,18 +543,6 @@ impl NetDisparity {
                 let (xf, yf) = ((xr + 0.5) * s - 0.5, (yr + 0.5) * s - 0.5);
                 let d = field.at(xf, yf);
                 init.data[j * lw + i] = if d.is_finite() { d / s as f32 } else { f32::NAN };
-            }
-        }
-        let mut known: Vec<f32> = init.data.iter().copied().filter(|v| v.is_finite()).collect();
-        let fill = if known.is_empty() {
-            (0.5 * (params.min_disparity + params.max_disparity) / s) as f32
-        } else {
-            let mid = known.len() / 2;
-            *known.select_nth_unstable_by(mid, f32::total_cmp).1
-        };
-        for v in &mut init.data {
-            if !v.is_finite() {
-                *v = fill;
             }
         }
         init
