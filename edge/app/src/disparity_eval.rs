@@ -242,15 +242,23 @@ impl Score {
         }
     }
 
-    fn row(&self) -> String {
+    /// `EPE | bad-1 | bad-2 | bad-3` (table cells).
+    fn errors(&self) -> String {
         let pct = |n: usize| 100.0 * n as f64 / self.known.max(1) as f64;
         format!(
-            "{:.2} | {:.1} | {:.1} | {:.1} | {:.1} | {}",
+            "{:.2} | {:.1} | {:.1} | {:.1}",
             self.err_sum / self.err_n.max(1) as f64,
             pct(self.bad[0]),
             pct(self.bad[1]),
-            pct(self.bad[2]),
-            pct(self.err_n),
+            pct(self.bad[2])
+        )
+    }
+
+    fn row(&self) -> String {
+        format!(
+            "{} | {:.1} | {}",
+            self.errors(),
+            100.0 * self.err_n as f64 / self.known.max(1) as f64,
             if self.ms.is_empty() {
                 "-".to_string()
             } else {
@@ -436,13 +444,9 @@ pub fn run(a: &EvalDisparityArgs) -> Result<()> {
                             .collect();
                     score.add(&ests[k], &gt);
                 }
-                let pct = |n: usize| 100.0 * n as f64 / score.known.max(1) as f64;
                 println!(
-                    "| {label} | {name} | {:.2} | {:.1} | {:.1} | {:.1} | {:.1} |",
-                    score.err_sum / score.err_n.max(1) as f64,
-                    pct(score.bad[0]),
-                    pct(score.bad[1]),
-                    pct(score.bad[2]),
+                    "| {label} | {name} | {} | {:.1} |",
+                    score.errors(),
                     100.0 * score.known as f64 / known.max(1) as f64
                 );
             }
