@@ -47,6 +47,10 @@ fn acquire_and_process(w: &Path, addr: &str, run_files: &Path, exposure_us: &str
                 "1",
                 "--exposure-us",
                 exposure_us,
+                // A tissue frame takes the emulator 10-45 s to render on a loaded 2-core
+                // host: the default 30 s stall timeout is for live cameras, not this.
+                "--timeout-s",
+                "300",
             ])
             .arg("--run-files")
             .arg(run_files)
