@@ -2271,8 +2271,9 @@ mod tests {
             camera_fps: Some(30.0),
             sync: Sync::Trigger,
         }
-        // 30 frames at 30 frames/s: the master is still streaming when the slave is back.
-        .options(source, Some(30));
+        // 90 frames at 30 frames/s: the master is still streaming when the slave is back, even
+        // on a loaded host (with 30 a CI run saw the master finish first).
+        .options(source, Some(90));
         let mut unplugger = None;
         let s = acquire_pairs(&opts, |p| {
             if p.seq == 0 {
