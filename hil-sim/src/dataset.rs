@@ -17,7 +17,9 @@
 //! (`specfuse_core::sensor`). Each patch gets a random global gain ([`GAIN_RANGE`],
 //! exposure) on both the mosaic and the truth; the mosaic alone gets shot and read noise
 //! in white-referenced units, `sigma = k * sqrt(a x + b^2)` ([`NOISE_SHOT_A`],
-//! [`NOISE_READ_B`], `k` = `--noise-scale`).
+//! [`NOISE_READ_B`], `k` = `--noise-scale`). Beside each mosaic patch goes its edge-sensitive
+//! pseudo-panchromatic image (`ppi.npy`, the edge's `Demosaicer::ppi` of that patch),
+//! the guide input of the demosaicing CNNs.
 //!
 //! **Stereo** ([`stereo_set`]): a frame pair from [`Simulator`] with sensor noise goes
 //! through the edge pipeline's view preparation (`specfuse_core::pipeline`): reflectance
@@ -306,6 +308,10 @@ pub struct DemosaicSet {
     pub step_nm: usize,
     /// `[count, 1, patch, patch]`.
     pub mosaic: Vec<f32>,
+    /// `[count, 1, patch, patch]`: the edge-sensitive pseudo-panchromatic image of each
+    /// mosaic patch (`Demosaicer::ppi` with refinement, the edge's own code), the guide
+    /// input of the demosaicing CNNs.
+    pub ppi: Vec<f32>,
     /// `[count, bands, patch, patch]`, pattern order.
     pub cube: Vec<f32>,
     pub renders: Vec<DemosaicRender>,
@@ -315,6 +321,9 @@ pub struct DemosaicSet {
 pub fn noise_sigma(x: f32, scale: f64) -> f64 {
     scale * (NOISE_SHOT_A * (x.max(0.0) as f64) + NOISE_READ_B * NOISE_READ_B).sqrt()
 }
+
+/// One render's record and its patches: mosaics, their PPIs, truth cubes.
+type RenderPatches = (DemosaicRender, Vec<f32>, Vec<f32>, Vec<f32>);
 
 /// Renders and cuts a demosaicing set (see the module docs); `progress` gets a line per
 /// rendered cube.
@@ -351,7 +360,7 @@ pub fn demosaic_set(
     let jobs = opts.count.div_ceil(per);
     let np = p * p;
     let done = AtomicUsize::new(0);
-    let results = par_jobs(jobs, threads(), |j| -> Result<(DemosaicRender, Vec<f32>, Vec<f32>)> {
+    let results = par_jobs(jobs, threads(), |j| -> Result<RenderPatches> {
         let mut rng = Rng::new(&[opts.seed, 0xDE05_A1C0, j as u64]);
         let draw = SceneDraw::random(&mut rng);
         let sim = Simulator::new(&draw.scene(), data)?;
@@ -361,6 +370,8 @@ pub fn demosaic_set(
         bi.reference(&rc.data, w, h, &mut full);
         let n = per.min(opts.count - j * per);
         let mut mosaic = vec![0f32; n * np];
+        let mut ppi = vec![0f32; n * np];
+        let mut demosaicer = Demosaicer::default();
         let mut cube = vec![0f32; n * bands * np];
         let mut patches = Vec::with_capacity(n);
         for k in 0..n {
@@ -384,6 +395,7 @@ pub fn demosaic_set(
                     m[y * p + x] = (v as f64 + noise_sigma(v, opts.noise_scale) * rng.normal()) as f32;
                 }
             }
+            demosaicer.ppi(m, p, p, pw, ph, true, &mut ppi[k * np..(k + 1) * np]);
             patches.push(PatchRecord { x: x0, y: y0, gain });
         }
         let d = done.fetch_add(1, Ordering::Relaxed) + 1;
@@ -391,14 +403,16 @@ pub fn demosaic_set(
             "render {d}/{jobs}: {} seed {} at {:.3} m, {} patches",
             draw.scene, draw.seed, draw.distance_m, n
         ));
-        Ok((DemosaicRender { draw, patches }, mosaic, cube))
+        Ok((DemosaicRender { draw, patches }, mosaic, ppi, cube))
     });
     let mut mosaic = Vec::with_capacity(opts.count * np);
+    let mut ppi = Vec::with_capacity(opts.count * np);
     let mut cube = Vec::with_capacity(opts.count * bands * np);
     let mut renders = Vec::with_capacity(jobs);
     for r in results {
-        let (rec, m, c) = r?;
+        let (rec, m, g, c) = r?;
         mosaic.extend_from_slice(&m);
+        ppi.extend_from_slice(&g);
         cube.extend_from_slice(&c);
         renders.push(rec);
     }
@@ -415,6 +429,7 @@ pub fn demosaic_set(
         window,
         step_nm: step,
         mosaic,
+        ppi,
         cube,
         renders,
     })
@@ -431,7 +446,7 @@ fn write_json(path: &Path, value: &serde_json::Value) -> Result<String> {
     Ok(format!("{} ({:.1} kB)", path.display(), text.len() as f64 / 1e3))
 }
 
-/// Writes `mosaic.npy`, `cube.npy` and `meta.json` into `out` (created); one summary
+/// Writes `mosaic.npy`, `ppi.npy`, `cube.npy` and `meta.json` into `out` (created); one summary
 /// line per file.
 pub fn write_demosaic(set: &DemosaicSet, out: &Path) -> Result<Vec<String>> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
@@ -439,6 +454,9 @@ pub fn write_demosaic(set: &DemosaicSet, out: &Path) -> Result<Vec<String>> {
     let mut lines = Vec::new();
     let path = out.join("mosaic.npy");
     write_npy_f32(&path, &[n, 1, p, p], &set.mosaic)?;
+    lines.push(summary(&path, "f32", &[n, 1, p, p]));
+    let path = out.join("ppi.npy");
+    write_npy_f32(&path, &[n, 1, p, p], &set.ppi)?;
     lines.push(summary(&path, "f32", &[n, 1, p, p]));
     let path = out.join("cube.npy");
     write_npy_f32(&path, &[n, b, p, p], &set.cube)?;
@@ -453,6 +471,7 @@ pub fn write_demosaic(set: &DemosaicSet, out: &Path) -> Result<Vec<String>> {
         "patch": p,
         "count": n,
         "seed": set.seed,
+        "ppi": "edge-sensitive pseudo-panchromatic image of each (noisy) mosaic patch, computed on the patch alone (Mihoubi et al. 2017 eq. 23-28; specfuse_core::demosaic::Demosaicer::ppi with refinement), the demosaicing CNNs' guide input",
         "mosaic_convention": "band row*m+col at (y % n, x % m) == (row, col) from the patch origin; cube bands in that (pattern) order",
         "truth": "band-integrated white-referenced reflectance x shading (v_b = integral(R S_b) / integral(S_b)) of the NIR camera's centre window, times the patch's gain",
         "noise": {
@@ -1084,10 +1103,16 @@ mod tests {
         // Same seed, same bytes; other seed, other bytes.
         let dir = std::env::temp_dir().join(format!("hil-sim-dataset-dm-{}", std::process::id()));
         let lines = write_demosaic(&set, &dir.join("a")).unwrap();
-        assert_eq!(lines.len(), 3);
+        assert_eq!(lines.len(), 4);
+        // Each patch's guide is the edge's PPI of that patch's mosaic.
+        let np = p * p;
+        let last = set.count - 1;
+        let mut want = vec![0f32; np];
+        Demosaicer::default().ppi(&set.mosaic[last * np..][..np], p, p, 5, 5, true, &mut want);
+        assert_eq!(&set.ppi[last * np..][..np], &want[..]);
         let again = demosaic_set(&SensorChoice::Nir, &data, &opts, &quiet).unwrap();
         write_demosaic(&again, &dir.join("b")).unwrap();
-        for f in ["mosaic.npy", "cube.npy", "meta.json"] {
+        for f in ["mosaic.npy", "ppi.npy", "cube.npy", "meta.json"] {
             assert!(
                 std::fs::read(dir.join("a").join(f)).unwrap() == std::fs::read(dir.join("b").join(f)).unwrap(),
                 "{f} differs between two runs with one seed"

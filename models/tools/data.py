@@ -41,11 +41,19 @@ def load_meta(d: str) -> dict:
 
 
 class DemosaicData:
+    """Mosaic patches, their guide (the edge's pseudo-panchromatic image, ``ppi.npy``)
+    and the ground-truth cubes of ``hil-sim dataset --kind demosaic`` folders."""
+
     def __init__(self, dirs: list[str]):
         self.mosaic = []
+        self.ppi = []
         self.cube = []
         for d in dirs:
+            p = os.path.join(d, "ppi.npy")
+            if not os.path.exists(p):
+                raise SystemExit(f"{d}: no ppi.npy (written by hil-sim dataset since the guided CNNs); regenerate it")
             self.mosaic.append(np.load(os.path.join(d, "mosaic.npy"), mmap_mode="r"))
+            self.ppi.append(np.load(p, mmap_mode="r"))
             self.cube.append(np.load(os.path.join(d, "cube.npy"), mmap_mode="r"))
         self.train = []
         self.val = []
@@ -54,10 +62,14 @@ class DemosaicData:
             self.train += [(k, i) for i in tr]
             self.val += [(k, i) for i in va]
 
-    def batch(self, items) -> tuple[torch.Tensor, torch.Tensor]:
-        ms = np.stack([np.asarray(self.mosaic[k][i]) for k, i in items]).astype(np.float32)
-        cs = np.stack([np.asarray(self.cube[k][i]) for k, i in items]).astype(np.float32)
-        return torch.from_numpy(np.nan_to_num(ms)), torch.from_numpy(np.nan_to_num(cs))
+    def batch(self, items) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(mosaic, ppi, cube) tensors of the patches ``items`` ((folder, index) pairs)."""
+
+        def stack(arrs):
+            a = np.stack([np.asarray(arrs[k][i]) for k, i in items]).astype(np.float32)
+            return torch.from_numpy(np.nan_to_num(a))
+
+        return stack(self.mosaic), stack(self.ppi), stack(self.cube)
 
 
 def synthetic_demosaic(n: int, count: int, p: int, seed: int) -> tuple[np.ndarray, np.ndarray]:

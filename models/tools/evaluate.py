@@ -125,13 +125,17 @@ def eval_demosaic(name: str, onnx_path: str, dirs: list[str]) -> dict:
     n = nets.MODELS[name]["n"]
     ds = D.DemosaicData(dirs)
     sess = ort_session(onnx_path)
-    methods = {"cnn": [], "bilinear": [], "wb": []}
+    inputs = [i.name for i in sess.get_inputs()]
+    methods = {"cnn": [], "ppid": [], "bilinear": [], "wb": []}
     t0 = time.time()
     for k, i in ds.val:
         mos = np.nan_to_num(np.asarray(ds.mosaic[k][i, 0], np.float32))
+        ppi = np.asarray(ds.ppi[k][i, 0], np.float32)
+        feeds = {"mosaic": mos[None, None], "ppi": ppi[None, None]}
         truth = np.asarray(ds.cube[k][i], np.float32)
         outs = {
-            "cnn": sess.run(["cube"], {"mosaic": mos[None, None]})[0][0],
+            "cnn": sess.run(["cube"], {k: v for k, v in feeds.items() if k in inputs})[0][0],
+            "ppid": ppi[None] + weighted_bilinear(mos - ppi, n),
             "bilinear": bilinear(mos, n),
             "wb": weighted_bilinear(mos, n),
         }
@@ -153,7 +157,8 @@ def eval_demosaic(name: str, onnx_path: str, dirs: list[str]) -> dict:
         "notes": "PSNR peak 1.0 per image over all bands, averaged; SSIM Gaussian 11x11 sigma 1.5 per band on the "
         "valid region, averaged; SAM mean over pixels, degrees. Truth is the noise-free band-integrated cube; the "
         "mosaics carry the simulator's noise at their folder's scale (meta.json noise.scale: 1, 0.3 or 0 for "
-        "noise-free), so the network also denoises. PPID is computed by the Rust side.",
+        "noise-free), so the network also denoises. PPID is the PPI difference interpolation on the dataset's ppi.npy "
+        "(the edge's edge-sensitive PPI of each patch), the Rust ppid method on the patch.",
         "eval_s": round(time.time() - t0, 1),
     }
 
@@ -396,6 +401,15 @@ wavelength. N, H and W are dynamic axes.""",
 Mosaic convention: pixel (0, 0) is band 0; band `row*5 + col` sits at `(y % 5, x % 5) == (row, col)`.
 Output bands are in that pattern order (band k = pattern position k), not sorted by
 wavelength. N, H and W are dynamic axes (the NIR sensor's 2045 x 1085 is a multiple of 5).""",
+    "demosaic_nir25_guided": """| tensor | name | dtype | shape | range / unit |
+|---|---|---|---|---|
+| input | `mosaic` | float32 | [N, 1, H, W], H and W multiples of 5 | white-referenced reflectance, about 0..1.3 (dark-subtracted, divided by the white reference); no NaN (replace missing samples before) |
+| input | `ppi` | float32 | [N, 1, H, W], as `mosaic` | the mosaic's pseudo-panchromatic image, same units: Mihoubi et al. 2017's edge-sensitive estimate (eq. 23-28; `specfuse_core::demosaic::Demosaicer::ppi` with refinement), computed on the same image |
+| output | `cube` | float32 | [N, 25, H, W] | reflectance, same scale as the input |
+
+Mosaic convention: pixel (0, 0) is band 0; band `row*5 + col` sits at `(y % 5, x % 5) == (row, col)`.
+Output bands are in that pattern order (band k = pattern position k), not sorted by
+wavelength. N, H and W are dynamic axes (the NIR sensor's 2045 x 1085 is a multiple of 5).""",
     "stereonet": """| tensor | name | dtype | shape | range / unit |
 |---|---|---|---|---|
 | input | `left` | float32 | [N, 1, H, W], H and W multiples of 8 | grey, roughly 0..1 (any brightness mapping: normalised in-graph per image to zero mean, unit std) |
@@ -428,6 +442,32 @@ def arch_text(name: str, params: int) -> str:
         n = nets.MODELS[name]["n"]
         m = nets.make(name)
         c, blocks = m.m2c.out_channels, len(m.res)
+    if name.startswith("demosaic") and "ppi" in nets.MODELS[name]["inputs"]:
+        return f"""After Wisotzky et al. (the demosaicking network the paper cites), sized for full sensor
+frames on a small CPU (`GuidedDemosaic` in tools/nets.py): two parallel feature branches at
+H/{n} x W/{n}, a mosaic-to-cube converter (Conv2d(1, {c}, k={n}, stride {n})) and a ResNet branch
+(pixel_unshuffle({n}) of the mosaic and of the PPI -> Conv 3x3 -> {blocks} residual blocks of {c}
+channels), feature add, then two transposed convolutions up to full resolution:
+ConvTranspose2d({c}, {n*n}, k={n}, stride {n}) straight to the bands, and a per-band (depthwise)
+ConvTranspose2d({n*n}, {n*n}, 3, padding 1), so no dense convolution runs at full resolution.
+In the exported graph they appear as their exact equivalents (1x1 Conv + DepthToSpace, and a
+depthwise Conv with the flipped kernel), which onnxruntime runs several times faster than
+ConvTranspose. The paper's 3D spectral refinement CNN is not reproduced.
+
+**The network predicts a residual on top of a fixed blend of two classic methods that it
+steers.** The second input `ppi` is the mosaic's pseudo-panchromatic image, Mihoubi et
+al. 2017's edge-sensitive estimate, which the edge computes on the CPU beside the network
+(`specfuse_core::demosaic::Demosaicer::ppi`, the classic PPID's own code). PPID is linear:
+`ppi + WB(mosaic - ppi) = WB(mosaic) + h` with `h = ppi - WB(ppi)`, the PPI's detail that
+each band's sampling misses; WB is weighted bilinear interpolation (Brauers & Aach: per
+band, normalised convolution of its samples with the separable kernel tri(d/{n}), support
+{2*n-1}, computed polyphase at H/{n} x W/{n} as a fixed grouped 3x3 Conv, then DepthToSpace).
+The base is `WB(mosaic) + alpha * h`, `alpha` in (0, 1) per band and pattern cell from the
+features (1x1 Conv, sigmoid, repeated over the cell): PPID where the PPI is reliable,
+weighted bilinear where the raw samples' noise (which PPID passes on in full) dominates.
+With `alpha` = 1 and the last layer zero the network is exactly the Rust `ppid`.
+{params:,} trainable parameters."""
+    if name.startswith("demosaic"):
         return f"""After Wisotzky et al. (the demosaicking network the paper cites), sized for full sensor
 frames on a small CPU (`DemosaicLight` in tools/nets.py): two parallel feature branches at
 H/{n} x W/{n}, a mosaic-to-cube converter (Conv2d(1, {c}, k={n}, stride {n})) and a ResNet branch
@@ -562,8 +602,8 @@ def data_text(name: str, tr: dict | None) -> str:
 def metrics_text(name: str, m: dict) -> str:
     if name.startswith("demosaic"):
         rows = ["| method | PSNR (dB) | SSIM | SAM (deg) |", "|---|---|---|---|"]
-        label = {"cnn": "this network", "bilinear": "bilinear", "wb": "weighted bilinear"}
-        for k in ("cnn", "wb", "bilinear"):
+        label = {"cnn": "this network", "ppid": "PPID", "bilinear": "bilinear", "wb": "weighted bilinear"}
+        for k in (k for k in ("cnn", "ppid", "wb", "bilinear") if k in m["metrics"]):
             v = m["metrics"][k]
             rows.append(f"| {label[k]} | {v['psnr_db']:.2f} | {v['ssim']:.4f} | {v['sam_deg']:.3f} |")
         return f"{m['samples']} held-out patches of {m['patch'][0]}x{m['patch'][1]}.\n\n" + "\n".join(rows) + "\n\n" + m["notes"]
@@ -639,6 +679,7 @@ def write_card(name: str, out_dir: str, metrics: dict) -> None:
     title = {
         "demosaic_vis16": "demosaic_vis16: CNN demosaicing of the VIS 4x4 mosaic (16 bands)",
         "demosaic_nir25": "demosaic_nir25: CNN demosaicing of the NIR 5x5 mosaic (25 bands)",
+        "demosaic_nir25_guided": "demosaic_nir25_guided: CNN demosaicing of the NIR 5x5 mosaic, guided by its PPI (experimental)",
         "stereonet": "stereonet: compact rectified stereo network with a warm start",
         "raft_gray": "raft_gray: RAFT-small for grey images, 2 iterations from an initial flow",
     }[name]

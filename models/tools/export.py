@@ -46,7 +46,10 @@ def golden_inputs(name: str, h: int | None = None, w: int | None = None) -> dict
         gain = 0.6 + 0.6 * rng.random((n, n), dtype=np.float32)
         m = base * np.tile(gain, (h // n + 1, w // n + 1))[:h, :w]
         m = m + 0.05 * rng.standard_normal((h, w), dtype=np.float32)
-        return {"mosaic": np.clip(m, 0.0, 1.3).astype(np.float32)[None, None]}
+        m = np.clip(m, 0.0, 1.3).astype(np.float32)[None, None]
+        # The guide: the unrefined PPI (any plane is a valid input; parity is the point).
+        g = nets.linear_ppi(torch.from_numpy(m), n).numpy()
+        return {k: v for k, v in {"mosaic": m, "ppi": g}.items() if k in spec["inputs"]}
     h = h or 64
     w = w or 80
     d = spec["down"]
@@ -95,11 +98,11 @@ def ort_session(path: str, threads: int = 2):
     return ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
 
 
-def export(name: str, model: torch.nn.Module, path: str) -> None:
+def export(name: str, model: torch.nn.Module, path: str, example: dict | None = None) -> None:
     import onnx
 
     spec = nets.MODELS[name]
-    ex = golden_inputs(name)
+    ex = example if example is not None else golden_inputs(name)
     args = tuple(torch.from_numpy(ex[k]) for k in spec["inputs"])
     torch.onnx.export(
         model,

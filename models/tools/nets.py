@@ -3,10 +3,11 @@
 Four models, every one exportable to ONNX (opset 17, TorchScript exporter) with dynamic
 batch, height and width:
 
-- ``demosaic_vis16`` / ``demosaic_nir25``: :class:`Demosaic` (Wisotzky et al.
+- ``demosaic_vis16`` / ``demosaic_nir25``: :class:`DemosaicLight` (Wisotzky et al.
   demosaicking: mosaic-to-cube branch + ResNet branch at H/n x W/n, feature add, two
   transposed convolutions), predicting a residual over a fixed in-graph weighted-bilinear
-  interpolation.
+  interpolation. ``demosaic_nir25_guided`` (experimental, not committed):
+  :class:`GuidedDemosaic`, which also inputs the edge's pseudo-panchromatic image.
 - ``stereonet``: :class:`StereoNet`, a compact rectified stereo network with a warm start
   (cost volume of residual offsets around ``disp_init``).
 - ``raft_gray``: :class:`RaftSmallGray`, RAFT-small (Teed & Deng 2020) adapted to grey input,
@@ -137,6 +138,32 @@ class WeightedBilinear(nn.Module):
         return F.pixel_shuffle(num / den, self.n)
 
 
+def ppi_kernel(n: int) -> torch.Tensor:
+    """1-D factor of Mihoubi's PPI kernel M (one sample of every band in its support): the
+    box 1/n (length n) for odd n, [1/2, 1, .., 1, 1/2] / n (length n+1) for even n; the Rust
+    ``ppi_kernel``."""
+    if n % 2 == 1:
+        return torch.full((n,), 1.0 / n)
+    k = torch.full((n + 1,), 1.0 / n)
+    k[0] *= 0.5
+    k[-1] *= 0.5
+    return k
+
+
+def linear_ppi(mosaic: torch.Tensor, n: int) -> torch.Tensor:
+    """The pseudo-panchromatic image without the edge-sensitive refinement: the mosaic
+    filtered with M (separable, normalised by the in-bounds weight at borders), as the Rust
+    ``ppi`` without ``refine``. A stand-in guide where the edge's refined PPI is not at
+    hand (synthetic development data, golden tensors)."""
+    k = ppi_kernel(n).to(mosaic.dtype)
+    p = (k.numel() - 1) // 2
+    kx, ky = k.reshape(1, 1, 1, -1), k.reshape(1, 1, -1, 1)
+    num = F.conv2d(F.conv2d(mosaic, kx, padding=(0, p)), ky, padding=(p, 0))
+    den_x = F.conv2d(torch.ones_like(mosaic[:1, :, :1, :]), kx, padding=(0, p))
+    den_y = F.conv2d(torch.ones_like(mosaic[:1, :, :, :1]), ky, padding=(p, 0))
+    return num / (den_x * den_y)
+
+
 def wb_reference(mosaic: torch.Tensor, n: int) -> torch.Tensor:
     """Weighted bilinear the direct way (sparse samples, full-resolution normalised
     convolution); the test of :class:`WeightedBilinear`."""
@@ -183,7 +210,7 @@ class Demosaic(nn.Module):
     def __init__(self, n: int, c: int = 64, blocks: int = 3, up: int = 32):
         super().__init__()
         self.n = n
-        self.wb = WeightedBilinear(n)
+        self.base = WeightedBilinear(n)
         self.m2c = nn.Conv2d(1, c, n, stride=n)
         self.head = nn.Conv2d(n * n, c, 3, padding=1)
         self.res = nn.Sequential(*[ResBlock(c) for _ in range(blocks)])
@@ -193,7 +220,7 @@ class Demosaic(nn.Module):
         nn.init.zeros_(self.up2.bias)
 
     def forward(self, mosaic: torch.Tensor) -> torch.Tensor:
-        base = self.wb(mosaic)
+        base = self.base(mosaic)
         f = self.m2c(mosaic) + self.res(F.relu(self.head(F.pixel_unshuffle(mosaic, self.n))))
         u = F.relu(deconv_as_conv_shuffle(F.relu(f), self.up1, self.n))
         return base + deconv3_as_conv(u, self.up2)
@@ -215,12 +242,46 @@ class DemosaicLight(Demosaic):
         nn.init.zeros_(self.up2.bias)
 
     def forward(self, mosaic: torch.Tensor) -> torch.Tensor:
-        base = self.wb(mosaic)
+        base = self.base(mosaic)
         f = self.m2c(mosaic) + self.res(F.relu(self.head(F.pixel_unshuffle(mosaic, self.n))))
         u = deconv_as_conv_shuffle(F.relu(f), self.up1, self.n)
         # A depthwise transposed 3x3 convolution is the convolution with the flipped kernel.
         w = self.up2.weight.flip(2, 3)
         return base + F.conv2d(u, w, self.up2.bias, padding=1, groups=self.n * self.n)
+
+
+class GuidedDemosaic(DemosaicLight):
+    """:class:`DemosaicLight` guided by the pseudo-panchromatic image (PPI) that the edge
+    computes beside it (Mihoubi et al. 2017's edge-sensitive estimate, Rust
+    ``Demosaicer::ppi`` with refinement): a second input ``ppi`` [B,1,H,W].
+
+    PPID is linear in its inputs: ``ppi + WB(mosaic - ppi) = WB(mosaic) + h`` with
+    ``h = ppi - WB(ppi)``, the PPI's detail that each band's sampling misses. The fixed
+    base blends the two classic methods, ``WB(mosaic) + alpha * h``: ``alpha`` in (0, 1),
+    per band and pattern cell, is predicted from the features (a 1x1 Conv and a sigmoid at
+    H/n x W/n, repeated over the cell), so the network can take PPID where the PPI is
+    reliable and weighted bilinear where the raw samples' noise, which PPID passes on in
+    full, dominates. A learned residual goes on top, as in :class:`DemosaicLight`. The
+    ResNet branch sees the PPI's polyphase components beside the mosaic's. With
+    ``alpha`` = 1 and the last layer zero the network is exactly PPID."""
+
+    def __init__(self, n: int, c: int = 32, blocks: int = 4, alpha_bias: float = 3.0):
+        super().__init__(n, c=c, blocks=blocks)
+        self.head = nn.Conv2d(2 * n * n, c, 3, padding=1)
+        self.alpha = nn.Conv2d(c, n * n, 1)
+        nn.init.zeros_(self.alpha.weight)
+        nn.init.constant_(self.alpha.bias, alpha_bias)
+
+    def forward(self, mosaic: torch.Tensor, ppi: torch.Tensor) -> torch.Tensor:
+        n = self.n
+        wb = self.base(mosaic)
+        h = ppi - self.base(ppi)
+        x = torch.cat([F.pixel_unshuffle(mosaic, n), F.pixel_unshuffle(ppi, n)], dim=1)
+        f = F.relu(self.m2c(mosaic) + self.res(F.relu(self.head(x))))
+        alpha = F.interpolate(torch.sigmoid(self.alpha(f)), scale_factor=float(n), mode="nearest")
+        u = deconv_as_conv_shuffle(f, self.up1, n)
+        w = self.up2.weight.flip(2, 3)
+        return wb + alpha * h + F.conv2d(u, w, self.up2.bias, padding=1, groups=n * n)
 
 
 # --------------------------------------------------------------------------------------
@@ -542,6 +603,14 @@ MODELS = {
     "demosaic_nir25": dict(
         make=lambda: DemosaicLight(5, c=32, blocks=4),
         inputs=["mosaic"],
+        outputs=["cube"],
+        n=5,
+    ),
+    # Experimental, not committed (it lost to demosaic_nir25 on the held-out scenes; see
+    # models/README.md): the guided variant, inputs mosaic and the edge's PPI.
+    "demosaic_nir25_guided": dict(
+        make=lambda: GuidedDemosaic(5, c=32, blocks=4),
+        inputs=["mosaic", "ppi"],
         outputs=["cube"],
         n=5,
     ),

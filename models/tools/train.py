@@ -75,9 +75,11 @@ def demosaic_task(a, model):
         print("train: no --data: synthetic development data")
         m, c = D.synthetic_demosaic(n, 400, 16 * n, a.seed)
 
+        g = nets.linear_ppi(torch.from_numpy(m), n).numpy()
+
         class _Syn(D.DemosaicData):
             def __init__(self):
-                self.mosaic, self.cube = [m], [c]
+                self.mosaic, self.ppi, self.cube = [m], [g], [c]
                 tr, va = D.split(len(m))
                 self.train = [(0, i) for i in tr]
                 self.val = [(0, i) for i in va]
@@ -93,17 +95,22 @@ def demosaic_task(a, model):
         items, order = order[: a.batch], order[a.batch :]
         return ds.batch(items)
 
+    guided = "ppi" in nets.MODELS[a.model]["inputs"]
+
+    def run(mos, ppi):
+        return model(mos, ppi) if guided else model(mos)
+
     def step_loss(batch):
-        mos, cube = batch
-        return charbonnier(model(mos) - cube).mean()
+        mos, ppi, cube = batch
+        return charbonnier(run(mos, ppi) - cube).mean()
 
     def validate():
         model.eval()
         tot, psnr, cnt = 0.0, 0.0, 0
         with torch.no_grad():
             for i in range(0, len(ds.val), 32):
-                mos, cube = ds.batch(ds.val[i : i + 32])
-                out = model(mos)
+                mos, ppi, cube = ds.batch(ds.val[i : i + 32])
+                out = run(mos, ppi)
                 tot += float((out - cube).abs().mean(dim=(1, 2, 3)).sum())
                 mse = ((out - cube) ** 2).mean(dim=(1, 2, 3)).clamp_min(1e-12)
                 psnr += float((-10 * torch.log10(mse)).sum())

@@ -4,7 +4,11 @@
 //! Contract (models/<name>/card.md): input `mosaic` f32 `[1, 1, H, W]`, white-referenced
 //! reflectance, H and W multiples of the pattern size n, pixel (0, 0) at the filter area's
 //! origin (band `row * n + col` at `(y % n, x % n)`); output `cube` f32 `[1, n*n, H, W]` in
-//! that pattern order, which is the order of every demosaicer's output here.
+//! that pattern order, which is the order of every demosaicer's output here. A model may
+//! take a second input `ppi` f32 `[1, 1, H, W]`, the mosaic's pseudo-panchromatic image:
+//! the guided models do (their fixed base is PPID on it). It is computed here on the whole
+//! image with the classic PPID's own code (Mihoubi's edge-sensitive estimate,
+//! [`Demosaicer::ppi`]), so tiles and padding crop it like the mosaic.
 //!
 //! Images whose size is not a multiple of n are padded on the right and bottom by
 //! repeating the last whole pattern period (the phase stays right) and cropped after.
@@ -16,6 +20,7 @@
 
 use std::path::Path;
 
+use specfuse_core::demosaic::Demosaicer;
 use specfuse_core::image::Cube;
 use specfuse_core::sensor::SensorCalibration;
 
@@ -43,6 +48,35 @@ pub struct CnnDemosaicer {
     /// four residual blocks and the interpolation base).
     margin: usize,
     input: Vec<f32>,
+    /// For models with the `ppi` input: its computation and buffers.
+    guide: Option<Guide>,
+}
+
+/// The pseudo-panchromatic guide of a guided model: the whole image's PPI, the finite
+/// copy of a mosaic with missing samples it is computed from, and a tile's window of it.
+#[derive(Default)]
+struct Guide {
+    demosaicer: Demosaicer,
+    ppi: Vec<f32>,
+    clean: Vec<f32>,
+    window: Vec<f32>,
+}
+
+impl Guide {
+    /// The edge-sensitive PPI of the whole `src` into `self.ppi`; missing samples count
+    /// as 0, as they enter the network.
+    fn compute(&mut self, src: &[f32], width: usize, height: usize, n: usize) {
+        self.ppi.resize(width * height, 0.0);
+        if src.iter().all(|v| v.is_finite()) {
+            self.demosaicer.ppi(src, width, height, n, n, true, &mut self.ppi);
+        } else {
+            self.clean.clear();
+            self.clean
+                .extend(src.iter().map(|&v| if v.is_finite() { v } else { 0.0 }));
+            self.demosaicer
+                .ppi(&self.clean, width, height, n, n, true, &mut self.ppi);
+        }
+    }
 }
 
 impl std::fmt::Debug for CnnDemosaicer {
@@ -51,6 +85,7 @@ impl std::fmt::Debug for CnnDemosaicer {
             .field("model", &self.model)
             .field("n", &self.n)
             .field("tile", &self.tile)
+            .field("guided", &self.guide.is_some())
             .finish()
     }
 }
@@ -73,13 +108,14 @@ impl CnnDemosaicer {
     /// Loads the model at `path` for an `n x n` mosaic and checks its contract on a small
     /// input.
     pub fn load(rt: &Runtime, name: &str, path: &Path, n: usize) -> Result<CnnDemosaicer, NnError> {
-        let model = Model::load(rt, name, path, &["mosaic"], &["cube"])?;
+        let (model, contract) = Model::load_any(rt, name, path, &[&["mosaic"], &["mosaic", "ppi"]], &["cube"])?;
         let mut d = CnnDemosaicer {
             model,
             n,
             tile: 0,
             margin: 12 * n,
             input: Vec::new(),
+            guide: (contract == 1).then(Guide::default),
         };
         let probe = vec![0.5f32; 4 * n * n];
         let mut cube = Cube::new(2 * n, 2 * n, n * n);
@@ -107,6 +143,11 @@ impl CnnDemosaicer {
         &self.model
     }
 
+    /// Whether the model takes the pseudo-panchromatic image as its second input.
+    pub fn guided(&self) -> bool {
+        self.guide.is_some()
+    }
+
     /// Demosaics `src` (`width x height`, row-major reflectance) into `dst` (pattern order).
     pub fn run(&mut self, src: &[f32], width: usize, height: usize, dst: &mut Cube) -> Result<(), NnError> {
         let nb = self.bands();
@@ -129,19 +170,31 @@ impl CnnDemosaicer {
                 self.n
             )));
         }
+        // The guide of the whole image, lent to the regions and given back after.
+        let ppi = self.guide.as_mut().map(|g| {
+            g.compute(src, width, height, self.n);
+            std::mem::take(&mut g.ppi)
+        });
         let tile = if self.tile == 0 { usize::MAX } else { self.tile };
+        let mut result = Ok(());
         let mut y0 = 0;
-        while y0 < height {
+        'rows: while y0 < height {
             let y1 = y0.saturating_add(tile).min(height);
             let mut x0 = 0;
             while x0 < width {
                 let x1 = x0.saturating_add(tile).min(width);
-                self.run_region(src, width, height, (x0, y0, x1, y1), dst)?;
+                result = self.run_region(src, ppi.as_deref(), width, height, (x0, y0, x1, y1), dst);
+                if result.is_err() {
+                    break 'rows;
+                }
                 x0 = x1;
             }
             y0 = y1;
         }
-        Ok(())
+        if let (Some(g), Some(ppi)) = (self.guide.as_mut(), ppi) {
+            g.ppi = ppi;
+        }
+        result
     }
 
     /// Runs the network on `region` (output rectangle) plus the margin, padded to whole
@@ -149,6 +202,7 @@ impl CnnDemosaicer {
     fn run_region(
         &mut self,
         src: &[f32],
+        ppi: Option<&[f32]>,
         width: usize,
         height: usize,
         (x0, y0, x1, y1): (usize, usize, usize, usize),
@@ -172,35 +226,41 @@ impl CnnDemosaicer {
         // `dst`: one copy of the cube, no per-pixel work.
         if (x0, y0, x1, y1) == (0, 0, width, height) && (pw, ph) == (width, height) && src.iter().all(|v| v.is_finite())
         {
-            let input = Input {
+            let mut inputs = vec![Input {
                 name: "mosaic",
                 shape: [1, 1, ph, pw],
                 data: src,
-            };
+            }];
+            if let Some(ppi) = ppi {
+                inputs.push(Input {
+                    name: "ppi",
+                    shape: [1, 1, ph, pw],
+                    data: ppi,
+                });
+            }
             let plane = pw * ph;
-            return self.model.run_with(&[input], &shape, |_, out| {
+            return self.model.run_with(&inputs, &shape, |_, out| {
                 for b in 0..nb {
                     dst.band_mut(b).copy_from_slice(&out[b * plane..(b + 1) * plane]);
                 }
             });
         }
-        self.input.resize(pw * ph, 0.0);
-        for y in 0..ph {
-            // Rows past the image repeat the last whole period above them.
-            let sy = phase_clamp(iy0 + y, height, n);
-            let row = &src[sy * width..(sy + 1) * width];
-            let out = &mut self.input[y * pw..(y + 1) * pw];
-            for (x, o) in out.iter_mut().enumerate() {
-                let v = row[phase_clamp(ix0 + x, width, n)];
-                *o = if v.is_finite() { v } else { 0.0 };
-            }
-        }
-        let input = Input {
+        let window = (ix0, iy0, pw, ph);
+        copy_window(src, width, height, n, window, &mut self.input);
+        let mut inputs = vec![Input {
             name: "mosaic",
             shape: [1, 1, ph, pw],
             data: &self.input,
-        };
-        self.model.run_with(&[input], &shape, |_, output| {
+        }];
+        if let (Some(ppi), Some(g)) = (ppi, self.guide.as_mut()) {
+            copy_window(ppi, width, height, n, window, &mut g.window);
+            inputs.push(Input {
+                name: "ppi",
+                shape: [1, 1, ph, pw],
+                data: &g.window,
+            });
+        }
+        self.model.run_with(&inputs, &shape, |_, output| {
             for b in 0..nb {
                 let plane = &output[b * pw * ph..(b + 1) * pw * ph];
                 let out = dst.band_mut(b);
@@ -244,6 +304,28 @@ impl specfuse_core::demosaic::MosaicDemosaic for CnnDemosaicer {
 
 /// `i` if inside `0..len`, else the pixel with the same phase (mod n) in the last whole
 /// period inside the image.
+/// The `pw x ph` window at `(ix0, iy0)` of the `width x height` plane `src` into `out`,
+/// non-finite values as 0; rows and columns past the image repeat the last whole pattern
+/// period before them (the phase stays right).
+fn copy_window(
+    src: &[f32],
+    width: usize,
+    height: usize,
+    n: usize,
+    (ix0, iy0, pw, ph): (usize, usize, usize, usize),
+    out: &mut Vec<f32>,
+) {
+    out.resize(pw * ph, 0.0);
+    for (y, out_row) in out.chunks_exact_mut(pw).enumerate() {
+        let sy = phase_clamp(iy0 + y, height, n);
+        let row = &src[sy * width..(sy + 1) * width];
+        for (x, o) in out_row.iter_mut().enumerate() {
+            let v = row[phase_clamp(ix0 + x, width, n)];
+            *o = if v.is_finite() { v } else { 0.0 };
+        }
+    }
+}
+
 fn phase_clamp(i: usize, len: usize, n: usize) -> usize {
     if i < len {
         return i;

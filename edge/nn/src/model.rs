@@ -36,6 +36,19 @@ impl Model {
     /// Loads `path` and checks that its inputs and outputs are exactly `inputs` and
     /// `outputs` (names, in order), all float tensors of rank 4.
     pub fn load(rt: &Runtime, name: &str, path: &Path, inputs: &[&str], outputs: &[&str]) -> Result<Model, NnError> {
+        Self::load_any(rt, name, path, &[inputs], outputs).map(|(m, _)| m)
+    }
+
+    /// [`Model::load`] for a model that may have any one of several input contracts
+    /// (`inputs_any`, each a list of names in order): the model and the index of the
+    /// contract it has.
+    pub fn load_any(
+        rt: &Runtime,
+        name: &str,
+        path: &Path,
+        inputs_any: &[&[&str]],
+        outputs: &[&str],
+    ) -> Result<(Model, usize), NnError> {
         let session = rt.session(path)?;
         let contract = |m: String| NnError::Contract {
             path: path.to_path_buf(),
@@ -43,9 +56,13 @@ impl Model {
         };
         let got_in: Vec<&str> = session.inputs().iter().map(|o| o.name()).collect();
         let got_out: Vec<&str> = session.outputs().iter().map(|o| o.name()).collect();
-        if got_in != inputs {
-            return Err(contract(format!("inputs are {got_in:?}, expected {inputs:?}")));
-        }
+        let Some(which) = inputs_any.iter().position(|want| got_in == *want) else {
+            let want: Vec<String> = inputs_any.iter().map(|w| format!("{w:?}")).collect();
+            return Err(contract(format!(
+                "inputs are {got_in:?}, expected {}",
+                want.join(" or ")
+            )));
+        };
         if got_out != outputs {
             return Err(contract(format!("outputs are {got_out:?}, expected {outputs:?}")));
         }
@@ -63,11 +80,14 @@ impl Model {
                 other => return Err(contract(format!("{} is {other:?}, expected a tensor", o.name()))),
             }
         }
-        Ok(Model {
-            name: name.to_string(),
-            path: path.to_path_buf(),
-            session,
-        })
+        Ok((
+            Model {
+                name: name.to_string(),
+                path: path.to_path_buf(),
+                session,
+            },
+            which,
+        ))
     }
 
     pub fn name(&self) -> &str {

@@ -144,3 +144,58 @@ fn tiled_cnn_demosaicing_equals_whole_image_demosaicing() {
         }
     }
 }
+
+/// Both input contracts of the demosaicing models are drop-ins, with the edge's own
+/// classic methods as the truth: the fixtures (`models/tools/fixtures.py`) are untrained
+/// 5x5 models whose learned residual is zero, so a mosaic-only model must give the Rust
+/// `wb` cube and a guided one (`mosaic`, `ppi`) the Rust `ppid` cube, whole and in tiles.
+#[test]
+fn either_demosaicing_contract_reproduces_its_classic_base() {
+    use specfuse_core::demosaic::{cube_from_mosaic_ppid, cube_from_mosaic_wb};
+    use specfuse_core::image::Cube;
+    use specfuse_nn::demosaic::CnnDemosaicer;
+    let Some(rt) = runtime() else { return };
+    let fixtures = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures");
+    let n = 5;
+    let (w, h) = (26 * n, 18 * n);
+    // Texture with edges (where PPID and WB differ) and a smooth part.
+    let src: Vec<f32> = (0..w * h)
+        .map(|i| {
+            let (x, y) = ((i % w) as f32, (i / w) as f32);
+            let edge = if (x - 0.6 * y) > 40.0 { 0.35 } else { 0.0 };
+            let band = [0.9, 1.1, 0.8, 1.2, 1.0][i % w % n] * [1.0, 0.85, 1.15, 0.95, 1.05][i / w % n];
+            band * (0.3 + edge + 0.2 * (0.13 * x).sin() * (0.11 * y).cos())
+        })
+        .collect();
+    let classic = |f: fn(&[f32], usize, usize, usize, usize, &mut Cube)| {
+        let mut c = Cube::new(w, h, n * n);
+        f(&src, w, h, n, n, &mut c);
+        c
+    };
+    let (wb, ppid) = (classic(cube_from_mosaic_wb), classic(cube_from_mosaic_ppid));
+    let max_diff = |a: &Cube, b: &Cube| {
+        a.data
+            .iter()
+            .zip(&b.data)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max)
+    };
+    // The two classic cubes differ, so each comparison below can tell the bases apart.
+    assert!(max_diff(&wb, &ppid) > 1e-2, "test mosaic too smooth: wb and ppid agree");
+    for (file, guided, want) in [
+        ("demosaic25_mosaic_only.onnx", false, &wb),
+        ("demosaic25_guided.onnx", true, &ppid),
+    ] {
+        for tiles in [false, true] {
+            let mut d = CnnDemosaicer::load(&rt, "fixture", &fixtures.join(file), n).unwrap();
+            assert_eq!(d.guided(), guided, "{file}");
+            if tiles {
+                d = d.with_tiles(8 * n, 12 * n);
+            }
+            let mut got = Cube::new(w, h, n * n);
+            d.run(&src, w, h, &mut got).unwrap();
+            let max = max_diff(&got, want);
+            assert!(max < 1e-5, "{file} (tiles: {tiles}): max |cnn - classic base| = {max}");
+        }
+    }
+}
