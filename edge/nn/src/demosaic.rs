@@ -5,10 +5,11 @@
 //! reflectance, H and W multiples of the pattern size n, pixel (0, 0) at the filter area's
 //! origin (band `row * n + col` at `(y % n, x % n)`); output `cube` f32 `[1, n*n, H, W]` in
 //! that pattern order, which is the order of every demosaicer's output here. A model may
-//! take a second input `ppi` f32 `[1, 1, H, W]`, the mosaic's pseudo-panchromatic image:
-//! the guided models do (their fixed base is PPID on it). It is computed here on the whole
-//! image with the classic PPID's own code (Mihoubi's edge-sensitive estimate,
-//! [`Demosaicer::ppi`]), so tiles and padding crop it like the mosaic.
+//! take a second input `ppi` f32 `[1, 1, H, W]`, the mosaic's pseudo-panchromatic image
+//! (the experimental `GuidedDemosaic` of models/tools does; the committed models do not).
+//! It is computed here on the whole image with the classic PPID's own code (Mihoubi's
+//! edge-sensitive estimate, [`Demosaicer::ppi`]), so tiles and padding crop it like the
+//! mosaic.
 //!
 //! Images whose size is not a multiple of n are padded on the right and bottom by
 //! repeating the last whole pattern period (the phase stays right) and cropped after.
