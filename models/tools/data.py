@@ -41,19 +41,20 @@ def load_meta(d: str) -> dict:
 
 
 class DemosaicData:
-    """Mosaic patches, their guide (the edge's pseudo-panchromatic image, ``ppi.npy``)
-    and the ground-truth cubes of ``hil-sim dataset --kind demosaic`` folders."""
+    """Mosaic patches, their guide (the edge's pseudo-panchromatic image, ``ppi.npy``,
+    which folders written before it existed lack) and the ground-truth cubes of
+    ``hil-sim dataset --kind demosaic`` folders. ``need_ppi``: refuse folders without it."""
 
-    def __init__(self, dirs: list[str]):
+    def __init__(self, dirs: list[str], need_ppi: bool = False):
         self.mosaic = []
         self.ppi = []
         self.cube = []
         for d in dirs:
             p = os.path.join(d, "ppi.npy")
-            if not os.path.exists(p):
-                raise SystemExit(f"{d}: no ppi.npy (written by hil-sim dataset since the guided CNNs); regenerate it")
+            if need_ppi and not os.path.exists(p):
+                raise SystemExit(f"{d}: no ppi.npy (hil-sim dataset writes it since the guided CNNs); regenerate the folder")
             self.mosaic.append(np.load(os.path.join(d, "mosaic.npy"), mmap_mode="r"))
-            self.ppi.append(np.load(p, mmap_mode="r"))
+            self.ppi.append(np.load(p, mmap_mode="r") if os.path.exists(p) else None)
             self.cube.append(np.load(os.path.join(d, "cube.npy"), mmap_mode="r"))
         self.train = []
         self.val = []
@@ -62,14 +63,16 @@ class DemosaicData:
             self.train += [(k, i) for i in tr]
             self.val += [(k, i) for i in va]
 
-    def batch(self, items) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(mosaic, ppi, cube) tensors of the patches ``items`` ((folder, index) pairs)."""
+    def batch(self, items) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
+        """(mosaic, ppi, cube) tensors of the patches ``items`` ((folder, index) pairs);
+        ppi is None when a folder of them has none."""
 
         def stack(arrs):
             a = np.stack([np.asarray(arrs[k][i]) for k, i in items]).astype(np.float32)
             return torch.from_numpy(np.nan_to_num(a))
 
-        return stack(self.mosaic), stack(self.ppi), stack(self.cube)
+        has_ppi = all(self.ppi[k] is not None for k, _ in items)
+        return stack(self.mosaic), stack(self.ppi) if has_ppi else None, stack(self.cube)
 
 
 def synthetic_demosaic(n: int, count: int, p: int, seed: int) -> tuple[np.ndarray, np.ndarray]:

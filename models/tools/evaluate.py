@@ -123,22 +123,23 @@ def sam_deg(a: np.ndarray, b: np.ndarray) -> float:
 
 def eval_demosaic(name: str, onnx_path: str, dirs: list[str]) -> dict:
     n = nets.MODELS[name]["n"]
-    ds = D.DemosaicData(dirs)
     sess = ort_session(onnx_path)
     inputs = [i.name for i in sess.get_inputs()]
-    methods = {"cnn": [], "ppid": [], "bilinear": [], "wb": []}
+    ds = D.DemosaicData(dirs, need_ppi="ppi" in inputs)
+    # PPID where every folder has the edge's PPI (ppi.npy), so all rows score the same patches.
+    with_ppid = all(p is not None for p in ds.ppi)
+    methods = {"cnn": [], "bilinear": [], "wb": []} | ({"ppid": []} if with_ppid else {})
     t0 = time.time()
     for k, i in ds.val:
         mos = np.nan_to_num(np.asarray(ds.mosaic[k][i, 0], np.float32))
-        ppi = np.asarray(ds.ppi[k][i, 0], np.float32)
-        feeds = {"mosaic": mos[None, None], "ppi": ppi[None, None]}
+        feeds = {"mosaic": mos[None, None]}
         truth = np.asarray(ds.cube[k][i], np.float32)
-        outs = {
-            "cnn": sess.run(["cube"], {k: v for k, v in feeds.items() if k in inputs})[0][0],
-            "ppid": ppi[None] + weighted_bilinear(mos - ppi, n),
-            "bilinear": bilinear(mos, n),
-            "wb": weighted_bilinear(mos, n),
-        }
+        outs = {"bilinear": bilinear(mos, n), "wb": weighted_bilinear(mos, n)}
+        if with_ppid:
+            ppi = np.asarray(ds.ppi[k][i, 0], np.float32)
+            feeds["ppi"] = ppi[None, None]
+            outs["ppid"] = ppi[None] + weighted_bilinear(mos - ppi, n)
+        outs["cnn"] = sess.run(["cube"], {nm: v for nm, v in feeds.items() if nm in inputs})[0][0]
         for m, o in outs.items():
             methods[m].append((psnr(o, truth), ssim(o, truth), sam_deg(o, truth)))
     res = {}
@@ -437,12 +438,23 @@ pixels 8i..8i+7 x 8j..8j+7. N, H and W are dynamic axes.""",
 }
 
 
+# The guided variants share one contract.
+CONTRACT["demosaic_nir25_guided_ppid"] = CONTRACT["demosaic_nir25_guided"]
+
+
 def arch_text(name: str, params: int) -> str:
     if name.startswith("demosaic"):
         n = nets.MODELS[name]["n"]
         m = nets.make(name)
         c, blocks = m.m2c.out_channels, len(m.res)
     if name.startswith("demosaic") and "ppi" in nets.MODELS[name]["inputs"]:
+        if m.alpha is not None:
+            base = """The base is `WB(mosaic) + alpha * h`, `alpha` in (0, 1) per band and pattern cell from the
+features (1x1 Conv, sigmoid, repeated over the cell): PPID where the PPI is reliable,
+weighted bilinear where the raw samples' noise (which PPID passes on in full) dominates."""
+        else:
+            base = """The base is PPID itself, `WB(mosaic) + h`: with the last layer zero (untrained) the
+network is exactly the Rust `ppid`."""
         return f"""After Wisotzky et al. (the demosaicking network the paper cites), sized for full sensor
 frames on a small CPU (`GuidedDemosaic` in tools/nets.py): two parallel feature branches at
 H/{n} x W/{n}, a mosaic-to-cube converter (Conv2d(1, {c}, k={n}, stride {n})) and a ResNet branch
@@ -462,10 +474,7 @@ al. 2017's edge-sensitive estimate, which the edge computes on the CPU beside th
 each band's sampling misses; WB is weighted bilinear interpolation (Brauers & Aach: per
 band, normalised convolution of its samples with the separable kernel tri(d/{n}), support
 {2*n-1}, computed polyphase at H/{n} x W/{n} as a fixed grouped 3x3 Conv, then DepthToSpace).
-The base is `WB(mosaic) + alpha * h`, `alpha` in (0, 1) per band and pattern cell from the
-features (1x1 Conv, sigmoid, repeated over the cell): PPID where the PPI is reliable,
-weighted bilinear where the raw samples' noise (which PPID passes on in full) dominates.
-With `alpha` = 1 and the last layer zero the network is exactly the Rust `ppid`.
+{base}
 {params:,} trainable parameters."""
     if name.startswith("demosaic"):
         return f"""After Wisotzky et al. (the demosaicking network the paper cites), sized for full sensor
@@ -680,6 +689,7 @@ def write_card(name: str, out_dir: str, metrics: dict) -> None:
         "demosaic_vis16": "demosaic_vis16: CNN demosaicing of the VIS 4x4 mosaic (16 bands)",
         "demosaic_nir25": "demosaic_nir25: CNN demosaicing of the NIR 5x5 mosaic (25 bands)",
         "demosaic_nir25_guided": "demosaic_nir25_guided: CNN demosaicing of the NIR 5x5 mosaic, guided by its PPI (experimental)",
+        "demosaic_nir25_guided_ppid": "demosaic_nir25_guided_ppid: CNN demosaicing of the NIR 5x5 mosaic, residual over PPID (experimental)",
         "stereonet": "stereonet: compact rectified stereo network with a warm start",
         "raft_gray": "raft_gray: RAFT-small for grey images, 2 iterations from an initial flow",
     }[name]

@@ -98,10 +98,12 @@ def ort_session(path: str, threads: int = 2):
     return ort.InferenceSession(path, so, providers=["CPUExecutionProvider"])
 
 
-def export(name: str, model: torch.nn.Module, path: str, example: dict | None = None) -> None:
+def export(name: str, model: torch.nn.Module, path: str, example: dict | None = None, spec: dict | None = None) -> None:
+    """Exports ``model`` with the I/O contract ``spec`` (default: the registry's entry for
+    ``name``) to ``path``, traced on ``example`` (default: the golden inputs)."""
     import onnx
 
-    spec = nets.MODELS[name]
+    spec = spec or nets.MODELS[name]
     ex = example if example is not None else golden_inputs(name)
     args = tuple(torch.from_numpy(ex[k]) for k in spec["inputs"])
     torch.onnx.export(

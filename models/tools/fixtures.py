@@ -5,7 +5,8 @@ residual is zero, so that their output is exactly their fixed base:
 - ``demosaic25_mosaic_only.onnx``: input ``mosaic`` only (the older contract), base
   weighted bilinear: the edge's output must equal the Rust ``wb`` method;
 - ``demosaic25_guided.onnx``: inputs ``mosaic`` and ``ppi``, base PPID on the PPI the edge
-  computes (blend weight 1): the edge's output must equal the Rust ``ppid`` method.
+  computes (``GuidedDemosaic(steer=False)``): the edge's output must equal the Rust ``ppid``
+  method.
 
     python models/tools/fixtures.py edge/nn/tests/fixtures
 """
@@ -26,17 +27,15 @@ def main() -> None:
     out = sys.argv[1] if len(sys.argv) > 1 else "edge/nn/tests/fixtures"
     os.makedirs(out, exist_ok=True)
     torch.manual_seed(0)
-    for cls, fname, spec in [
-        (nets.DemosaicLight, "demosaic25_mosaic_only.onnx", nets.MODELS["demosaic_nir25"]),
-        (nets.GuidedDemosaic, "demosaic25_guided.onnx", nets.MODELS["demosaic_nir25_guided"]),
+    for name, fname in [
+        ("demosaic_nir25", "demosaic25_mosaic_only.onnx"),
+        ("demosaic_nir25_guided_ppid", "demosaic25_guided.onnx"),
     ]:
-        m = cls(5, c=4, blocks=1).eval()  # up2 is zero-initialised: output = base
-        if hasattr(m, "alpha"):  # alpha = sigmoid(40) = 1 in float32: the base is PPID
-            torch.nn.init.constant_(m.alpha.bias, 40.0)
-        nets.MODELS["_fixture"] = spec
-        export.export("_fixture", m, os.path.join(out, fname), example=export.golden_inputs("demosaic_nir25_guided"))
-    del nets.MODELS["_fixture"]
-
+        spec = nets.MODELS[name]
+        cls = type(nets.make(name))
+        kw = {"steer": False} if cls is nets.GuidedDemosaic else {}
+        m = cls(5, c=4, blocks=1, **kw).eval()  # up2 is zero-initialised: output = base
+        export.export(name, m, os.path.join(out, fname), example=export.golden_inputs(name), spec=spec)
 
 if __name__ == "__main__":
     main()

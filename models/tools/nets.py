@@ -262,15 +262,18 @@ class GuidedDemosaic(DemosaicLight):
     H/n x W/n, repeated over the cell), so the network can take PPID where the PPI is
     reliable and weighted bilinear where the raw samples' noise, which PPID passes on in
     full, dominates. A learned residual goes on top, as in :class:`DemosaicLight`. The
-    ResNet branch sees the PPI's polyphase components beside the mosaic's. With
-    ``alpha`` = 1 and the last layer zero the network is exactly PPID."""
+    ResNet branch sees the PPI's polyphase components beside the mosaic's.
 
-    def __init__(self, n: int, c: int = 32, blocks: int = 4, alpha_bias: float = 3.0):
+    With ``steer=False`` there is no ``alpha``: the base is PPID itself, and with the last
+    layer zero (untrained) the network is exactly the Rust ``ppid``."""
+
+    def __init__(self, n: int, c: int = 32, blocks: int = 4, steer: bool = True, alpha_bias: float = 3.0):
         super().__init__(n, c=c, blocks=blocks)
         self.head = nn.Conv2d(2 * n * n, c, 3, padding=1)
-        self.alpha = nn.Conv2d(c, n * n, 1)
-        nn.init.zeros_(self.alpha.weight)
-        nn.init.constant_(self.alpha.bias, alpha_bias)
+        self.alpha = nn.Conv2d(c, n * n, 1) if steer else None
+        if self.alpha is not None:
+            nn.init.zeros_(self.alpha.weight)
+            nn.init.constant_(self.alpha.bias, alpha_bias)
 
     def forward(self, mosaic: torch.Tensor, ppi: torch.Tensor) -> torch.Tensor:
         n = self.n
@@ -278,10 +281,11 @@ class GuidedDemosaic(DemosaicLight):
         h = ppi - self.base(ppi)
         x = torch.cat([F.pixel_unshuffle(mosaic, n), F.pixel_unshuffle(ppi, n)], dim=1)
         f = F.relu(self.m2c(mosaic) + self.res(F.relu(self.head(x))))
-        alpha = F.interpolate(torch.sigmoid(self.alpha(f)), scale_factor=float(n), mode="nearest")
+        if self.alpha is not None:
+            h = h * F.interpolate(torch.sigmoid(self.alpha(f)), scale_factor=float(n), mode="nearest")
         u = deconv_as_conv_shuffle(f, self.up1, n)
         w = self.up2.weight.flip(2, 3)
-        return wb + alpha * h + F.conv2d(u, w, self.up2.bias, padding=1, groups=n * n)
+        return wb + h + F.conv2d(u, w, self.up2.bias, padding=1, groups=n * n)
 
 
 # --------------------------------------------------------------------------------------
@@ -606,10 +610,17 @@ MODELS = {
         outputs=["cube"],
         n=5,
     ),
-    # Experimental, not committed (it lost to demosaic_nir25 on the held-out scenes; see
-    # models/README.md): the guided variant, inputs mosaic and the edge's PPI.
+    # Experimental, not committed (both lost to demosaic_nir25 on the held-out scenes; see
+    # models/README.md): the guided variants, inputs mosaic and the edge's PPI; residual
+    # over the steered WB/PPID blend, and over PPID itself.
     "demosaic_nir25_guided": dict(
         make=lambda: GuidedDemosaic(5, c=32, blocks=4),
+        inputs=["mosaic", "ppi"],
+        outputs=["cube"],
+        n=5,
+    ),
+    "demosaic_nir25_guided_ppid": dict(
+        make=lambda: GuidedDemosaic(5, c=32, blocks=4, steer=False),
         inputs=["mosaic", "ppi"],
         outputs=["cube"],
         n=5,

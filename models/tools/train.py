@@ -66,7 +66,7 @@ def lr_at(frac: float, base: float) -> float:
 def demosaic_task(a, model):
     n = nets.MODELS[a.model]["n"]
     if a.data:
-        ds = D.DemosaicData(a.data)
+        ds = D.DemosaicData(a.data, need_ppi="ppi" in nets.MODELS[a.model]["inputs"])
         b = ds.cube[0].shape[1]
         assert b == n * n, f"{a.data}: {b} bands, the model wants {n * n}"
         p = ds.mosaic[0].shape[-1]
