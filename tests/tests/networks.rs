@@ -1,11 +1,12 @@
 //! The pipeline with its networks (`specfuse-edge process --demosaic cnn --disparity
-//! stereonet`, ONNX Runtime from the setup cache) on `hil-sim render` frames, scored
-//! against the simulator's ground truth with the same tolerances as the classic path.
-//! Frame 0 starts the disparity network from the classic coarse levels, frame 1 from
-//! frame 0's field (warm start, re-anchored to the coarse levels). (The ColorChecker
-//! scene, whose large flat patches the network was not trained to bridge, is not within
-//! these tolerances with stereonet yet, valid 0.59 against 0.60 on its first frame:
-//! README, Networks; its frames must not drift from the first one, though.)
+//! stereonet|stereonet-refined`, ONNX Runtime from the setup cache) on `hil-sim render`
+//! frames, scored against the simulator's ground truth with the same tolerances as the
+//! classic path. Frame 0 starts the disparity network from the classic coarse levels,
+//! frame 1 from frame 0's field (warm start, re-anchored to the coarse levels). (The
+//! ColorChecker scene, whose large flat patches the network was not trained to bridge, is
+//! not within these tolerances with `stereonet` alone, valid 0.59 against 0.60 on its
+//! first frame: README, Networks; its frames must not drift from the first one, though.
+//! Refined by the classic search's finest level it is.)
 
 use std::process::Command;
 
@@ -89,4 +90,12 @@ fn stereonet_warm_start_does_not_drift_on_flat_patches() {
 #[test]
 fn tissue_with_cnn_demosaicing_and_stereonet_matches_ground_truth() {
     run_scene("tissue", &["--demosaic", "cnn", "--disparity", "stereonet"]);
+}
+
+/// The refined network holds the tolerances on the scene the network alone misses:
+/// the classic search's finest level, started from the network's field, matches the
+/// patches' edges sub-pixel and the network fills the flat interiors.
+#[test]
+fn colorchecker_with_refined_stereonet_matches_ground_truth() {
+    run_scene("colorchecker", &["--disparity", "stereonet-refined"]);
 }

@@ -400,7 +400,7 @@ fn bench_nn() -> Result<()> {
             "eval",
             "disparity",
             "--methods",
-            "classic,stereonet,raft",
+            "classic,stereonet,stereonet-refined,raft",
             "--lr-check",
             "1",
         ])
@@ -409,7 +409,7 @@ fn bench_nn() -> Result<()> {
         .arg(format!("sgbm={}", save.display()));
         run(c, &format!("eval disparity ({label})"))?;
     }
-    for method in ["classic", "stereonet"] {
+    for method in ["classic", "stereonet", "stereonet-refined"] {
         let mut c = Command::new(&edge);
         c.args(["bench", "--frames", "3", "--disparity", method]);
         run(c, &format!("specfuse-edge bench --disparity {method}"))?;

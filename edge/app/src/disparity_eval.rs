@@ -27,7 +27,6 @@ use anyhow::{bail, Context, Result};
 use hil_sim::rng::Rng;
 use hil_sim::tone::ToneCurve;
 use specfuse_core::image::{Cube, Plane};
-use specfuse_nn::stereo::DisparityNet;
 use specfuse_proto::files::{read_npy, read_pfm};
 
 use crate::nn_cmd::{classic_middlebury, classic_middlebury_checked, DisparityChoice, NnArgs};
@@ -333,11 +332,7 @@ pub fn run(a: &EvalDisparityArgs) -> Result<()> {
     for m in &methods {
         if *m != DisparityChoice::Classic {
             let rt = a.nn.start()?;
-            let kind = match m {
-                DisparityChoice::Stereonet => specfuse_nn::stereo::NetKind::StereoNet,
-                _ => specfuse_nn::stereo::NetKind::Raft,
-            };
-            nets.push((*m, DisparityNet::new(&rt, kind)?));
+            nets.push((*m, m.load_net(&rt)?.expect("a network method")));
         }
     }
     println!("specfuse-edge eval disparity: EPE over pixels with a value; bad-N over all known pixels (missing = bad); median ms per pair (session set-up excluded)");

@@ -138,6 +138,9 @@ pub enum DisparityChoice {
     Classic,
     /// The compact rectified stereo network (models/stereonet).
     Stereonet,
+    /// `stereonet` refined by the classic search's finest level (sub-pixel matches where
+    /// the views have texture, the network's value elsewhere).
+    StereonetRefined,
     /// RAFT-small on grey images, 2 iterations (models/raft_gray).
     Raft,
 }
@@ -148,6 +151,7 @@ impl DisparityChoice {
         match self {
             DisparityChoice::Classic => "classic",
             DisparityChoice::Stereonet => "stereonet",
+            DisparityChoice::StereonetRefined => "stereonet-refined",
             DisparityChoice::Raft => "raft",
         }
     }
@@ -155,9 +159,19 @@ impl DisparityChoice {
     fn net(self) -> Option<NetKind> {
         match self {
             DisparityChoice::Classic => None,
-            DisparityChoice::Stereonet => Some(NetKind::StereoNet),
+            DisparityChoice::Stereonet | DisparityChoice::StereonetRefined => Some(NetKind::StereoNet),
             DisparityChoice::Raft => Some(NetKind::Raft),
         }
+    }
+
+    /// The network of this method, loaded from the runtime's models folder, refined if
+    /// the method is (None for the classic search).
+    pub fn load_net(self, rt: &Runtime) -> Result<Option<DisparityNet>> {
+        let Some(kind) = self.net() else {
+            return Ok(None);
+        };
+        let net = DisparityNet::new(rt, kind)?.with_refinement(self == DisparityChoice::StereonetRefined);
+        Ok(Some(net))
     }
 }
 
@@ -246,9 +260,9 @@ impl PipelineArgs {
 
     /// The forward and reverse methods for [`specfuse_core::pipeline::Pipeline::with_disparity`].
     pub fn disparity_methods(&self) -> Result<(Box<dyn DisparityMethod>, Box<dyn DisparityMethod>)> {
-        let Some(kind) = self.disparity.net() else {
+        if self.disparity.net().is_none() {
             return Ok((Box::new(ClassicDisparity), Box::new(ClassicDisparity)));
-        };
+        }
         let rt = self.nn.start()?;
         // The two directions run side by side (the pipeline's join): split the cores.
         let rt = if self.nn.nn_threads == 0 {
@@ -257,7 +271,7 @@ impl PipelineArgs {
             rt
         };
         let make = || -> Result<Box<dyn DisparityMethod>> {
-            let net = DisparityNet::new(&rt, kind)?;
+            let net = self.disparity.load_net(&rt)?.expect("a network method");
             Ok(Box::new(
                 NetDisparity::new(net, self.disparity_scale)?.with_warm_start(!self.no_warm_start),
             ))
@@ -265,7 +279,7 @@ impl PipelineArgs {
         let (f, r) = (make()?, make()?);
         eprintln!(
             "specfuse-edge: disparity {} at 1/{} size{}",
-            kind.method_name(),
+            self.disparity.name(),
             self.disparity_scale,
             if self.no_warm_start { "" } else { ", warm-started" }
         );
@@ -340,7 +354,7 @@ impl DisparityCmd {
             },
             Some(kind) => {
                 let rt = self.nn.start()?;
-                let mut net = DisparityNet::new(&rt, kind)?;
+                let mut net = self.method.load_net(&rt)?.expect("a network method");
                 let t = Instant::now();
                 let d = match self.lr_check {
                     None => net.disparity_middlebury(&left, &right, max_disp)?,

@@ -84,6 +84,20 @@ impl Default for DisparityParams {
     }
 }
 
+impl DisparityParams {
+    /// These settings for [`refine_disparity`] of a network's estimate: one pass of the
+    /// finest level (the classic search runs two, the second from the first's fit; from a
+    /// network's estimate a second pass lost accuracy: on 24 simulated validation pairs,
+    /// seed 5, with a 1 px left-right check, EPE 0.42 px at 69.9 % density with one pass,
+    /// 0.85 px at 68.9 % with two; see README, Networks).
+    pub fn refinement(&self) -> DisparityParams {
+        DisparityParams {
+            finest_passes: 1,
+            ..self.clone()
+        }
+    }
+}
+
 /// The result: disparity at `level` resolution, in full-resolution pixels.
 #[derive(Clone, Debug)]
 pub struct DisparityField {
@@ -612,7 +626,7 @@ pub fn disparity_coarse_to_fine(nir: &Plane, vis: &Plane, p: &DisparityParams) -
     let top = p.coarsest_level;
     let s = (1usize << top) as f64;
     let (w, h) = (pyr_n[top].width, pyr_n[top].height);
-    let mut prior = Plane::new(w, h);
+    let prior = Plane::new(w, h);
     let offsets = (
         (p.min_disparity / s).floor() as i32 - 1,
         (p.max_disparity / s).ceil() as i32 + 1,
@@ -626,31 +640,101 @@ pub fn disparity_coarse_to_fine(nir: &Plane, vis: &Plane, p: &DisparityParams) -
     let (mut last_d, mut last_c) = (d, c);
     for level in (p.finest_level..top).rev() {
         let (w, h) = (pyr_n[level].width, pyr_n[level].height);
-        prior = upsample_disparity(&est, w, h);
         let passes = if level == p.finest_level {
             p.finest_passes.max(1)
         } else {
             1
         };
-        for _ in 0..passes {
-            let r = p.search_radius;
-            let (d, c) = match_level(&pyr_n[level], &pyr_v[level], &prior, (-r, r), p);
-            (est, support) = fit_level(&d, &c, &prior, range_at(level), p);
-            prior = est.clone();
-            (last_d, last_c) = (d, c);
-        }
+        let upsampled = upsample_disparity(&est, w, h);
+        (est, support, last_d, last_c) =
+            search_residual(&pyr_n[level], &pyr_v[level], upsampled, passes, range_at(level), p);
     }
-    let scale = (1usize << p.finest_level) as f32;
-    for v in est.data.iter_mut().chain(last_d.data.iter_mut()) {
+    scaled_field(p.finest_level, est, support, last_d, last_c)
+}
+
+/// `passes` rounds of the residual search (`+-search_radius` around `prior`, level
+/// pixels) and its local affine fit at one level, each round from the previous fit.
+/// Returns the fit, its support and the last round's raw matches and confidence.
+fn search_residual(
+    nir: &Plane,
+    vis: &Plane,
+    mut prior: Plane,
+    passes: usize,
+    range: (f32, f32),
+    p: &DisparityParams,
+) -> (Plane, Plane, Plane, Plane) {
+    let r = p.search_radius;
+    let mut out = None;
+    for _ in 0..passes.max(1) {
+        let (d, c) = match_level(nir, vis, &prior, (-r, r), p);
+        let (est, support) = fit_level(&d, &c, &prior, range, p);
+        prior = est.clone();
+        out = Some((est, support, d, c));
+    }
+    out.expect("at least one pass")
+}
+
+/// A field from level-pixel estimates: disparity and matches scaled to full-resolution
+/// pixels.
+fn scaled_field(level: usize, mut est: Plane, support: Plane, mut matches: Plane, confidence: Plane) -> DisparityField {
+    let scale = (1usize << level) as f32;
+    for v in est.data.iter_mut().chain(matches.data.iter_mut()) {
         *v *= scale;
     }
     DisparityField {
-        level: p.finest_level,
+        level,
         disparity: est,
         support,
-        matches: last_d,
-        confidence: last_c,
+        matches,
+        confidence,
     }
+}
+
+/// Refines a dense estimate (a disparity network's, which resolves about one of its
+/// coarse cells) with the finest level of the search above: at `p.finest_level`,
+/// `p.finest_passes` rounds match the high-passed images within `p.search_radius` level
+/// pixels of the estimate and fit the matches locally (`p.fit_radii`). Where matches
+/// surround a pixel their fit replaces the estimate (sub-pixel exact on smooth surfaces,
+/// as the classic search is); elsewhere (no texture, occlusions, an estimate further off
+/// than the search radius, matches on one side only) the estimate stays. Every pixel where
+/// `prior` is finite gets a value. `prior` is in the convention of
+/// [`disparity_coarse_to_fine`] (`x_other = x_reference + d`, full-resolution pixels),
+/// `p.min_disparity..p.max_disparity` bounds the result.
+pub fn refine_disparity(
+    reference: &Plane,
+    other: &Plane,
+    prior: &DisparityField,
+    p: &DisparityParams,
+) -> DisparityField {
+    assert_eq!((reference.width, reference.height), (other.width, other.height));
+    let (mut n, mut v) = (reference.clone(), other.clone());
+    for _ in 0..p.finest_level {
+        n = downsample2(&n);
+        v = downsample2(&v);
+    }
+    if p.highpass_radius > 0 {
+        n = highpass(&n, p.highpass_radius);
+        v = highpass(&v, p.highpass_radius);
+    }
+    let s = (1usize << p.finest_level) as f64;
+    let (w, h) = (n.width, n.height);
+    let mut start = Plane::new(w, h);
+    for y in 0..h {
+        for x in 0..w {
+            let (xf, yf) = ((x as f64 + 0.5) * s - 0.5, (y as f64 + 0.5) * s - 0.5);
+            start.data[y * w + x] = prior.at(xf, yf) / s as f32;
+        }
+    }
+    let range = ((p.min_disparity / s) as f32, (p.max_disparity / s) as f32);
+    let (mut est, support, d, c) = search_residual(&n, &v, start.clone(), p.finest_passes, range, p);
+    // Extrapolation from matches on one side (negative support) carries the slope's error
+    // over up to the largest fit radius: there the dense estimate is the better one.
+    for ((e, s0), sup) in est.data.iter_mut().zip(&start.data).zip(&support.data) {
+        if *sup < 0.0 || !e.is_finite() {
+            *e = *s0;
+        }
+    }
+    scaled_field(p.finest_level, est, support, d, c)
 }
 
 #[cfg(test)]
@@ -735,6 +819,72 @@ mod tests {
         let median = err[err.len() / 2];
         let p95 = err[err.len() * 95 / 100];
         assert!(median < 0.15 && p95 < 0.5, "median {median:.3} px, p95 {p95:.3} px");
+    }
+
+    #[test]
+    fn refinement_makes_a_coarse_estimate_sub_pixel_and_keeps_it_where_flat() {
+        let (w, h) = (480, 240);
+        let truth = |x: f64, y: f64| 41.0 + 0.04 * x - 0.02 * y;
+        // Texture on the left two thirds, a flat band on the right: nothing to match there.
+        let flat = |x: f64| x >= 330.0;
+        let mut nir = Plane::new(w, h);
+        let mut vis = Plane::new(w, h);
+        for y in 0..h {
+            for x in 0..w {
+                let (xf, yf) = (x as f64, y as f64);
+                nir.data[y * w + x] = if flat(xf) { 0.4 } else { texture(xf, yf) };
+                let mut xn = xf;
+                for _ in 0..20 {
+                    xn = xf - truth(xn, yf);
+                }
+                vis.data[y * w + x] = if flat(xn) { 0.2 } else { 0.9 - 1.7 * texture(xn, yf) };
+            }
+        }
+        // A network-like estimate on a 1/4 grid: right on average but off by up to 3 px
+        // in a smooth wave (a coarse cell's resolution), dense everywhere.
+        let (lw, lh) = (w / 4, h / 4);
+        let mut coarse = Plane::new(lw, lh);
+        for j in 0..lh {
+            for i in 0..lw {
+                let (x, y) = (4.0 * i as f64 + 1.5, 4.0 * j as f64 + 1.5);
+                coarse.data[j * lw + i] = (truth(x, y) + 3.0 * (x * 0.03).sin() * (y * 0.05).cos()) as f32;
+            }
+        }
+        let prior = DisparityField::dense(2, coarse);
+        let p = DisparityParams {
+            min_disparity: 0.0,
+            max_disparity: 100.0,
+            finest_level: 0,
+            ..Default::default()
+        }
+        .refinement();
+        let f = refine_disparity(&nir, &vis, &prior, &p);
+        let (mut before, mut after) = (Vec::new(), Vec::new());
+        for y in (16..h - 16).step_by(5) {
+            for x in (16..280).step_by(5) {
+                let t = truth(x as f64, y as f64);
+                before.push((prior.at(x as f64, y as f64) as f64 - t).abs());
+                after.push((f.at(x as f64, y as f64) as f64 - t).abs());
+            }
+        }
+        let median = |v: &mut Vec<f64>| {
+            v.sort_by(f64::total_cmp);
+            v[v.len() / 2]
+        };
+        let (mb, ma) = (median(&mut before), median(&mut after));
+        assert!(
+            mb > 1.0 && ma < 0.15,
+            "median error {mb:.3} px before, {ma:.3} px after"
+        );
+        // Far inside the flat band the estimate is the prior's (nothing to refine with);
+        // every pixel has a value.
+        for y in (16..h - 16).step_by(9) {
+            for x in (460..w).step_by(3) {
+                let (a, b) = (f.at(x as f64, y as f64), prior.at(x as f64, y as f64));
+                assert!((a - b).abs() < 1e-4, "({x}, {y}): {a} vs prior {b}");
+            }
+        }
+        assert!(f.disparity.data.iter().all(|v| v.is_finite()));
     }
 
     #[test]

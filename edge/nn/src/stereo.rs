@@ -29,7 +29,7 @@
 
 use std::path::Path;
 
-use specfuse_core::disparity::{DisparityField, DisparityMethod, DisparityParams};
+use specfuse_core::disparity::{refine_disparity, DisparityField, DisparityMethod, DisparityParams};
 use specfuse_core::image::Plane;
 
 use crate::model::{Input, Model};
@@ -96,6 +96,7 @@ pub struct DisparityNet {
     init: Vec<f32>,
     out_full: Vec<f32>,
     out_low: Vec<f32>,
+    refine: bool,
 }
 
 impl std::fmt::Debug for DisparityNet {
@@ -103,6 +104,7 @@ impl std::fmt::Debug for DisparityNet {
         f.debug_struct("DisparityNet")
             .field("kind", &self.kind)
             .field("model", &self.model)
+            .field("refine", &self.refine)
             .finish()
     }
 }
@@ -140,11 +142,34 @@ impl DisparityNet {
             init: Vec::new(),
             out_full: Vec::new(),
             out_low: Vec::new(),
+            refine: false,
         })
     }
 
     pub fn kind(&self) -> NetKind {
         self.kind
+    }
+
+    /// Whether the network's output is refined by the classic search's finest level
+    /// ([`specfuse_core::disparity::refine_disparity`], [`DisparityParams::refinement`]):
+    /// sub-pixel matches replace the network's value where the views have texture.
+    pub fn with_refinement(mut self, on: bool) -> Self {
+        self.refine = on;
+        self
+    }
+
+    /// The method's command-line name: the network's, `-refined` with refinement on.
+    pub fn method_name(&self) -> &'static str {
+        match (self.kind, self.refine) {
+            (NetKind::StereoNet, true) => "stereonet-refined",
+            (NetKind::Raft, true) => "raft-refined",
+            (k, false) => k.method_name(),
+        }
+    }
+
+    /// Whether [`Self::with_refinement`] is on.
+    pub fn refines(&self) -> bool {
+        self.refine
     }
 
     /// Runs the network on prepared `left`/`right` (same size, multiples of 8) from the
@@ -209,8 +234,42 @@ impl DisparityNet {
     /// search. NaN where an input is not finite.
     pub fn disparity_middlebury(&mut self, left: &Plane, right: &Plane, max_disp: f64) -> Result<Plane, NnError> {
         check_pair(left, right)?;
-        let (d, _) = self.coarse_to_fine(left, right, 1, (0.0, max_disp.max(1.0)), None, false)?;
-        Ok(d)
+        let range = (0.0, max_disp.max(1.0));
+        let (d, _) = self.coarse_to_fine(left, right, 1, range, None, false)?;
+        Ok(self.refined_middlebury(left, right, d, range, false))
+    }
+
+    /// With refinement on, a Middlebury-convention map of `reference` (the left view
+    /// unless `right_view`: then `x_left = x_right + D`) refined against `other`.
+    fn refined_middlebury(
+        &self,
+        reference: &Plane,
+        other: &Plane,
+        d: Plane,
+        range: (f64, f64),
+        right_view: bool,
+    ) -> Plane {
+        if !self.refine {
+            return d;
+        }
+        // The core's convention is x_other = x_reference + d: the left view's d is -D.
+        let sign = if right_view { 1.0 } else { -1.0 };
+        let prior = Plane {
+            data: d.data.iter().map(|v| sign * v).collect(),
+            ..d
+        };
+        let (lo, hi) = if right_view { range } else { (-range.1, -range.0) };
+        let params = DisparityParams {
+            min_disparity: lo,
+            max_disparity: hi,
+            finest_level: 0,
+            ..DisparityParams::default()
+        }
+        .refinement();
+        let field = refine_disparity(reference, other, &DisparityField::dense(0, prior), &params);
+        let mut out = field.disparity;
+        out.data.iter_mut().for_each(|v| *v *= sign);
+        out
     }
 
     /// [`Self::disparity_middlebury`] with a left-right consistency check: the right
@@ -229,6 +288,8 @@ impl DisparityNet {
         let range = (0.0, max_disp.max(1.0));
         let (dl, _) = self.coarse_to_fine(left, right, 1, range, None, false)?;
         let (dr, _) = self.coarse_to_fine(right, left, 1, range, None, true)?;
+        let dl = self.refined_middlebury(left, right, dl, range, false);
+        let dr = self.refined_middlebury(right, left, dr, range, true);
         Ok(specfuse_core::disparity::left_right_consistent(&dl, &dr, max_diff))
     }
 
@@ -444,7 +505,7 @@ impl NetDisparity {
 
 impl DisparityMethod for NetDisparity {
     fn name(&self) -> &str {
-        self.net.kind.method_name()
+        self.net.method_name()
     }
 
     fn estimate(
@@ -485,7 +546,17 @@ impl DisparityMethod for NetDisparity {
             )
             .map_err(|e| e.to_string())?;
         self.warm = Some(low);
-        Ok(DisparityField::dense(self.scale.trailing_zeros() as usize, d))
+        let field = DisparityField::dense(self.scale.trailing_zeros() as usize, d);
+        if !self.net.refine {
+            return Ok(field);
+        }
+        let params = DisparityParams {
+            finest_level: field.level,
+            ..params.clone()
+        }
+        .refinement();
+        let refined = refine_disparity(reference, other, &field, &params);
+        Ok(DisparityField::dense(refined.level, refined.disparity))
     }
 
     fn reset(&mut self) {
