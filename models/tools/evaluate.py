@@ -657,6 +657,9 @@ LIMITS = {
 - Given an already accurate initialisation (the "warm" rows: ground truth + a few px) it
   can lose accuracy at sharp depth edges (it smooths at 1/4 resolution): on the synthetic
   sets its EPE is above the init's. In use the warm init is its own previous output.
+  The edge's `stereonet-refined` method gives back that sub-pixel accuracy: one pass of the
+  classic |ZNCC| search's finest level from the network's field, whose local fits replace
+  it where matches surround a pixel (README, Networks).
 - The search covers +-64 input pixels around `disp_init` per call: a cold start needs a
   constant init within that range of the scene (e.g. the mean disparity of the working
   distance), or iterate by feeding `disparity_low` back.

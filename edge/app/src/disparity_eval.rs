@@ -33,7 +33,7 @@ use crate::nn_cmd::{classic_middlebury, classic_middlebury_checked, DisparityCho
 
 #[derive(clap::Args, Debug)]
 pub struct EvalDisparityArgs {
-    /// Comma-separated methods: classic, stereonet, raft.
+    /// Comma-separated methods: classic, stereonet, stereonet-refined, raft.
     #[arg(long, default_value = "classic,stereonet,raft")]
     pub methods: String,
     /// Folder with the Middlebury pairs (tsukuba, venus, teddy, cones).

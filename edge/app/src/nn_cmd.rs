@@ -181,7 +181,7 @@ pub struct PipelineArgs {
     /// Demosaicing of both views: bilinear, wb, ppid, ppi-ratio or cnn.
     #[arg(long, default_value = "ppid")]
     pub demosaic: DemosaicChoice,
-    /// Disparity method: classic, stereonet or raft.
+    /// Disparity method: classic, stereonet, stereonet-refined or raft.
     #[arg(long, value_enum, default_value = "classic")]
     pub disparity: DisparityChoice,
     /// The networks run at 1/N of the rectified size (a power of two; 2: 1024x544).
@@ -290,7 +290,7 @@ impl PipelineArgs {
 /// `specfuse-edge disparity` arguments.
 #[derive(clap::Args, Debug)]
 pub struct DisparityCmd {
-    /// classic, stereonet or raft.
+    /// classic, stereonet, stereonet-refined or raft.
     #[arg(long, value_enum, default_value = "classic")]
     pub method: DisparityChoice,
     /// Left (reference) image of a rectified pair: PNG, PGM or JPEG, grey or RGB.
