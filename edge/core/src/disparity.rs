@@ -86,10 +86,10 @@ impl Default for DisparityParams {
 
 impl DisparityParams {
     /// These settings for [`refine_disparity`] of a network's estimate: one pass of the
-    /// finest level (the classic search runs two, the second from the first's fit; from a
-    /// network's estimate a second pass lost accuracy: on 24 simulated validation pairs,
-    /// seed 5, with a 1 px left-right check, EPE 0.42 px at 69.9 % density with one pass,
-    /// 0.85 px at 68.9 % with two; see README, Networks).
+    /// finest level, where the classic search runs two (the second from the first's fit).
+    /// From a network's field a second pass bought little for its cost: on 24 simulated
+    /// validation pairs (seed 5) with a 1 px left-right check, EPE 0.54 px at 75.7 %
+    /// density with one pass, 0.54 px at 75.8 % with two (README, Networks).
     pub fn refinement(&self) -> DisparityParams {
         DisparityParams {
             finest_passes: 1,
