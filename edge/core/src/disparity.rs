@@ -262,8 +262,11 @@ fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: 
         if v.is_empty() {
             return f32::INFINITY;
         }
-        v.sort_by(f32::total_cmp);
-        (p.texture_factor * v[v.len() / 10]).min(v[v.len() / 2])
+        // Two order statistics: selections, not a sort (the values are those of a sort).
+        let (k10, k50) = (v.len() / 10, v.len() / 2);
+        let median = *v.select_nth_unstable_by(k50, f32::total_cmp).1;
+        let p10 = *v[..=k50].select_nth_unstable_by(k10, f32::total_cmp).1;
+        (p.texture_factor * p10).min(median)
     };
     let n_sd = local_sd(&n_sum, &n_sq, &n_bad);
     let w_sd = local_sd(&w_sum, &w_sq, &w_bad);
@@ -272,16 +275,32 @@ fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: 
     let count = (o_max - o_min + 1) as usize;
     // zncc[o][pixel]
     let mut zncc = vec![f32::NAN; count * n];
-    for (k, o) in (o_min..=o_max).enumerate() {
-        let prod = Integral::new(w, h, |i| {
-            let (x, y) = ((i % w) as i64, i / w);
-            let xs = x + o as i64;
-            if xs < 0 || xs >= w as i64 {
-                0.0
-            } else {
-                fin(nir.data[i]) * fin(warped[y * w + xs as usize])
+    let mut prod = vec![0.0f64; n];
+    // Each window's sum and sum of squared deviations, once for every offset below.
+    let moments = |sum: &Integral, sq: &Integral| -> Vec<(f64, f64)> {
+        let mut m = vec![(0.0, 0.0); n];
+        for y in r..h.saturating_sub(r) {
+            for x in r..w.saturating_sub(r) {
+                let s = sum.window(x, y, r);
+                m[y * w + x] = (s, sq.window(x, y, r) - s * s / full);
             }
-        });
+        }
+        m
+    };
+    let (n_mom, w_mom) = (moments(&n_sum, &n_sq), moments(&w_sum, &w_sq));
+    for (k, o) in (o_min..=o_max).enumerate() {
+        for y in 0..h {
+            let row = y * w;
+            for x in 0..w {
+                let xs = x as i64 + o as i64;
+                prod[row + x] = if xs < 0 || xs >= w as i64 {
+                    0.0
+                } else {
+                    fin(nir.data[row + x]) * fin(warped[row + xs as usize])
+                };
+            }
+        }
+        let prod = Integral::new(w, h, |i| prod[i]);
         for y in r..h.saturating_sub(r) {
             for x in r..w.saturating_sub(r) {
                 let xs = x as i64 + o as i64;
@@ -292,9 +311,7 @@ fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: 
                 if !(n_sd[y * w + x] >= n_gate && w_sd[y * w + xs] >= w_gate) {
                     continue;
                 }
-                let (sn, sw) = (n_sum.window(x, y, r), w_sum.window(xs, y, r));
-                let vn = n_sq.window(x, y, r) - sn * sn / full;
-                let vw = w_sq.window(xs, y, r) - sw * sw / full;
+                let ((sn, vn), (sw, vw)) = (n_mom[y * w + x], w_mom[y * w + xs]);
                 if vn <= 1e-12 * full || vw <= 1e-12 * full {
                     continue;
                 }
