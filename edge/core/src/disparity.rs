@@ -85,13 +85,17 @@ impl Default for DisparityParams {
 }
 
 impl DisparityParams {
-    /// These settings for [`refine_disparity`] of a network's estimate: one pass of the
-    /// finest level, where the classic search runs two (the second from the first's fit).
-    /// From a network's field a second pass bought little for its cost: on 24 simulated
-    /// validation pairs (seed 5) with a 1 px left-right check, EPE 0.54 px at 75.7 %
-    /// density with one pass, 0.54 px at 75.8 % with two (README, Networks).
+    /// These settings for [`refine_disparity`] of a network's estimate: the residual search
+    /// +-2 level pixels around it (the classic search's +-4 covers the error of the coarser
+    /// level it upsamples) and one pass, where the classic search runs two (the second
+    /// from the first's fit).
+    /// Chosen on 24 simulated validation pairs (seed 5, full resolution), with a 1 px
+    /// left-right check: EPE 0.54 px at 75.7 % density for +-4 and one pass, 0.54 px at
+    /// 75.8 % for two passes, 0.53 / 0.52 / 0.57 px at 76.3 / 76.8 / 73.6 % for +-3 / +-2 /
+    /// +-1 and one pass (README, Networks).
     pub fn refinement(&self) -> DisparityParams {
         DisparityParams {
+            search_radius: 2,
             finest_passes: 1,
             ..self.clone()
         }
