@@ -12,30 +12,41 @@ use criterion::{criterion_group, criterion_main, Criterion, SamplingMode};
 use specfuse_core::disparity::{disparity_coarse_to_fine, refine_disparity, DisparityField, DisparityParams};
 use specfuse_core::image::Plane;
 
-/// Texture at several scales, sampled at continuous coordinates.
+/// Value noise: a hashed lattice every `cell` pixels, bilinearly interpolated.
+fn value_noise(x: f64, y: f64, cell: f64, seed: u64) -> f64 {
+    let lattice = |i: i64, j: i64| {
+        let mut z =
+            (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (j as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F) ^ seed;
+        z ^= z >> 29;
+        z = z.wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        (z >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let (fx, fy) = (x / cell, y / cell);
+    let (i, j) = (fx.floor() as i64, fy.floor() as i64);
+    let (tx, ty) = (fx - i as f64, fy - j as f64);
+    let top = lattice(i, j) * (1.0 - tx) + lattice(i + 1, j) * tx;
+    let bottom = lattice(i, j + 1) * (1.0 - tx) + lattice(i + 1, j + 1) * tx;
+    top * (1.0 - ty) + bottom * ty
+}
+
+/// Texture at three scales.
 fn texture(x: f64, y: f64) -> f32 {
-    let v = (x * 0.071).sin() * (y * 0.053).cos()
-        + 0.6 * (x * 0.23 + y * 0.11).sin()
-        + 0.4 * (x * 0.017 - y * 0.19).cos()
-        + 0.3 * ((x * 0.41).sin() * (y * 0.37).sin());
-    (0.5 + 0.2 * v) as f32
+    (0.2 + 0.4 * value_noise(x, y, 3.0, 1) + 0.25 * value_noise(x, y, 9.0, 2) + 0.15 * value_noise(x, y, 31.0, 3))
+        as f32
 }
 
 fn bench(c: &mut Criterion) {
     let (w, h) = (1024usize, 544usize);
-    let truth = |x: f64, y: f64| 60.0 + 0.03 * x - 0.02 * y;
+    // A slanted plane d = a + b x_nir + c y, so x_nir = (x_vis - a - c y) / (1 + b); the VIS
+    // view sees the texture with another gain and offset, inverted.
+    let (a, b, cy) = (60.0, 0.03, -0.02);
+    let truth = |x: f64, y: f64| a + b * x + cy * y;
     let mut nir = Plane::new(w, h);
     let mut vis = Plane::new(w, h);
-    for y in 0..h {
-        for x in 0..w {
-            let (xf, yf) = (x as f64, y as f64);
-            nir.data[y * w + x] = texture(xf, yf);
-            let mut xn = xf;
-            for _ in 0..20 {
-                xn = xf - truth(xn, yf);
-            }
-            vis.data[y * w + x] = 0.9 - 1.7 * texture(xn, yf);
-        }
+    for (i, (n, v)) in nir.data.iter_mut().zip(vis.data.iter_mut()).enumerate() {
+        let (xf, yf) = ((i % w) as f64, (i / w) as f64);
+        *n = texture(xf, yf);
+        *v = 0.9 - 1.7 * texture((xf - a - cy * yf) / (1.0 + b), yf);
     }
     let p = DisparityParams {
         min_disparity: -20.0,
@@ -44,15 +55,19 @@ fn bench(c: &mut Criterion) {
         finest_level: 0,
         ..Default::default()
     };
-    // A network-like estimate: a quarter-resolution grid off by up to 3 px.
+    // A network-like estimate on a quarter-resolution grid: the plane plus up to +-1.5 px of
+    // value noise (an error that varies over tens of pixels).
     let (lw, lh) = (w / 4, h / 4);
-    let mut coarse = Plane::new(lw, lh);
-    for j in 0..lh {
-        for i in 0..lw {
-            let (x, y) = (4.0 * i as f64 + 1.5, 4.0 * j as f64 + 1.5);
-            coarse.data[j * lw + i] = (truth(x, y) + 3.0 * (x * 0.03).sin() * (y * 0.05).cos()) as f32;
-        }
-    }
+    let coarse = Plane {
+        width: lw,
+        height: lh,
+        data: (0..lw * lh)
+            .map(|k| {
+                let (x, y) = (4.0 * (k % lw) as f64 + 1.5, 4.0 * (k / lw) as f64 + 1.5);
+                (truth(x, y) + 3.0 * (value_noise(x, y, 40.0, 4) - 0.5)) as f32
+            })
+            .collect(),
+    };
     let prior = DisparityField::dense(2, coarse);
     let mut g = c.benchmark_group("disparity-1024x544");
     g.sample_size(10).sampling_mode(SamplingMode::Flat);
