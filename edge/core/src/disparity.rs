@@ -717,8 +717,8 @@ fn scaled_field(level: usize, mut est: Plane, support: Plane, mut matches: Plane
 /// pixels of the estimate and fit the matches locally (`p.fit_radii`). Where matches
 /// surround a pixel their fit replaces the estimate (sub-pixel exact on smooth surfaces,
 /// as the classic search is); elsewhere (no texture, occlusions, an estimate further off
-/// than the search radius, matches on one side only) the estimate stays. Every pixel where
-/// `prior` is finite gets a value. `prior` is in the convention of
+/// than the search radius, matches on one side only) the estimate stays. A pixel has a
+/// value exactly where `prior`, sampled on the level grid, has one. `prior` is in the convention of
 /// [`disparity_coarse_to_fine`] (`x_other = x_reference + d`, full-resolution pixels),
 /// `p.min_disparity..p.max_disparity` bounds the result.
 pub fn refine_disparity(
@@ -749,9 +749,10 @@ pub fn refine_disparity(
     let range = ((p.min_disparity / s) as f32, (p.max_disparity / s) as f32);
     let (mut est, support, d, c) = search_residual(&n, &v, start.clone(), p.finest_passes, range, p);
     // Extrapolation from matches on one side (negative support) carries the slope's error
-    // over up to the largest fit radius: there the dense estimate is the better one.
+    // over up to the largest fit radius: there the dense estimate is the better one. Where
+    // the estimate is unknown (no data in the reference view) it stays unknown.
     for ((e, s0), sup) in est.data.iter_mut().zip(&start.data).zip(&support.data) {
-        if *sup < 0.0 || !e.is_finite() {
+        if !s0.is_finite() || *sup < 0.0 || !e.is_finite() {
             *e = *s0;
         }
     }
@@ -871,6 +872,12 @@ mod tests {
                 coarse.data[j * lw + i] = (truth(x, y) + 3.0 * (x * 0.03).sin() * (y * 0.05).cos()) as f32;
             }
         }
+        // Unknown in one corner (no data there, as at a rectified image's border).
+        for j in 0..4 {
+            for i in 0..4 {
+                coarse.data[j * lw + i] = f32::NAN;
+            }
+        }
         let prior = DisparityField::dense(2, coarse);
         let p = DisparityParams {
             min_disparity: 0.0,
@@ -905,7 +912,15 @@ mod tests {
                 assert!((a - b).abs() < 1e-4, "({x}, {y}): {a} vs prior {b}");
             }
         }
-        assert!(f.disparity.data.iter().all(|v| v.is_finite()));
+        // A value exactly where the prior has one: none in the unknown corner, even with
+        // matches beside it.
+        for y in 0..h {
+            for x in 0..w {
+                let (v, q) = (f.disparity.data[y * w + x], prior.at(x as f64, y as f64));
+                assert_eq!(v.is_finite(), q.is_finite(), "({x}, {y}): {v} vs prior {q}");
+            }
+        }
+        assert!(f.disparity.data[5 * w + 5].is_nan() && f.disparity.data[30 * w + 30].is_finite());
     }
 
     #[test]
