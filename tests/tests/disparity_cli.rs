@@ -3,6 +3,11 @@
 //! unknown), with and without the left-right check, for the classic search and the
 //! compact network (ONNX Runtime from the setup cache, as CI installs it).
 //!
+//! The same for the refined network, and on held-out simulated cross-spectral pairs
+//! (`hil-sim dataset --kind stereo`, seed 77, never drawn by the training sets) the
+//! refined network must beat the classic search where both give a value (issue 6's
+//! disparity target), through `specfuse-edge eval disparity`.
+//!
 //! The check must only remove pixels (the kept ones keep their values bit for bit) and
 //! what it removes must be worse than what it keeps: on the kept pixels the error is
 //! lower than over the unchecked map, and the removed pixels' error is at least twice the
@@ -96,4 +101,71 @@ fn left_right_check_removes_the_wrong_pixels_of_the_classic_search() {
 #[test]
 fn left_right_check_removes_the_wrong_pixels_of_stereonet() {
     check_method("stereonet");
+}
+
+#[test]
+fn left_right_check_removes_the_wrong_pixels_of_stereonet_refined() {
+    check_method("stereonet-refined");
+}
+
+/// One row of `eval disparity`'s same-pixel table: EPE and bad-1 % of `method`.
+fn same_pixel_row(table: &str, method: &str) -> (f64, f64) {
+    let same = table
+        .split("On the same pixels")
+        .nth(1)
+        .unwrap_or_else(|| panic!("no same-pixel table in:\n{table}"));
+    let line = same
+        .lines()
+        .find(|l| l.split('|').nth(2).map(str::trim) == Some(method))
+        .unwrap_or_else(|| panic!("no row {method} in:\n{same}"));
+    let cells: Vec<f64> = line.split('|').skip(3).filter_map(|c| c.trim().parse().ok()).collect();
+    (cells[0], cells[1])
+}
+
+/// Six held-out simulated pairs (seed 77 as the README's 24, but a set of 6 draws other
+/// scenes). Measured: on the pixels where all three have a value EPE 0.59 (classic), 0.79
+/// (stereonet) and 0.36 px (stereonet-refined), bad-1 17.3, 16.9 and 10.1 %.
+#[test]
+fn refined_network_beats_the_classic_search_on_held_out_simulated_pairs() {
+    let work = bin_dir().join("disparity-heldout");
+    let _ = std::fs::remove_dir_all(&work);
+    let set = work.join("stereo_heldout_min");
+    let st = Command::new(bin("hil-sim"))
+        .args([
+            "dataset", "--kind", "stereo", "--count", "6", "--size", "256x320", "--scale", "2",
+        ])
+        .args(["--seed", "77", "--tone-curves", "--right-offset", "min", "--out"])
+        .arg(&set)
+        .status()
+        .expect("run hil-sim dataset");
+    assert!(st.success(), "hil-sim dataset failed");
+    let o = Command::new(bin("specfuse-edge"))
+        .args(["eval", "disparity", "--dataset"])
+        .arg(&set)
+        .args([
+            "--dataset-pairs",
+            "6",
+            "--methods",
+            "classic,stereonet,stereonet-refined",
+        ])
+        .output()
+        .expect("run specfuse-edge eval disparity");
+    let table = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "eval disparity failed:\n{table}{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    println!("{table}");
+    let classic = same_pixel_row(&table, "classic");
+    let net = same_pixel_row(&table, "stereonet");
+    let refined = same_pixel_row(&table, "stereonet-refined");
+    assert!(
+        refined.0 < 0.9 * classic.0 && refined.1 < classic.1,
+        "refined {refined:?} vs classic {classic:?} (EPE px, bad-1 %)"
+    );
+    assert!(
+        refined.0 < net.0,
+        "the refinement did not improve the network: {refined:?} vs {net:?}"
+    );
 }

@@ -279,7 +279,7 @@ fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: 
     let count = (o_max - o_min + 1) as usize;
     // zncc[o][pixel]
     let mut zncc = vec![f32::NAN; count * n];
-    let mut prod = vec![0.0f64; n];
+    let mut products = vec![0.0f64; n];
     // Each window's sum and sum of squared deviations, once for every offset below.
     let moments = |sum: &Integral, sq: &Integral| -> Vec<(f64, f64)> {
         let mut m = vec![(0.0, 0.0); n];
@@ -297,14 +297,14 @@ fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: 
             let row = y * w;
             for x in 0..w {
                 let xs = x as i64 + o as i64;
-                prod[row + x] = if xs < 0 || xs >= w as i64 {
+                products[row + x] = if xs < 0 || xs >= w as i64 {
                     0.0
                 } else {
                     fin(nir.data[row + x]) * fin(warped[row + xs as usize])
                 };
             }
         }
-        let prod = Integral::new(w, h, |i| prod[i]);
+        let prod = Integral::new(w, h, |i| products[i]);
         for y in r..h.saturating_sub(r) {
             for x in r..w.saturating_sub(r) {
                 let xs = x as i64 + o as i64;
@@ -747,13 +747,15 @@ pub fn refine_disparity(
         }
     }
     let range = ((p.min_disparity / s) as f32, (p.max_disparity / s) as f32);
-    let (mut est, support, d, c) = search_residual(&n, &v, start.clone(), p.finest_passes, range, p);
+    let (mut est, mut support, d, c) = search_residual(&n, &v, start.clone(), p.finest_passes, range, p);
     // Extrapolation from matches on one side (negative support) carries the slope's error
     // over up to the largest fit radius: there the dense estimate is the better one. Where
-    // the estimate is unknown (no data in the reference view) it stays unknown.
-    for ((e, s0), sup) in est.data.iter_mut().zip(&start.data).zip(&support.data) {
+    // the estimate is unknown (no data in the reference view) it stays unknown. Either way
+    // the value is the estimate's, inherited: support 0.
+    for ((e, s0), sup) in est.data.iter_mut().zip(&start.data).zip(support.data.iter_mut()) {
         if !s0.is_finite() || *sup < 0.0 || !e.is_finite() {
             *e = *s0;
+            *sup = 0.0;
         }
     }
     scaled_field(p.finest_level, est, support, d, c)
@@ -904,12 +906,13 @@ mod tests {
             mb > 1.0 && ma < 0.15,
             "median error {mb:.3} px before, {ma:.3} px after"
         );
-        // Far inside the flat band the estimate is the prior's (nothing to refine with);
-        // every pixel has a value.
+        // Far inside the flat band the estimate is the prior's (nothing to refine with),
+        // inherited (support 0).
         for y in (16..h - 16).step_by(9) {
             for x in (460..w).step_by(3) {
                 let (a, b) = (f.at(x as f64, y as f64), prior.at(x as f64, y as f64));
                 assert!((a - b).abs() < 1e-4, "({x}, {y}): {a} vs prior {b}");
+                assert_eq!(f.support_at(x as f64, y as f64), 0.0, "({x}, {y})");
             }
         }
         // A value exactly where the prior has one: none in the unknown corner, even with

@@ -227,57 +227,67 @@ impl CnnDemosaicer {
         // `dst`: one copy of the cube, no per-pixel work.
         if (x0, y0, x1, y1) == (0, 0, width, height) && (pw, ph) == (width, height) && src.iter().all(|v| v.is_finite())
         {
-            let mut inputs = vec![Input {
-                name: "mosaic",
-                shape: [1, 1, ph, pw],
-                data: src,
-            }];
-            if let Some(ppi) = ppi {
-                inputs.push(Input {
+            let inputs = [
+                Input {
+                    name: "mosaic",
+                    shape: [1, 1, ph, pw],
+                    data: src,
+                },
+                Input {
                     name: "ppi",
                     shape: [1, 1, ph, pw],
-                    data: ppi,
-                });
-            }
+                    data: ppi.unwrap_or(&[]),
+                },
+            ];
             let plane = pw * ph;
-            return self.model.run_with(&inputs, &shape, |_, out| {
-                for b in 0..nb {
-                    dst.band_mut(b).copy_from_slice(&out[b * plane..(b + 1) * plane]);
-                }
-            });
+            return self
+                .model
+                .run_with(&inputs[..1 + ppi.is_some() as usize], &shape, |_, out| {
+                    for b in 0..nb {
+                        dst.band_mut(b).copy_from_slice(&out[b * plane..(b + 1) * plane]);
+                    }
+                });
         }
         let window = (ix0, iy0, pw, ph);
         copy_window(src, width, height, n, window, &mut self.input);
-        let mut inputs = vec![Input {
-            name: "mosaic",
-            shape: [1, 1, ph, pw],
-            data: &self.input,
-        }];
-        if let (Some(ppi), Some(g)) = (ppi, self.guide.as_mut()) {
-            copy_window(ppi, width, height, n, window, &mut g.window);
-            inputs.push(Input {
+        let guide = match (ppi, self.guide.as_mut()) {
+            (Some(ppi), Some(g)) => {
+                copy_window(ppi, width, height, n, window, &mut g.window);
+                Some(&g.window[..])
+            }
+            _ => None,
+        };
+        // Both inputs on the stack, the second passed only to a guided model.
+        let inputs = [
+            Input {
+                name: "mosaic",
+                shape: [1, 1, ph, pw],
+                data: &self.input,
+            },
+            Input {
                 name: "ppi",
                 shape: [1, 1, ph, pw],
-                data: &g.window,
-            });
-        }
-        self.model.run_with(&inputs, &shape, |_, output| {
-            for b in 0..nb {
-                let plane = &output[b * pw * ph..(b + 1) * pw * ph];
-                let out = dst.band_mut(b);
-                for y in y0..y1 {
-                    let ry = (y - iy0) * pw;
-                    let (src_row, out_row) = (
-                        &src[y * width + x0..y * width + x1],
-                        &mut out[y * width + x0..y * width + x1],
-                    );
-                    let net_row = &plane[ry + x0 - ix0..ry + x1 - ix0];
-                    for ((o, &v), &s) in out_row.iter_mut().zip(net_row).zip(src_row) {
-                        *o = if s.is_finite() { v } else { f32::NAN };
+                data: guide.unwrap_or(&[]),
+            },
+        ];
+        self.model
+            .run_with(&inputs[..1 + guide.is_some() as usize], &shape, |_, output| {
+                for b in 0..nb {
+                    let plane = &output[b * pw * ph..(b + 1) * pw * ph];
+                    let out = dst.band_mut(b);
+                    for y in y0..y1 {
+                        let ry = (y - iy0) * pw;
+                        let (src_row, out_row) = (
+                            &src[y * width + x0..y * width + x1],
+                            &mut out[y * width + x0..y * width + x1],
+                        );
+                        let net_row = &plane[ry + x0 - ix0..ry + x1 - ix0];
+                        for ((o, &v), &s) in out_row.iter_mut().zip(net_row).zip(src_row) {
+                            *o = if s.is_finite() { v } else { f32::NAN };
+                        }
                     }
                 }
-            }
-        })
+            })
     }
 
     /// Runs the network twice on a `width x height` mosaic so that ONNX Runtime has
@@ -303,8 +313,6 @@ impl specfuse_core::demosaic::MosaicDemosaic for CnnDemosaicer {
     }
 }
 
-/// `i` if inside `0..len`, else the pixel with the same phase (mod n) in the last whole
-/// period inside the image.
 /// The `pw x ph` window at `(ix0, iy0)` of the `width x height` plane `src` into `out`,
 /// non-finite values as 0; rows and columns past the image repeat the last whole pattern
 /// period before them (the phase stays right).
@@ -327,6 +335,8 @@ fn copy_window(
     }
 }
 
+/// `i` if inside `0..len`, else the pixel with the same phase (mod n) in the last whole
+/// period inside the image.
 fn phase_clamp(i: usize, len: usize, n: usize) -> usize {
     if i < len {
         return i;

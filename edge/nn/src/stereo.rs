@@ -167,11 +167,6 @@ impl DisparityNet {
         }
     }
 
-    /// Whether [`Self::with_refinement`] is on.
-    pub fn refines(&self) -> bool {
-        self.refine
-    }
-
     /// Runs the network on prepared `left`/`right` (same size, multiples of 8) from the
     /// initial disparity `init` (on the low grid, `w/f x h/f`, input pixels). Leaves the
     /// full-resolution and the low-resolution disparity (Middlebury convention) in
