@@ -2,7 +2,8 @@
 //! search ends at and the networks run at), one thread: the whole classic coarse-to-fine
 //! search over a working range, and the refinement of a dense estimate
 //! (`refine_disparity` with `DisparityParams::refinement`, as `stereonet-refined` runs it
-//! after the network), side by side in one run.
+//! after the network), side by side in one run; the refinement also on two threads
+//! (`DisparityParams::threads`, as a network with two intra-op threads runs it).
 //!
 //! `cargo bench -p specfuse-core --bench disparity -- --warm-up-time 1 --measurement-time 5`
 
@@ -77,6 +78,10 @@ fn bench(c: &mut Criterion) {
     let r = p.refinement();
     g.bench_function("refine a dense estimate", |b| {
         b.iter(|| black_box(refine_disparity(black_box(&nir), black_box(&vis), &prior, &r)))
+    });
+    let r2 = DisparityParams { threads: 2, ..r };
+    g.bench_function("refine a dense estimate, 2 threads", |b| {
+        b.iter(|| black_box(refine_disparity(black_box(&nir), black_box(&vis), &prior, &r2)))
     });
     g.finish();
 }

@@ -61,6 +61,10 @@ pub struct DisparityParams {
     pub peak_curvature: f32,
     /// Matching passes at the finest level (each re-warps by the previous estimate).
     pub finest_passes: usize,
+    /// Threads that match offsets and fit rows side by side (1: the calling thread only;
+    /// the pipeline runs its two directions side by side, one thread each). The result does
+    /// not depend on it.
+    pub threads: usize,
 }
 
 impl Default for DisparityParams {
@@ -80,6 +84,7 @@ impl Default for DisparityParams {
             highpass_radius: 4,
             peak_curvature: 0.1,
             finest_passes: 2,
+            threads: 1,
         }
     }
 }
@@ -142,6 +147,11 @@ impl DisparityField {
 
 /// `src` minus its local mean over a `(2r+1)^2` box (NaN-aware; NaN stays NaN).
 pub fn highpass(src: &Plane, r: usize) -> Plane {
+    highpass_rows(src, r, 1)
+}
+
+/// [`highpass`], its rows on `threads` threads.
+fn highpass_rows(src: &Plane, r: usize, threads: usize) -> Plane {
     let (w, h) = (src.width, src.height);
     let fin = |i: usize| {
         if src.data[i].is_finite() {
@@ -150,18 +160,23 @@ pub fn highpass(src: &Plane, r: usize) -> Plane {
             0.0
         }
     };
-    let sum = Integral::new(w, h, fin);
-    let cnt = Integral::new(w, h, |i| if src.data[i].is_finite() { 1.0 } else { 0.0 });
+    // Sum and count of the finite samples.
+    let sums = Integral::of(w, h, |x, y| {
+        let i = y * w + x;
+        [fin(i), if src.data[i].is_finite() { 1.0 } else { 0.0 }]
+    });
     let mut out = Plane::filled(w, h, f32::NAN);
-    for y in 0..h {
-        for x in 0..w {
+    par_rows(threads, w, &mut out.data, &mut vec![(); w * h], |y, row, _| {
+        for (x, out) in row.iter_mut().enumerate() {
             let v = src.data[y * w + x];
-            let c = cnt.window(x, y, r);
-            if v.is_finite() && c > 0.0 {
-                out.data[y * w + x] = v - (sum.window(x, y, r) / c) as f32;
+            if v.is_finite() {
+                let [sum, c] = sums.sums(x, y, r);
+                if c > 0.0 {
+                    *out = v - (sum / c) as f32;
+                }
             }
         }
-    }
+    });
     out
 }
 
@@ -191,33 +206,161 @@ pub fn downsample2(src: &Plane) -> Plane {
     out
 }
 
-/// Summed-area table with a zero row and column in front: `(w + 1) * (h + 1)`.
-struct Integral {
+/// Calls `f` on `threads` groups of `items` side by side (group `g` holds items `g`,
+/// `g + threads`, ..., so that neighbouring items, which cost alike, spread over the
+/// threads); the calling thread runs the first group.
+fn in_parallel<T: Send>(threads: usize, items: impl IntoIterator<Item = T>, f: impl Fn(Vec<T>) + Sync) {
+    let threads = threads.max(1);
+    let mut groups: Vec<Vec<T>> = (0..threads).map(|_| Vec::new()).collect();
+    for (i, item) in items.into_iter().enumerate() {
+        groups[i % threads].push(item);
+    }
+    let mut groups = groups.into_iter().filter(|g| !g.is_empty());
+    let Some(first) = groups.next() else {
+        return;
+    };
+    let f = &f;
+    std::thread::scope(|s| {
+        for group in groups {
+            s.spawn(move || f(group));
+        }
+        f(first);
+    });
+}
+
+/// Rows of an image in bands of this many, for [`par_rows`].
+const BAND: usize = 8;
+
+/// Fills the rows (`w` wide) of `a` and `b` by `f(y, row_a, row_b)`, bands of rows side
+/// by side on `threads` threads.
+fn par_rows<A: Send, B: Send>(
+    threads: usize,
+    w: usize,
+    a: &mut [A],
+    b: &mut [B],
+    f: impl Fn(usize, &mut [A], &mut [B]) + Sync,
+) {
+    let bands = a.chunks_mut(BAND * w).zip(b.chunks_mut(BAND * w)).enumerate();
+    in_parallel(threads, bands, |bands| {
+        for (band, (a, b)) in bands {
+            for (row, (a, b)) in a.chunks_mut(w).zip(b.chunks_mut(w)).enumerate() {
+                f(band * BAND + row, a, b);
+            }
+        }
+    });
+}
+
+/// Summed-area table of `K` quantities at once, with a zero row and column in front:
+/// `(w + 1) * (h + 1)` cells of `K` sums each, interleaved so that a window's `K` sums are
+/// four reads.
+struct Integral<const K: usize = 1> {
     w: usize,
     h: usize,
+    /// Cell `c`'s sums at `s[c * K..(c + 1) * K]`.
     s: Vec<f64>,
 }
 
-impl Integral {
-    fn new(w: usize, h: usize, f: impl Fn(usize) -> f64) -> Self {
-        let mut s = vec![0.0; (w + 1) * (h + 1)];
+impl<const K: usize> Integral<K> {
+    /// The table of `f(x, y)`.
+    fn of(w: usize, h: usize, f: impl Fn(usize, usize) -> [f64; K]) -> Self {
+        let mut table = Integral {
+            w,
+            h,
+            s: recycled::zeroed((w + 1) * (h + 1) * K),
+        };
+        table.fill(f);
+        table
+    }
+
+    /// Recomputes the table in place from new values `f(x, y)`.
+    fn fill(&mut self, f: impl Fn(usize, usize) -> [f64; K]) {
+        let (w, h, w1) = (self.w, self.h, self.w + 1);
         for y in 0..h {
-            let mut row = 0.0;
+            let mut row = [0.0; K];
             for x in 0..w {
-                row += f(y * w + x);
-                s[(y + 1) * (w + 1) + x + 1] = s[y * (w + 1) + x + 1] + row;
+                let v = f(x, y);
+                let (above, cell) = ((y * w1 + x + 1) * K, ((y + 1) * w1 + x + 1) * K);
+                for k in 0..K {
+                    row[k] += v[k];
+                    self.s[cell + k] = self.s[above + k] + row[k];
+                }
             }
         }
-        Integral { w, h, s }
+    }
+
+    /// Sums over the window of radius `r` centred at `(x, y)`, clipped to the image.
+    #[inline]
+    fn sums(&self, x: usize, y: usize, r: usize) -> [f64; K] {
+        let (x0, y0) = (x.saturating_sub(r), y.saturating_sub(r));
+        let (x1, y1) = ((x + r + 1).min(self.w), (y + r + 1).min(self.h));
+        let w1 = self.w + 1;
+        let cell = |c: usize| -> &[f64; K] { self.s[c * K..(c + 1) * K].try_into().expect("K sums per cell") };
+        let (a, b, c, d) = (
+            cell(y1 * w1 + x1),
+            cell(y0 * w1 + x1),
+            cell(y1 * w1 + x0),
+            cell(y0 * w1 + x0),
+        );
+        std::array::from_fn(|k| a[k] - b[k] - c[k] + d[k])
+    }
+}
+
+impl<const K: usize> Drop for Integral<K> {
+    fn drop(&mut self) {
+        recycled::give_back(std::mem::take(&mut self.s));
+    }
+}
+
+/// Large `f64` buffers kept for reuse. The tables above take tens of megabytes per level
+/// and frame; allocated afresh, each page is faulted in and zeroed by the kernel again
+/// (about 40 ms per frame for the fit's table on the 2-core development VM), so dropped
+/// tables come back here and the next one of at most the same size reuses one.
+mod recycled {
+    use std::sync::Mutex;
+
+    /// At most this many buffers are kept (the smallest goes first).
+    const KEPT: usize = 24;
+    /// Smaller buffers are not worth keeping.
+    const MIN_LEN: usize = 1 << 16;
+
+    static POOL: Mutex<Vec<Vec<f64>>> = Mutex::new(Vec::new());
+
+    /// A buffer of `len` zeros: the smallest kept one that holds it, else a new one.
+    pub(super) fn zeroed(len: usize) -> Vec<f64> {
+        let mut v = {
+            let mut pool = POOL.lock().unwrap_or_else(|e| e.into_inner());
+            let best = (0..pool.len())
+                .filter(|&i| pool[i].capacity() >= len)
+                .min_by_key(|&i| pool[i].capacity());
+            best.map(|i| pool.swap_remove(i)).unwrap_or_default()
+        };
+        v.clear();
+        v.resize(len, 0.0);
+        v
+    }
+
+    pub(super) fn give_back(v: Vec<f64>) {
+        if v.capacity() < MIN_LEN {
+            return;
+        }
+        let mut pool = POOL.lock().unwrap_or_else(|e| e.into_inner());
+        pool.push(v);
+        if pool.len() > KEPT {
+            let smallest = (0..pool.len()).min_by_key(|&i| pool[i].capacity()).expect("not empty");
+            pool.swap_remove(smallest);
+        }
+    }
+}
+
+impl Integral<1> {
+    fn new(w: usize, h: usize, f: impl Fn(usize) -> f64) -> Self {
+        Integral::of(w, h, |x, y| [f(y * w + x)])
     }
 
     /// Sum over the window of radius `r` centred at `(x, y)`, clipped to the image.
     #[inline]
     fn window(&self, x: usize, y: usize, r: usize) -> f64 {
-        let (x0, y0) = (x.saturating_sub(r), y.saturating_sub(r));
-        let (x1, y1) = ((x + r + 1).min(self.w), (y + r + 1).min(self.h));
-        let w1 = self.w + 1;
-        self.s[y1 * w1 + x1] - self.s[y0 * w1 + x1] - self.s[y1 * w1 + x0] + self.s[y0 * w1 + x0]
+        self.sums(x, y, r)[0]
     }
 }
 
@@ -227,40 +370,50 @@ fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: 
     let n = w * h;
     // VIS warped by the prior.
     let mut warped = vec![f32::NAN; n];
-    for y in 0..h {
-        for x in 0..w {
+    par_rows(p.threads, w, &mut warped, &mut vec![(); n], |y, row, _| {
+        for (x, v) in row.iter_mut().enumerate() {
             let d = prior.data[y * w + x];
             if d.is_finite() {
-                warped[y * w + x] = sample_bilinear(&vis.data, w, h, x as f64 + d as f64, y as f64).unwrap_or(f32::NAN);
+                *v = sample_bilinear(&vis.data, w, h, x as f64 + d as f64, y as f64).unwrap_or(f32::NAN);
             }
         }
-    }
+    });
     let r = p.window_radius;
     let full = ((2 * r + 1) * (2 * r + 1)) as f64;
     let fin = |v: f32| if v.is_finite() { v as f64 } else { 0.0 };
     let bad = |v: f32| if v.is_finite() { 0.0 } else { 1.0 };
-    let n_sum = Integral::new(w, h, |i| fin(nir.data[i]));
-    let n_sq = Integral::new(w, h, |i| fin(nir.data[i]).powi(2));
-    let n_bad = Integral::new(w, h, |i| bad(nir.data[i]));
-    let w_sum = Integral::new(w, h, |i| fin(warped[i]));
-    let w_sq = Integral::new(w, h, |i| fin(warped[i]).powi(2));
-    let w_bad = Integral::new(w, h, |i| bad(warped[i]));
+    // Each window's sum, sum of squares and count of unknown samples, for both images.
+    let stats = |img: &[f32]| {
+        Integral::of(w, h, |x, y| {
+            let v = img[y * w + x];
+            [fin(v), fin(v).powi(2), bad(v)]
+        })
+    };
+    let (n_stats, w_stats) = (stats(&nir.data), stats(&warped));
+    // Each window's sum and sum of squared deviations (for the ZNCC of every offset below)
+    // and, where the window is complete, its standard deviation (for the texture gate).
+    let moments = |stats: &Integral<3>| -> (Vec<(f64, f64)>, Vec<f32>) {
+        let mut m = vec![(0.0, 0.0); n];
+        let mut sd = vec![f32::NAN; n];
+        par_rows(p.threads, w, &mut m, &mut sd, |y, m, sd| {
+            if y < r || y + r >= h {
+                return;
+            }
+            for x in r..w.saturating_sub(r) {
+                let [s, sq, unknown] = stats.sums(x, y, r);
+                let dev = sq - s * s / full;
+                m[x] = (s, dev);
+                if unknown == 0.0 {
+                    sd[x] = (dev.max(0.0) / full).sqrt() as f32;
+                }
+            }
+        });
+        (m, sd)
+    };
     // Texture gate: a window counts only if both images vary well above the noise floor
     // there. Demosaicked noise is spatially correlated, so noise alone can reach a high
     // |ZNCC|; the floor is the 10th percentile of the local standard deviation (uniform
     // areas), capped at the median so at least half of a well-textured image passes.
-    let local_sd = |sum: &Integral, sq: &Integral, bad: &Integral| -> Vec<f32> {
-        let mut sd = vec![f32::NAN; n];
-        for y in r..h.saturating_sub(r) {
-            for x in r..w.saturating_sub(r) {
-                if bad.window(x, y, r) == 0.0 {
-                    let s = sum.window(x, y, r);
-                    sd[y * w + x] = ((sq.window(x, y, r) - s * s / full).max(0.0) / full).sqrt() as f32;
-                }
-            }
-        }
-        sd
-    };
     let gate = |sd: &[f32]| -> f32 {
         let mut v: Vec<f32> = sd.iter().cloned().filter(|v| v.is_finite()).collect();
         if v.is_empty() {
@@ -272,58 +425,48 @@ fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: 
         let p10 = *v[..=k50].select_nth_unstable_by(k10, f32::total_cmp).1;
         (p.texture_factor * p10).min(median)
     };
-    let n_sd = local_sd(&n_sum, &n_sq, &n_bad);
-    let w_sd = local_sd(&w_sum, &w_sq, &w_bad);
+    let ((n_mom, n_sd), (w_mom, w_sd)) = (moments(&n_stats), moments(&w_stats));
     let (n_gate, w_gate) = (gate(&n_sd), gate(&w_sd));
     let (o_min, o_max) = offsets;
     let count = (o_max - o_min + 1) as usize;
     // zncc[o][pixel]
     let mut zncc = vec![f32::NAN; count * n];
-    let mut products = vec![0.0f64; n];
-    // Each window's sum and sum of squared deviations, once for every offset below.
-    let moments = |sum: &Integral, sq: &Integral| -> Vec<(f64, f64)> {
-        let mut m = vec![(0.0, 0.0); n];
-        for y in r..h.saturating_sub(r) {
-            for x in r..w.saturating_sub(r) {
-                let s = sum.window(x, y, r);
-                m[y * w + x] = (s, sq.window(x, y, r) - s * s / full);
-            }
-        }
-        m
-    };
-    let (n_mom, w_mom) = (moments(&n_sum, &n_sq), moments(&w_sum, &w_sq));
-    for (k, o) in (o_min..=o_max).enumerate() {
-        for y in 0..h {
-            let row = y * w;
-            for x in 0..w {
+    // 1 / sqrt of the squared deviations: the ZNCC's normalisation, once per window.
+    let inv_sqrt = |m: &[(f64, f64)]| -> Vec<f64> { m.iter().map(|&(_, v)| 1.0 / v.sqrt()).collect() };
+    let (n_inv, w_inv) = (inv_sqrt(&n_mom), inv_sqrt(&w_mom));
+    // The offsets side by side, each thread with one table of products, refilled for each
+    // of its offsets.
+    in_parallel(p.threads, (o_min..=o_max).zip(zncc.chunks_mut(n)), |offsets| {
+        let mut prod = Integral::new(w, h, |_| 0.0);
+        for (o, zncc) in offsets {
+            prod.fill(|x, y| {
                 let xs = x as i64 + o as i64;
-                products[row + x] = if xs < 0 || xs >= w as i64 {
-                    0.0
+                if xs < 0 || xs >= w as i64 {
+                    [0.0]
                 } else {
-                    fin(nir.data[row + x]) * fin(warped[row + xs as usize])
-                };
+                    [fin(nir.data[y * w + x]) * fin(warped[y * w + xs as usize])]
+                }
+            });
+            for y in r..h.saturating_sub(r) {
+                for x in r..w.saturating_sub(r) {
+                    let xs = x as i64 + o as i64;
+                    if xs < r as i64 || xs + r as i64 >= w as i64 {
+                        continue;
+                    }
+                    let xs = xs as usize;
+                    if !(n_sd[y * w + x] >= n_gate && w_sd[y * w + xs] >= w_gate) {
+                        continue;
+                    }
+                    let ((sn, vn), (sw, vw)) = (n_mom[y * w + x], w_mom[y * w + xs]);
+                    if vn <= 1e-12 * full || vw <= 1e-12 * full {
+                        continue;
+                    }
+                    let cov = prod.window(x, y, r) - sn * sw / full;
+                    zncc[y * w + x] = (cov * (n_inv[y * w + x] * w_inv[y * w + xs])) as f32;
+                }
             }
         }
-        let prod = Integral::new(w, h, |i| products[i]);
-        for y in r..h.saturating_sub(r) {
-            for x in r..w.saturating_sub(r) {
-                let xs = x as i64 + o as i64;
-                if xs < r as i64 || xs + r as i64 >= w as i64 {
-                    continue;
-                }
-                let xs = xs as usize;
-                if !(n_sd[y * w + x] >= n_gate && w_sd[y * w + xs] >= w_gate) {
-                    continue;
-                }
-                let ((sn, vn), (sw, vw)) = (n_mom[y * w + x], w_mom[y * w + xs]);
-                if vn <= 1e-12 * full || vw <= 1e-12 * full {
-                    continue;
-                }
-                let cov = prod.window(x, y, r) - sn * sw / full;
-                zncc[k * n + y * w + x] = (cov / (vn * vw).sqrt()) as f32;
-            }
-        }
-    }
+    });
     // Horizontal-gradient energy of the reference image: a window's x-shift information
     // sits where its gradients are, so a match counts in proportion to how much of its
     // window's gradient energy lies at its centre (pixels beside an edge, whose window
@@ -339,59 +482,61 @@ fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: 
     let g_int = Integral::new(w, h, gx2);
     let mut disp = Plane::filled(w, h, f32::NAN);
     let mut conf = Plane::new(w, h);
-    for i in 0..n {
-        let prior_d = prior.data[i];
-        if !prior_d.is_finite() {
-            continue;
-        }
-        // Every candidate must have been scored: near the borders the true match may be
-        // among the unscored ones, and the best of the rest would be a false match.
-        if (0..count).any(|k| !zncc[k * n + i].is_finite()) {
-            continue;
-        }
-        let mut k = 0;
-        for j in 1..count {
-            if zncc[j * n + i].abs() > zncc[k * n + i].abs() {
-                k = j;
+    par_rows(p.threads, w, &mut disp.data, &mut conf.data, |y, disp, conf| {
+        for x in 0..w {
+            let i = y * w + x;
+            let prior_d = prior.data[i];
+            if !prior_d.is_finite() {
+                continue;
             }
+            // Every candidate must have been scored: near the borders the true match may be
+            // among the unscored ones, and the best of the rest would be a false match.
+            if (0..count).any(|k| !zncc[k * n + i].is_finite()) {
+                continue;
+            }
+            let mut k = 0;
+            for j in 1..count {
+                if zncc[j * n + i].abs() > zncc[k * n + i].abs() {
+                    k = j;
+                }
+            }
+            let s = zncc[k * n + i].abs();
+            if s < p.min_similarity || k == 0 || k == count - 1 {
+                continue; // weak, or the optimum may lie outside the searched range
+            }
+            // Unique: no other local peak (two or more candidates away) nearly as good.
+            let rival = (0..count)
+                .filter(|&j| j + 1 < k || j > k + 1)
+                .map(|j| zncc[j * n + i].abs())
+                .fold(0.0f32, f32::max);
+            if rival > s - p.uniqueness_margin {
+                continue;
+            }
+            let sign = zncc[k * n + i].signum();
+            let (a, b, c) = (zncc[(k - 1) * n + i] * sign, s, zncc[(k + 1) * n + i] * sign);
+            if !(a.is_finite() && c.is_finite()) {
+                continue;
+            }
+            let curv = a - 2.0 * b + c;
+            if curv >= -1e-6 {
+                continue;
+            }
+            let delta = (0.5 * (a - c) / curv).clamp(-0.5, 0.5);
+            disp[x] = prior_d + (o_min + k as i32) as f32 + delta;
+            let q = ((s - p.min_similarity) / (1.0 - p.min_similarity)).clamp(0.0, 1.0);
+            let total = g_int.window(x, y, r);
+            let centre = g_int.window(x, y, 1) * full / 9.0;
+            let centred = if total > 0.0 {
+                (centre / total).min(1.0) as f32
+            } else {
+                0.0
+            };
+            // Peak sharpness: a smooth ramp correlates well at every shift, so only a curved
+            // peak localises the match.
+            let sharp = -curv / (-curv + p.peak_curvature);
+            conf[x] = q * q * centred * centred * sharp;
         }
-        let s = zncc[k * n + i].abs();
-        if s < p.min_similarity || k == 0 || k == count - 1 {
-            continue; // weak, or the optimum may lie outside the searched range
-        }
-        // Unique: no other local peak (two or more candidates away) nearly as good.
-        let rival = (0..count)
-            .filter(|&j| j + 1 < k || j > k + 1)
-            .map(|j| zncc[j * n + i].abs())
-            .fold(0.0f32, f32::max);
-        if rival > s - p.uniqueness_margin {
-            continue;
-        }
-        let sign = zncc[k * n + i].signum();
-        let (a, b, c) = (zncc[(k - 1) * n + i] * sign, s, zncc[(k + 1) * n + i] * sign);
-        if !(a.is_finite() && c.is_finite()) {
-            continue;
-        }
-        let curv = a - 2.0 * b + c;
-        if curv >= -1e-6 {
-            continue;
-        }
-        let delta = (0.5 * (a - c) / curv).clamp(-0.5, 0.5);
-        disp.data[i] = prior_d + (o_min + k as i32) as f32 + delta;
-        let q = ((s - p.min_similarity) / (1.0 - p.min_similarity)).clamp(0.0, 1.0);
-        let (x, y) = (i % w, i / w);
-        let total = g_int.window(x, y, r);
-        let centre = g_int.window(x, y, 1) * full / 9.0;
-        let centred = if total > 0.0 {
-            (centre / total).min(1.0) as f32
-        } else {
-            0.0
-        };
-        // Peak sharpness: a smooth ramp correlates well at every shift, so only a curved
-        // peak localises the match.
-        let sharp = -curv / (-curv + p.peak_curvature);
-        conf.data[i] = q * q * centred * centred * sharp;
-    }
+    });
     (disp, conf)
 }
 
@@ -411,81 +556,103 @@ fn fit_level(disp: &Plane, conf: &Plane, prior: &Plane, range: (f32, f32), p: &D
         .collect();
     let mut fit = Plane::filled(w, h, f32::NAN);
     let mut support = Plane::new(w, h);
-    for pass in 0..2 {
-        let d = |i: usize| {
-            if disp.data[i].is_finite() {
-                disp.data[i] as f64
-            } else {
-                0.0
-            }
+    // Weighted moments of position and disparity: w, wx, wy, wxx, wxy, wyy, wd, wxd, wyd.
+    let moments = |weights: &[f64], x: usize, y: usize| {
+        let i = y * w + x;
+        let d = if disp.data[i].is_finite() {
+            disp.data[i] as f64
+        } else {
+            0.0
         };
-        let xs = |i: usize| (i % w) as f64;
-        let ys = |i: usize| (i / w) as f64;
-        let wt = &weights;
-        let s_w = Integral::new(w, h, |i| wt[i]);
-        let s_x = Integral::new(w, h, |i| wt[i] * xs(i));
-        let s_y = Integral::new(w, h, |i| wt[i] * ys(i));
-        let s_xx = Integral::new(w, h, |i| wt[i] * xs(i) * xs(i));
-        let s_xy = Integral::new(w, h, |i| wt[i] * xs(i) * ys(i));
-        let s_yy = Integral::new(w, h, |i| wt[i] * ys(i) * ys(i));
-        let s_d = Integral::new(w, h, |i| wt[i] * d(i));
-        let s_xd = Integral::new(w, h, |i| wt[i] * xs(i) * d(i));
-        let s_yd = Integral::new(w, h, |i| wt[i] * ys(i) * d(i));
-        for y in 0..h {
-            for x in 0..w {
-                let i = y * w + x;
-                fit.data[i] = prior.data[i];
-                support.data[i] = 0.0;
-                let mut fallback: Option<f64> = None;
-                for &r in &p.fit_radii {
-                    let sw = s_w.window(x, y, r);
-                    if sw < p.min_support {
+        let (wi, x, y) = (weights[i], x as f64, y as f64);
+        [
+            wi,
+            wi * x,
+            wi * y,
+            wi * x * x,
+            wi * x * y,
+            wi * y * y,
+            wi * d,
+            wi * x * d,
+            wi * y * d,
+        ]
+    };
+    let mut sums = Integral::of(w, h, |x, y| moments(&weights, x, y));
+    for pass in 0..2 {
+        if pass > 0 {
+            sums.fill(|x, y| moments(&weights, x, y));
+        }
+        // Rows side by side.
+        let (sums, wt) = (&sums, &weights);
+        par_rows(
+            p.threads,
+            w,
+            &mut fit.data,
+            &mut support.data,
+            |y, fit_row, support_row| {
+                for x in 0..w {
+                    let i = y * w + x;
+                    fit_row[x] = prior.data[i];
+                    support_row[x] = 0.0;
+                    // The first pass's fit only serves to reject the matches far from it.
+                    if pass == 0 && wt[i] <= 0.0 {
                         continue;
                     }
-                    let (cx, cy) = (x as f64, y as f64);
-                    // Weighted sums with coordinates relative to the window centre.
-                    let sx = s_x.window(x, y, r) - cx * sw;
-                    let sy = s_y.window(x, y, r) - cy * sw;
-                    let sxx = s_xx.window(x, y, r) - 2.0 * cx * s_x.window(x, y, r) + cx * cx * sw;
-                    let syy = s_yy.window(x, y, r) - 2.0 * cy * s_y.window(x, y, r) + cy * cy * sw;
-                    let sxy = s_xy.window(x, y, r) - cx * s_y.window(x, y, r) - cy * s_x.window(x, y, r) + cx * cy * sw;
-                    let sd = s_d.window(x, y, r);
-                    let sxd = s_xd.window(x, y, r) - cx * sd;
-                    let syd = s_yd.window(x, y, r) - cy * sd;
-                    // Spread of the matches: the smaller eigenvalue of their position covariance.
-                    let (mx, my) = (sx / sw, sy / sw);
-                    let (vxx, vyy, vxy) = (sxx / sw - mx * mx, syy / sw - my * my, sxy / sw - mx * my);
-                    let half_tr = 0.5 * (vxx + vyy);
-                    let lmin = half_tr - (0.25 * (vxx - vyy).powi(2) + vxy * vxy).sqrt();
-                    if lmin >= (r * r) as f64 / 16.0 {
-                        let m = nalgebra::Matrix3::new(sw, sx, sy, sx, sxx, sxy, sy, sxy, syy);
-                        let rhs = nalgebra::Vector3::new(sd, sxd, syd);
-                        if let Some(v) = m.lu().solve(&rhs) {
-                            if v[0].is_finite() {
-                                fit.data[i] = v[0] as f32;
-                                support.data[i] = sw as f32;
+                    let mut fallback: Option<f64> = None;
+                    for &r in &p.fit_radii {
+                        let [sw, s_x, s_y, s_xx, s_xy, s_yy, sd, s_xd, s_yd] = sums.sums(x, y, r);
+                        if sw < p.min_support {
+                            continue;
+                        }
+                        let (cx, cy) = (x as f64, y as f64);
+                        // Weighted sums with coordinates relative to the window centre.
+                        let sx = s_x - cx * sw;
+                        let sy = s_y - cy * sw;
+                        let sxx = s_xx - 2.0 * cx * s_x + cx * cx * sw;
+                        let syy = s_yy - 2.0 * cy * s_y + cy * cy * sw;
+                        let sxy = s_xy - cx * s_y - cy * s_x + cx * cy * sw;
+                        let sxd = s_xd - cx * sd;
+                        let syd = s_yd - cy * sd;
+                        // Spread of the matches: the smaller eigenvalue of their position covariance.
+                        let (mx, my) = (sx / sw, sy / sw);
+                        let (vxx, vyy, vxy) = (sxx / sw - mx * mx, syy / sw - my * my, sxy / sw - mx * my);
+                        let half_tr = 0.5 * (vxx + vyy);
+                        let lmin = half_tr - (0.25 * (vxx - vyy).powi(2) + vxy * vxy).sqrt();
+                        if lmin >= (r * r) as f64 / 16.0 {
+                            // The affine least-squares fit d = a + b x + c y about the matches'
+                            // centroid: (b, c) from their covariances (a 2x2 system whose
+                            // determinant is at least lmin^2 > 0), a at the window centre.
+                            let md = sd / sw;
+                            let (vxd, vyd) = (sxd / sw - mx * md, syd / sw - my * md);
+                            let det = vxx * vyy - vxy * vxy;
+                            let b = (vxd * vyy - vxy * vyd) / det;
+                            let c = (vxx * vyd - vxy * vxd) / det;
+                            let a = md - b * mx - c * my;
+                            if a.is_finite() {
+                                fit_row[x] = a as f32;
+                                support_row[x] = sw as f32;
                                 fallback = None;
                                 break;
                             }
                         }
-                    }
-                    if fallback.is_none() {
-                        // Matches only on one side or in a strip: keep the prior's slant and
-                        // take the offset from the matches.
-                        let (bp, cp) = prior_slope(prior, x, y);
-                        let a = (sd - bp * sx - cp * sy) / sw;
-                        if a.is_finite() {
-                            fallback = Some(a);
-                            // Negative: extrapolated from matches on one side only.
-                            support.data[i] = -(sw as f32);
+                        if fallback.is_none() {
+                            // Matches only on one side or in a strip: keep the prior's slant and
+                            // take the offset from the matches.
+                            let (bp, cp) = prior_slope(prior, x, y);
+                            let a = (sd - bp * sx - cp * sy) / sw;
+                            if a.is_finite() {
+                                fallback = Some(a);
+                                // Negative: extrapolated from matches on one side only.
+                                support_row[x] = -(sw as f32);
+                            }
                         }
                     }
+                    if let Some(a) = fallback {
+                        fit_row[x] = a as f32;
+                    }
                 }
-                if let Some(a) = fallback {
-                    fit.data[i] = a as f32;
-                }
-            }
-        }
+            },
+        );
         // No estimate may leave the searched disparity interval (extrapolation at borders).
         for v in &mut fit.data {
             if v.is_finite() {
@@ -641,7 +808,7 @@ pub fn disparity_coarse_to_fine(nir: &Plane, vis: &Plane, p: &DisparityParams) -
     // variations (shading of chromophores, oxygenation) but share edges and vessels.
     if p.highpass_radius > 0 {
         for img in pyr_n.iter_mut().chain(pyr_v.iter_mut()) {
-            *img = highpass(img, p.highpass_radius);
+            *img = highpass_rows(img, p.highpass_radius, p.threads);
         }
     }
     let top = p.coarsest_level;
@@ -734,18 +901,18 @@ pub fn refine_disparity(
         v = downsample2(&v);
     }
     if p.highpass_radius > 0 {
-        n = highpass(&n, p.highpass_radius);
-        v = highpass(&v, p.highpass_radius);
+        n = highpass_rows(&n, p.highpass_radius, p.threads);
+        v = highpass_rows(&v, p.highpass_radius, p.threads);
     }
     let s = (1usize << p.finest_level) as f64;
     let (w, h) = (n.width, n.height);
     let mut start = Plane::new(w, h);
-    for y in 0..h {
-        for x in 0..w {
+    par_rows(p.threads, w, &mut start.data, &mut vec![(); w * h], |y, row, _| {
+        for (x, v) in row.iter_mut().enumerate() {
             let (xf, yf) = ((x as f64 + 0.5) * s - 0.5, (y as f64 + 0.5) * s - 0.5);
-            start.data[y * w + x] = prior.at(xf, yf) / s as f32;
+            *v = prior.at(xf, yf) / s as f32;
         }
-    }
+    });
     let range = ((p.min_disparity / s) as f32, (p.max_disparity / s) as f32);
     let (mut est, mut support, d, c) = search_residual(&n, &v, start.clone(), p.finest_passes, range, p);
     // Extrapolation from matches on one side (negative support) carries the slope's error
@@ -832,6 +999,17 @@ mod tests {
             ..Default::default()
         };
         let f = disparity_coarse_to_fine(&nir, &vis, &p);
+        assert_same_field(
+            &f,
+            &disparity_coarse_to_fine(
+                &nir,
+                &vis,
+                &DisparityParams {
+                    threads: 2,
+                    ..p.clone()
+                },
+            ),
+        );
         let mut err = Vec::new();
         for y in (20..h - 20).step_by(7) {
             for x in (20..w - 140).step_by(7) {
@@ -843,6 +1021,25 @@ mod tests {
         let median = err[err.len() / 2];
         let p95 = err[err.len() * 95 / 100];
         assert!(median < 0.15 && p95 < 0.5, "median {median:.3} px, p95 {p95:.3} px");
+    }
+
+    /// Every plane of the two fields equal bit for bit (NaN where NaN).
+    fn assert_same_field(a: &DisparityField, b: &DisparityField) {
+        assert_eq!(a.level, b.level);
+        for (name, pa, pb) in [
+            ("disparity", &a.disparity, &b.disparity),
+            ("support", &a.support, &b.support),
+            ("matches", &a.matches, &b.matches),
+            ("confidence", &a.confidence, &b.confidence),
+        ] {
+            let differ = pa
+                .data
+                .iter()
+                .zip(&pb.data)
+                .filter(|(x, y)| x.to_bits() != y.to_bits())
+                .count();
+            assert_eq!(differ, 0, "{name}: {differ} values differ");
+        }
     }
 
     #[test]
@@ -889,6 +1086,17 @@ mod tests {
         }
         .refinement();
         let f = refine_disparity(&nir, &vis, &prior, &p);
+        // Threads share out offsets and rows; the result is the same to the bit.
+        let f3 = refine_disparity(
+            &nir,
+            &vis,
+            &prior,
+            &DisparityParams {
+                threads: 3,
+                ..p.clone()
+            },
+        );
+        assert_same_field(&f, &f3);
         let (mut before, mut after) = (Vec::new(), Vec::new());
         for y in (16..h - 16).step_by(5) {
             for x in (16..280).step_by(5) {

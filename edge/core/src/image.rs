@@ -44,8 +44,9 @@ pub fn sample_bilinear(data: &[f32], width: usize, height: usize, x: f64, y: f64
     if !(x >= 0.0 && y >= 0.0 && x <= (width - 1) as f64 && y <= (height - 1) as f64) {
         return None;
     }
-    let x0 = (x.floor() as usize).min(width.saturating_sub(2));
-    let y0 = (y.floor() as usize).min(height.saturating_sub(2));
+    // x, y >= 0 here, so truncation is the floor (and, without SSE4.1, no libm call).
+    let x0 = (x as usize).min(width.saturating_sub(2));
+    let y0 = (y as usize).min(height.saturating_sub(2));
     let (fx, fy) = ((x - x0 as f64) as f32, (y - y0 as f64) as f32);
     let x1 = (x0 + 1).min(width - 1);
     let y1 = (y0 + 1).min(height - 1);
