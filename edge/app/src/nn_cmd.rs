@@ -403,6 +403,8 @@ pub fn classic_middlebury(left: &Plane, right: &Plane, max_disp: f64) -> Plane {
         max_disparity: 0.0,
         coarsest_level: levels,
         finest_level: 0,
+        // One direction at a time here: all the cores.
+        threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
         ..DisparityParams::default()
     };
     let field = specfuse_core::disparity::disparity_coarse_to_fine(left, right, &p);

@@ -97,6 +97,8 @@ pub struct DisparityNet {
     out_full: Vec<f32>,
     out_low: Vec<f32>,
     refine: bool,
+    /// Threads of the refinement: the session's intra-op threads.
+    threads: usize,
 }
 
 impl std::fmt::Debug for DisparityNet {
@@ -105,6 +107,7 @@ impl std::fmt::Debug for DisparityNet {
             .field("kind", &self.kind)
             .field("model", &self.model)
             .field("refine", &self.refine)
+            .field("threads", &self.threads)
             .finish()
     }
 }
@@ -143,6 +146,7 @@ impl DisparityNet {
             out_full: Vec::new(),
             out_low: Vec::new(),
             refine: false,
+            threads: rt.intra_threads(),
         })
     }
 
@@ -152,7 +156,8 @@ impl DisparityNet {
 
     /// Whether the network's output is refined by the classic search's finest level
     /// ([`specfuse_core::disparity::refine_disparity`], [`DisparityParams::refinement`]):
-    /// sub-pixel matches replace the network's value where the views have texture.
+    /// sub-pixel matches replace the network's value where the views have texture. The
+    /// refinement runs on as many threads as the network's session.
     pub fn with_refinement(mut self, on: bool) -> Self {
         self.refine = on;
         self
@@ -258,6 +263,7 @@ impl DisparityNet {
             min_disparity: lo,
             max_disparity: hi,
             finest_level: 0,
+            threads: self.threads,
             ..DisparityParams::default()
         }
         .refinement();
@@ -547,6 +553,7 @@ impl DisparityMethod for NetDisparity {
         }
         let params = DisparityParams {
             finest_level: field.level,
+            threads: self.net.threads,
             ..params.clone()
         }
         .refinement();
