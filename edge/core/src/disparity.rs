@@ -166,7 +166,7 @@ fn highpass_rows(src: &Plane, r: usize, threads: usize) -> Plane {
         [fin(i), if src.data[i].is_finite() { 1.0 } else { 0.0 }]
     });
     let mut out = Plane::filled(w, h, f32::NAN);
-    par_rows(threads, w, &mut out.data, &mut vec![(); w * h], |y, row, _| {
+    par_rows1(threads, w, &mut out.data, |y, row| {
         for (x, out) in row.iter_mut().enumerate() {
             let v = src.data[y * w + x];
             if v.is_finite() {
@@ -250,6 +250,12 @@ fn par_rows<A: Send, B: Send>(
     });
 }
 
+/// [`par_rows`] for one output.
+fn par_rows1<A: Send>(threads: usize, w: usize, a: &mut [A], f: impl Fn(usize, &mut [A]) + Sync) {
+    let mut none = vec![(); a.len()];
+    par_rows(threads, w, a, &mut none, |y, a, _| f(y, a));
+}
+
 /// Summed-area table of `K` quantities at once, with a zero row and column in front:
 /// `(w + 1) * (h + 1)` cells of `K` sums each, interleaved so that a window's `K` sums are
 /// four reads.
@@ -263,13 +269,18 @@ struct Integral<const K: usize = 1> {
 impl<const K: usize> Integral<K> {
     /// The table of `f(x, y)`.
     fn of(w: usize, h: usize, f: impl Fn(usize, usize) -> [f64; K]) -> Self {
-        let mut table = Integral {
+        let mut table = Self::zeros(w, h);
+        table.fill(f);
+        table
+    }
+
+    /// The table of zeros, to [`Self::fill`].
+    fn zeros(w: usize, h: usize) -> Self {
+        Integral {
             w,
             h,
             s: recycled::zeroed((w + 1) * (h + 1) * K),
-        };
-        table.fill(f);
-        table
+        }
     }
 
     /// Recomputes the table in place from new values `f(x, y)`.
@@ -318,8 +329,11 @@ impl<const K: usize> Drop for Integral<K> {
 mod recycled {
     use std::sync::Mutex;
 
-    /// At most this many buffers are kept (the smallest goes first).
+    /// At most this many buffers and this many values (512 MiB) are kept; the smallest go
+    /// first. (A search or refinement at 544x1024 holds a few tables at once, the
+    /// largest 40 MB.)
     const KEPT: usize = 24;
+    const KEPT_LEN: usize = 1 << 26;
     /// Smaller buffers are not worth keeping.
     const MIN_LEN: usize = 1 << 16;
 
@@ -345,9 +359,29 @@ mod recycled {
         }
         let mut pool = POOL.lock().unwrap_or_else(|e| e.into_inner());
         pool.push(v);
-        if pool.len() > KEPT {
+        while pool.len() > KEPT || pool.iter().map(Vec::capacity).sum::<usize>() > KEPT_LEN {
             let smallest = (0..pool.len()).min_by_key(|&i| pool[i].capacity()).expect("not empty");
             pool.swap_remove(smallest);
+        }
+    }
+
+    #[cfg(test)]
+    mod tests {
+        #[test]
+        fn a_reused_buffer_comes_back_zeroed_and_the_pool_stays_bounded() {
+            let mut v = super::zeroed(super::MIN_LEN * 2);
+            v.iter_mut().for_each(|x| *x = 7.0);
+            super::give_back(v);
+            // Other tests share the pool: whichever buffer comes back, it holds zeros only.
+            let w = super::zeroed(super::MIN_LEN);
+            assert_eq!(w.len(), super::MIN_LEN);
+            assert!(w.iter().all(|&x| x == 0.0));
+            for _ in 0..2 * super::KEPT {
+                super::give_back(vec![1.0; super::MIN_LEN]);
+            }
+            let pool = super::POOL.lock().unwrap();
+            assert!(pool.len() <= super::KEPT);
+            assert!(pool.iter().map(Vec::capacity).sum::<usize>() <= super::KEPT_LEN);
         }
     }
 }
@@ -370,7 +404,7 @@ fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: 
     let n = w * h;
     // VIS warped by the prior.
     let mut warped = vec![f32::NAN; n];
-    par_rows(p.threads, w, &mut warped, &mut vec![(); n], |y, row, _| {
+    par_rows1(p.threads, w, &mut warped, |y, row| {
         for (x, v) in row.iter_mut().enumerate() {
             let d = prior.data[y * w + x];
             if d.is_finite() {
@@ -437,7 +471,7 @@ fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: 
     // The offsets side by side, each thread with one table of products, refilled for each
     // of its offsets.
     in_parallel(p.threads, (o_min..=o_max).zip(zncc.chunks_mut(n)), |offsets| {
-        let mut prod = Integral::new(w, h, |_| 0.0);
+        let mut prod = Integral::<1>::zeros(w, h);
         for (o, zncc) in offsets {
             prod.fill(|x, y| {
                 let xs = x as i64 + o as i64;
@@ -907,7 +941,7 @@ pub fn refine_disparity(
     let s = (1usize << p.finest_level) as f64;
     let (w, h) = (n.width, n.height);
     let mut start = Plane::new(w, h);
-    par_rows(p.threads, w, &mut start.data, &mut vec![(); w * h], |y, row, _| {
+    par_rows1(p.threads, w, &mut start.data, |y, row| {
         for (x, v) in row.iter_mut().enumerate() {
             let (xf, yf) = ((x as f64 + 0.5) * s - 0.5, (y as f64 + 0.5) * s - 0.5);
             *v = prior.at(xf, yf) / s as f32;
