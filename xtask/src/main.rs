@@ -454,6 +454,10 @@ const DATASETS: &[(&str, &str)] = &[
         "--kind demosaic --sensor nir --count 2000 --patch 65 --seed 22 --noise-scale 0",
     ),
     (
+        "demosaic_nir_n0b",
+        "--kind demosaic --sensor nir --count 2000 --patch 65 --seed 23 --noise-scale 0",
+    ),
+    (
         "stereo_s2",
         "--kind stereo --count 400 --size 256x320 --scale 2 --seed 1 --tone-curves",
     ),
@@ -479,7 +483,17 @@ fn train(args: &[String]) -> Result<()> {
     let stereo: &[&str] = &["stereo_s2_min", "stereo_s2"];
     let (sets, eval_only, minutes, seed): (&[&str], &[&str], f64, u32) = match model.as_str() {
         "demosaic_vis16" => (&["demosaic_vis", "demosaic_vis_n03", "demosaic_vis_n0"], &[], 12.0, 1),
-        "demosaic_nir25" => (&["demosaic_nir", "demosaic_nir_n03", "demosaic_nir_n0"], &[], 12.0, 2),
+        "demosaic_nir25" => (
+            &[
+                "demosaic_nir",
+                "demosaic_nir_n03",
+                "demosaic_nir_n0",
+                "demosaic_nir_n0b",
+            ],
+            &[],
+            30.0,
+            2,
+        ),
         "stereonet" => (stereo, &["stereo_s8"], 25.0, 3),
         "raft_gray" => (stereo, &["stereo_s8"], 6.0, 4),
         _ => bail!(usage),
