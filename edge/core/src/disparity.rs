@@ -182,28 +182,62 @@ fn highpass_rows(src: &Plane, r: usize, threads: usize) -> Plane {
 
 /// Halves an image with a 2x2 mean of the finite samples (NaN where none is finite).
 pub fn downsample2(src: &Plane) -> Plane {
-    let (w, h) = (src.width.div_ceil(2), src.height.div_ceil(2));
+    let (sw, sh) = (src.width, src.height);
+    let (w, h) = (sw.div_ceil(2), sh.div_ceil(2));
     let mut out = Plane::new(w, h);
-    for y in 0..h {
-        for x in 0..w {
-            let mut s = 0.0;
-            let mut n = 0;
-            for dy in 0..2 {
-                for dx in 0..2 {
-                    let (sx, sy) = (2 * x + dx, 2 * y + dy);
-                    if sx < src.width && sy < src.height {
-                        let v = src.at(sx, sy);
-                        if v.is_finite() {
-                            s += v;
-                            n += 1;
-                        }
-                    }
+    for (y, row) in out.data.chunks_exact_mut(w).enumerate() {
+        let top = &src.data[2 * y * sw..(2 * y + 1) * sw];
+        let bottom = (2 * y + 1 < sh).then(|| &src.data[(2 * y + 1) * sw..(2 * y + 2) * sw]);
+        for (x, out) in row.iter_mut().enumerate() {
+            // The four samples in row-major order (the sum's order fixes its rounding).
+            let (mut s, mut n) = (0.0f32, 0u32);
+            let mut add = |v: f32| {
+                if v.is_finite() {
+                    s += v;
+                    n += 1;
+                }
+            };
+            let right = 2 * x + 1 < sw;
+            add(top[2 * x]);
+            if right {
+                add(top[2 * x + 1]);
+            }
+            if let Some(bottom) = bottom {
+                add(bottom[2 * x]);
+                if right {
+                    add(bottom[2 * x + 1]);
                 }
             }
-            out.data[y * w + x] = if n > 0 { s / n as f32 } else { f32::NAN };
+            *out = if n > 0 { s / n as f32 } else { f32::NAN };
         }
     }
     out
+}
+
+/// The images one search matches: the 2x reductions ([`downsample2`]) of `img` at levels
+/// `finest..=coarsest`, each high-passed by `p.highpass_radius`; `[0]` is level `finest`.
+/// The finer levels are only reduced, never filtered or kept.
+fn matching_pyramid(img: &Plane, finest: usize, coarsest: usize, p: &DisparityParams) -> Vec<Plane> {
+    let matched = |src: &Plane| {
+        if p.highpass_radius > 0 {
+            highpass_rows(src, p.highpass_radius, p.threads)
+        } else {
+            src.clone()
+        }
+    };
+    let mut levels = Vec::with_capacity(coarsest.saturating_sub(finest) + 1);
+    if finest == 0 {
+        levels.push(matched(img));
+    }
+    let mut reduced: Option<Plane> = None;
+    for level in 1..=coarsest {
+        let next = downsample2(reduced.as_ref().unwrap_or(img));
+        if level >= finest {
+            levels.push(matched(&next));
+        }
+        reduced = Some(next);
+    }
+    levels
 }
 
 /// Calls `f` on `threads` groups of `items` side by side (group `g` holds items `g`,
@@ -832,46 +866,33 @@ pub fn left_right_consistent(left: &Plane, right: &Plane, max_diff: f32) -> Plan
 /// Computes the disparity field of a rectified pair (`nir` is the reference view).
 pub fn disparity_coarse_to_fine(nir: &Plane, vis: &Plane, p: &DisparityParams) -> DisparityField {
     assert_eq!((nir.width, nir.height), (vis.width, vis.height));
-    let mut pyr_n = vec![nir.clone()];
-    let mut pyr_v = vec![vis.clone()];
-    for _ in 0..p.coarsest_level {
-        pyr_n.push(downsample2(pyr_n.last().unwrap()));
-        pyr_v.push(downsample2(pyr_v.last().unwrap()));
-    }
     // Match local structure, not brightness: the two spectral ranges see different smooth
     // variations (shading of chromophores, oxygenation) but share edges and vessels.
-    if p.highpass_radius > 0 {
-        for img in pyr_n.iter_mut().chain(pyr_v.iter_mut()) {
-            *img = highpass_rows(img, p.highpass_radius, p.threads);
-        }
-    }
     let top = p.coarsest_level;
+    let finest = p.finest_level.min(top);
+    let pyr_n = matching_pyramid(nir, finest, top, p);
+    let pyr_v = matching_pyramid(vis, finest, top, p);
     let s = (1usize << top) as f64;
-    let (w, h) = (pyr_n[top].width, pyr_n[top].height);
+    let (w, h) = (pyr_n[top - finest].width, pyr_n[top - finest].height);
     let prior = Plane::new(w, h);
     let offsets = (
         (p.min_disparity / s).floor() as i32 - 1,
         (p.max_disparity / s).ceil() as i32 + 1,
     );
-    let (d, c) = match_level(&pyr_n[top], &pyr_v[top], &prior, offsets, p);
+    let (d, c) = match_level(&pyr_n[top - finest], &pyr_v[top - finest], &prior, offsets, p);
     let range_at = |level: usize| {
         let s = (1usize << level) as f64;
         ((p.min_disparity / s) as f32 - 2.0, (p.max_disparity / s) as f32 + 2.0)
     };
     let (mut est, mut support) = fit_level(&d, &c, &prior, range_at(top), p);
     let (mut last_d, mut last_c) = (d, c);
-    for level in (p.finest_level..top).rev() {
-        let (w, h) = (pyr_n[level].width, pyr_n[level].height);
-        let passes = if level == p.finest_level {
-            p.finest_passes.max(1)
-        } else {
-            1
-        };
-        let upsampled = upsample_disparity(&est, w, h);
-        (est, support, last_d, last_c) =
-            search_residual(&pyr_n[level], &pyr_v[level], upsampled, passes, range_at(level), p);
+    for level in (finest..top).rev() {
+        let (n, v) = (&pyr_n[level - finest], &pyr_v[level - finest]);
+        let passes = if level == finest { p.finest_passes.max(1) } else { 1 };
+        let upsampled = upsample_disparity(&est, n.width, n.height);
+        (est, support, last_d, last_c) = search_residual(n, v, upsampled, passes, range_at(level), p);
     }
-    scaled_field(p.finest_level, est, support, last_d, last_c)
+    scaled_field(finest, est, support, last_d, last_c)
 }
 
 /// `passes` rounds of the residual search (`+-search_radius` around `prior`, level
@@ -929,15 +950,9 @@ pub fn refine_disparity(
     p: &DisparityParams,
 ) -> DisparityField {
     assert_eq!((reference.width, reference.height), (other.width, other.height));
-    let (mut n, mut v) = (reference.clone(), other.clone());
-    for _ in 0..p.finest_level {
-        n = downsample2(&n);
-        v = downsample2(&v);
-    }
-    if p.highpass_radius > 0 {
-        n = highpass_rows(&n, p.highpass_radius, p.threads);
-        v = highpass_rows(&v, p.highpass_radius, p.threads);
-    }
+    let level = p.finest_level;
+    let n = matching_pyramid(reference, level, level, p).remove(0);
+    let v = matching_pyramid(other, level, level, p).remove(0);
     let s = (1usize << p.finest_level) as f64;
     let (w, h) = (n.width, n.height);
     let mut start = Plane::new(w, h);
