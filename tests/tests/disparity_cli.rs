@@ -24,7 +24,7 @@ fn venus() -> PathBuf {
 }
 
 /// The disparity map the CLI writes (+inf where invalid).
-fn disparity(method: &str, lr_check: Option<&str>, out: &Path) -> Vec<f32> {
+fn disparity(method: &str, lr_check: Option<&str>, extra: &[&str], out: &Path) -> Vec<f32> {
     let d = venus();
     let mut c = Command::new(bin("specfuse-edge"));
     c.args(["disparity", "--method", method, "--max-disp", "24", "--left"])
@@ -36,6 +36,7 @@ fn disparity(method: &str, lr_check: Option<&str>, out: &Path) -> Vec<f32> {
     if let Some(px) = lr_check {
         c.args(["--lr-check", px]);
     }
+    c.args(extra);
     let o = c.output().expect("run specfuse-edge disparity");
     assert!(
         o.status.success(),
@@ -48,13 +49,18 @@ fn disparity(method: &str, lr_check: Option<&str>, out: &Path) -> Vec<f32> {
     pfm.data
 }
 
-fn check_method(method: &str) {
+/// Venus's ground truth, None where unknown.
+fn venus_truth() -> Vec<Option<f32>> {
     let gt_pgm = read_pgm(&venus().join("disp2.pgm")).expect("venus ground truth");
-    let gt: Vec<Option<f32>> = gt_pgm.data.iter().map(|&v| (v > 0).then_some(v as f32 / 8.0)).collect();
+    gt_pgm.data.iter().map(|&v| (v > 0).then_some(v as f32 / 8.0)).collect()
+}
+
+fn check_method(method: &str) {
+    let gt = venus_truth();
     let work = bin_dir().join("disparity-cli");
     std::fs::create_dir_all(&work).unwrap();
-    let raw = disparity(method, None, &work.join(format!("{method}.pfm")));
-    let checked = disparity(method, Some("1"), &work.join(format!("{method}_lr.pfm")));
+    let raw = disparity(method, None, &[], &work.join(format!("{method}.pfm")));
+    let checked = disparity(method, Some("1"), &[], &work.join(format!("{method}_lr.pfm")));
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
     let (mut all, mut kept, mut removed) = (Vec::new(), Vec::new(), Vec::new());
     for ((&r, &c), g) in raw.iter().zip(&checked).zip(&gt) {
@@ -106,6 +112,39 @@ fn left_right_check_removes_the_wrong_pixels_of_stereonet() {
 #[test]
 fn left_right_check_removes_the_wrong_pixels_of_stereonet_refined() {
     check_method("stereonet-refined");
+}
+
+/// `--net-scale 2`: the networks (and the refinement) at 217x191, their map upsampled to
+/// the pair's 434x383 (the default, 1 up to 544x1024, keeps larger pairs within what the
+/// networks were trained and sized for). Against the ground truth, over every known pixel
+/// (all have a value): measured EPE 1.06 px for stereonet and 0.70 px refined (0.73 and
+/// 0.65 px at full size).
+#[test]
+fn the_networks_at_half_size_still_follow_the_ground_truth() {
+    let gt = venus_truth();
+    let work = bin_dir().join("disparity-cli");
+    std::fs::create_dir_all(&work).unwrap();
+    let epe = |method: &str| {
+        let d = disparity(
+            method,
+            None,
+            &["--net-scale", "2"],
+            &work.join(format!("{method}_half.pfm")),
+        );
+        let (mut sum, mut n) = (0.0, 0usize);
+        for (v, g) in d.iter().zip(&gt) {
+            if let Some(g) = g {
+                assert!(v.is_finite(), "{method} at 1/2: a known pixel without a value");
+                sum += (v - g).abs() as f64;
+                n += 1;
+            }
+        }
+        sum / n as f64
+    };
+    let (net, refined) = (epe("stereonet"), epe("stereonet-refined"));
+    println!("venus at 1/2: EPE stereonet {net:.3} px, stereonet-refined {refined:.3} px");
+    assert!(net < 1.5, "stereonet at 1/2: EPE {net}");
+    assert!(refined < 0.9 * net, "the refinement at 1/2: EPE {refined} vs {net}");
 }
 
 /// One row of `eval disparity`'s same-pixel table: EPE and bad-1 % of `method`.

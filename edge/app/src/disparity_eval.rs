@@ -369,9 +369,13 @@ pub fn run(a: &EvalDisparityArgs) -> Result<()> {
                         }
                         (_, check) => {
                             let net = &mut nets.iter_mut().find(|(k, _)| k == m).expect("loaded").1;
+                            // As the disparity command does by default (1 up to 544x1024).
+                            let scale = specfuse_nn::stereo::net_scale_for(p.left.width, p.left.height);
                             match check {
-                                None => net.disparity_middlebury(&p.left, &p.right, p.max_disp)?,
-                                Some(px) => net.disparity_middlebury_checked(&p.left, &p.right, p.max_disp, *px)?,
+                                None => net.disparity_middlebury(&p.left, &p.right, p.max_disp, scale)?,
+                                Some(px) => {
+                                    net.disparity_middlebury_checked(&p.left, &p.right, p.max_disp, *px, scale)?
+                                }
                             }
                         }
                     };

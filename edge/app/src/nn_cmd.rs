@@ -310,6 +310,11 @@ pub struct DisparityCmd {
     /// mismatches).
     #[arg(long, value_name = "PX")]
     pub lr_check: Option<f32>,
+    /// The networks (and the refinement) run at 1/N of the pair's size (a power of two)
+    /// and their map is upsampled to it. Default: the smallest N that leaves at most
+    /// 544x1024 pixels (1 up to that size).
+    #[arg(long, value_name = "N")]
+    pub net_scale: Option<usize>,
     #[command(flatten)]
     pub nn: NnArgs,
 }
@@ -352,17 +357,23 @@ impl DisparityCmd {
                 None => classic_middlebury(&left, &right, max_disp),
                 Some(px) => classic_middlebury_checked(&left, &right, max_disp, px),
             },
-            Some(kind) => {
+            Some(_) => {
+                let scale = self
+                    .net_scale
+                    .unwrap_or_else(|| specfuse_nn::stereo::net_scale_for(left.width, left.height));
                 let rt = self.nn.start()?;
                 let mut net = self.method.load_net(&rt)?.expect("a network method");
                 let t = Instant::now();
                 let d = match self.lr_check {
-                    None => net.disparity_middlebury(&left, &right, max_disp)?,
-                    Some(px) => net.disparity_middlebury_checked(&left, &right, max_disp, px)?,
-                };
+                    None => net.disparity_middlebury(&left, &right, max_disp, scale),
+                    Some(px) => net.disparity_middlebury_checked(&left, &right, max_disp, px, scale),
+                }
+                .with_context(|| format!("--net-scale {scale} on {}x{}", left.width, left.height))?;
                 eprintln!(
-                    "specfuse-edge: {} inference {:.0} ms (session set-up excluded)",
-                    kind.method_name(),
+                    "specfuse-edge: {} at {}x{} (1/{scale}), inference {:.0} ms (session set-up excluded)",
+                    net.method_name(),
+                    left.width / scale,
+                    left.height / scale,
                     t.elapsed().as_secs_f64() * 1e3
                 );
                 d

@@ -47,6 +47,10 @@ pub const SEARCH_RADIUS_PX: f64 = 64.0;
 /// EPE 0.71-0.77 px (tissue 0.91 and 0.49-0.52 px on every frame).
 pub const REANCHOR_PX: f64 = 1.0;
 
+/// The largest all-pairs correlation volume (with its pyramid) `raft_gray` is run with, GB
+/// (about 6.5 at 1088x2048, 0.4 at 544x1024).
+pub const RAFT_MAX_CORRELATION_GB: f64 = 8.0;
+
 /// Which network.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum NetKind {
@@ -201,6 +205,17 @@ impl DisparityNet {
                 Ok(())
             }
             NetKind::Raft => {
+                // The all-pairs correlation volume of the 1/8 grid with itself, float32,
+                // and its pooled pyramid (1 + 1/4 + 1/16 + ...): refuse what would not fit
+                // rather than be killed for memory (1736x1532 took 10 GB).
+                let gb = (lw * lh) as f64 * (lw * lh) as f64 * 4.0 * (4.0 / 3.0) / 1e9;
+                if gb > RAFT_MAX_CORRELATION_GB {
+                    return Err(NnError::Input(format!(
+                        "raft at {w}x{h} needs about {gb:.0} GB for its all-pairs correlation (at most \
+                         {RAFT_MAX_CORRELATION_GB} GB): run it at a reduced size (--net-scale, \
+                         --disparity-scale)"
+                    )));
+                }
                 // flow = (-D, 0).
                 self.init.clear();
                 self.init.extend(init.iter().map(|d| -d));
@@ -231,21 +246,33 @@ impl DisparityNet {
     /// Disparity of an already rectified pair in the Middlebury convention (left view,
     /// `x_right = x_left - D`, D in pixels of these images), searched around the middle of
     /// `0..=max_disp` with a coarse pass where that interval is wider than the network's
-    /// search. NaN where an input is not finite.
-    pub fn disparity_middlebury(&mut self, left: &Plane, right: &Plane, max_disp: f64) -> Result<Plane, NnError> {
+    /// search. The network (and the refinement) run at `1/scale` of the pair (a power of
+    /// two; [`net_scale_for`] picks one) and the result is upsampled bilinearly to the
+    /// pair's size. NaN where an input is not finite.
+    pub fn disparity_middlebury(
+        &mut self,
+        left: &Plane,
+        right: &Plane,
+        max_disp: f64,
+        scale: usize,
+    ) -> Result<Plane, NnError> {
         check_pair(left, right)?;
+        check_scale(left, scale)?;
         let range = (0.0, max_disp.max(1.0));
-        let (d, _) = self.coarse_to_fine(left, right, 1, range, None, false)?;
-        Ok(self.refined_middlebury(left, right, d, range, false))
+        let (d, _) = self.coarse_to_fine(left, right, scale, range, None, false)?;
+        let d = self.refined_middlebury(left, right, d, scale, range, false);
+        Ok(full_size(d, scale, left.width, left.height))
     }
 
     /// With refinement on, a Middlebury-convention map of `reference` (the left view
-    /// unless `right_view`: then `x_left = x_right + D`) refined against `other`.
+    /// unless `right_view`: then `x_left = x_right + D`) at `1/scale` refined against
+    /// `other` at that size.
     fn refined_middlebury(
         &self,
         reference: &Plane,
         other: &Plane,
         d: Plane,
+        scale: usize,
         range: (f64, f64),
         right_view: bool,
     ) -> Plane {
@@ -259,15 +286,16 @@ impl DisparityNet {
             ..d
         };
         let (lo, hi) = if right_view { range } else { (-range.1, -range.0) };
+        let level = scale.trailing_zeros() as usize;
         let params = DisparityParams {
             min_disparity: lo,
             max_disparity: hi,
-            finest_level: 0,
+            finest_level: level,
             threads: self.threads,
             ..DisparityParams::default()
         }
         .refinement();
-        let field = refine_disparity(reference, other, &DisparityField::dense(0, prior), &params);
+        let field = refine_disparity(reference, other, &DisparityField::dense(level, prior), &params);
         let mut out = field.disparity;
         out.data.iter_mut().for_each(|v| *v *= sign);
         out
@@ -277,21 +305,28 @@ impl DisparityNet {
     /// view's disparity comes from a second call on the mirrored pair (right as the
     /// reference), and left pixels whose match disagrees by more than `max_diff` pixels
     /// (occlusions, mismatches) become NaN
-    /// ([`specfuse_core::disparity::left_right_consistent`]).
+    /// ([`specfuse_core::disparity::left_right_consistent`], on the upsampled maps).
     pub fn disparity_middlebury_checked(
         &mut self,
         left: &Plane,
         right: &Plane,
         max_disp: f64,
         max_diff: f32,
+        scale: usize,
     ) -> Result<Plane, NnError> {
         check_pair(left, right)?;
+        check_scale(left, scale)?;
         let range = (0.0, max_disp.max(1.0));
-        let (dl, _) = self.coarse_to_fine(left, right, 1, range, None, false)?;
-        let (dr, _) = self.coarse_to_fine(right, left, 1, range, None, true)?;
-        let dl = self.refined_middlebury(left, right, dl, range, false);
-        let dr = self.refined_middlebury(right, left, dr, range, true);
-        Ok(specfuse_core::disparity::left_right_consistent(&dl, &dr, max_diff))
+        let (dl, _) = self.coarse_to_fine(left, right, scale, range, None, false)?;
+        let (dr, _) = self.coarse_to_fine(right, left, scale, range, None, true)?;
+        let dl = self.refined_middlebury(left, right, dl, scale, range, false);
+        let dr = self.refined_middlebury(right, left, dr, scale, range, true);
+        let (w, h) = (left.width, left.height);
+        Ok(specfuse_core::disparity::left_right_consistent(
+            &full_size(dl, scale, w, h),
+            &full_size(dr, scale, w, h),
+            max_diff,
+        ))
     }
 
     /// Runs at reduction `scale` of `reference`/`other`, optionally mirrored, over the
@@ -381,6 +416,55 @@ fn check_pair(a: &Plane, b: &Plane) -> Result<(), NnError> {
         )));
     }
     Ok(())
+}
+
+/// The most pixels [`net_scale_for`] gives a network: 544x1024, the size the pipeline runs
+/// them at. RAFT's all-pairs correlation grows with the square of the pixel count (about
+/// 5 GB at 1088x2048), and the networks were trained at this size and below.
+pub const MAX_NET_PIXELS: usize = 544 * 1024;
+
+/// The smallest power-of-two reduction at which a `width x height` pair has at most
+/// [`MAX_NET_PIXELS`] (1 for the Middlebury 2001/2003 pairs and the simulator's crops, 2
+/// for a Middlebury 2014 pair at half size, 4 at full size).
+pub fn net_scale_for(width: usize, height: usize) -> usize {
+    let mut s = 1;
+    while (width / s) * (height / s) > MAX_NET_PIXELS {
+        s *= 2;
+    }
+    s
+}
+
+/// A reduction the plain-pair entry points accept: a power of two that leaves at least
+/// 16x16 pixels.
+fn check_scale(image: &Plane, scale: usize) -> Result<(), NnError> {
+    if !scale.is_power_of_two() {
+        return Err(NnError::Input(format!(
+            "network scale {scale} must be a power of two (1, 2, 4, ...)"
+        )));
+    }
+    if image.width / scale < 16 || image.height / scale < 16 {
+        return Err(NnError::Input(format!(
+            "images of {}x{} at 1/{scale} are smaller than 16x16: use a smaller network scale",
+            image.width, image.height
+        )));
+    }
+    Ok(())
+}
+
+/// A map at `1/scale` (the grid of [`DisparityField`] level log2(scale)), sampled
+/// bilinearly at every pixel of the `w x h` images ([`DisparityField::at`]).
+fn full_size(d: Plane, scale: usize, w: usize, h: usize) -> Plane {
+    if scale == 1 && (d.width, d.height) == (w, h) {
+        return d;
+    }
+    let field = DisparityField::dense(scale.trailing_zeros() as usize, d);
+    let mut out = Plane::new(w, h);
+    for y in 0..h {
+        for x in 0..w {
+            out.data[y * w + x] = field.at(x as f64, y as f64);
+        }
+    }
+    out
 }
 
 /// Pixels of the reduced image that hold data: `len / scale` rounded down, at least 1.
@@ -625,6 +709,51 @@ impl NetDisparity {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_network_scale_keeps_at_most_544x1024_pixels() {
+        assert_eq!(net_scale_for(434, 383), 1); // Middlebury 2001 venus
+        assert_eq!(net_scale_for(1024, 544), 1);
+        assert_eq!(net_scale_for(1025, 544), 2);
+        assert_eq!(net_scale_for(2048, 1088), 2); // the pipeline's rectified size
+        assert_eq!(net_scale_for(1482, 994), 2); // Middlebury 2014, half size
+        assert_eq!(net_scale_for(2964, 1988), 4); // Middlebury 2014, full size
+        for (w, h) in [(3000, 2000), (640, 480), (5000, 100)] {
+            let s = net_scale_for(w, h);
+            assert!((w / s) * (h / s) <= MAX_NET_PIXELS, "{w}x{h} at 1/{s}");
+            assert!(
+                s == 1 || (w / (s / 2)) * (h / (s / 2)) > MAX_NET_PIXELS,
+                "{w}x{h}: 1/{s} is not the least"
+            );
+        }
+    }
+
+    #[test]
+    fn a_map_at_half_size_is_upsampled_to_the_pair() {
+        // A linear ramp at 1/2 (pixel centres at full-size 2x + 0.5) comes back as the same
+        // ramp at every full-size pixel inside the grid, clamped at its edges.
+        let (w, h) = (9, 6);
+        let mut d = Plane::new(w / 2, h / 2);
+        for y in 0..h / 2 {
+            for x in 0..w / 2 {
+                d.data[y * (w / 2) + x] = 2.0 * x as f32 + 0.5 + 0.25 * y as f32;
+            }
+        }
+        let full = full_size(d, 2, w, h);
+        assert_eq!((full.width, full.height), (w, h));
+        for y in 1..h - 1 {
+            for x in 1..7 {
+                let want = x as f32 + 0.25 * (y as f32 - 0.5) / 2.0;
+                assert!(
+                    (full.data[y * w + x] - want).abs() < 1e-5,
+                    "({x}, {y}): {} vs {want}",
+                    full.data[y * w + x]
+                );
+            }
+        }
+        // Beyond the last cell centre (x = 6.5 at full size) the value is clamped.
+        assert_eq!(full.data[w + 8], full.data[w + 7]);
+    }
 
     #[test]
     fn prepare_reduces_mirrors_and_pads() {
