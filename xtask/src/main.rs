@@ -491,7 +491,7 @@ fn train(args: &[String]) -> Result<()> {
                 "demosaic_nir_n0b",
             ],
             &[],
-            30.0,
+            60.0,
             2,
         ),
         "stereonet" => (stereo, &["stereo_s8"], 25.0, 3),
