@@ -22,9 +22,10 @@
 //! restarts from it (the network keeps what it is given where the views are flat, so
 //! without the anchor errors accumulate from frame to frame); the first frame and
 //! `--no-warm-start` start from the coarse search alone. On plain pairs
-//! ([`DisparityNet::disparity_middlebury`]) it is a network pass at a further reduced
-//! size, initialised at the middle of the interval, where the interval is wider than the
-//! search. The result is upsampled by the pipeline's bilinear lookup
+//! ([`DisparityNet::disparity_middlebury`], at `1/scale` of the pair: [`net_scale_for`]
+//! keeps at most 544x1024 pixels, and the map is upsampled back) it is a network pass at a
+//! further reduced size, initialised at the middle of the interval, where the interval is
+//! wider than the search. The result is upsampled by the pipeline's bilinear lookup
 //! ([`DisparityField::at`]).
 
 use std::path::Path;
@@ -419,8 +420,8 @@ fn check_pair(a: &Plane, b: &Plane) -> Result<(), NnError> {
 }
 
 /// The most pixels [`net_scale_for`] gives a network: 544x1024, the size the pipeline runs
-/// them at. RAFT's all-pairs correlation grows with the square of the pixel count (about
-/// 5 GB at 1088x2048), and the networks were trained at this size and below.
+/// them at. RAFT's all-pairs correlation grows with the square of the pixel count (see
+/// [`RAFT_MAX_CORRELATION_GB`]), and the networks were trained at this size and below.
 pub const MAX_NET_PIXELS: usize = 544 * 1024;
 
 /// The smallest power-of-two reduction at which a `width x height` pair has at most
