@@ -28,38 +28,17 @@ use specfuse_nn::stereo::{DisparityNet, NetDisparity, NetKind};
 use std::path::Path;
 use std::time::Instant;
 
-/// One `[i]` of an `(N, 1, H, W)` little-endian float32 `.npy` file.
+/// One `[i]` of an `(N, 1, H, W)` float32 `.npy` file (the dataset's layout).
 fn read_npy(path: &Path, index: usize) -> Result<(usize, usize, Vec<f32>), String> {
-    let bytes = std::fs::read(path).map_err(|e| format!("{}: {e}", path.display()))?;
-    if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
-        return Err(format!("{}: not a .npy file", path.display()));
-    }
-    let hlen = u16::from_le_bytes([bytes[8], bytes[9]]) as usize;
-    let header = String::from_utf8_lossy(&bytes[10..10 + hlen]).to_string();
-    if !header.contains("'<f4'") {
-        return Err(format!("{}: not float32 ({header})", path.display()));
-    }
-    let shape: Vec<usize> = header
-        .split("'shape': (")
-        .nth(1)
-        .and_then(|s| s.split(')').next())
-        .ok_or(format!("{}: no shape in {header}", path.display()))?
-        .split(',')
-        .filter_map(|s| s.trim().parse().ok())
-        .collect();
-    let [n, 1, h, w] = shape[..] else {
-        return Err(format!("{}: shape {shape:?} is not (N, 1, H, W)", path.display()));
+    let npy = specfuse_proto::files::read_npy(path).map_err(|e| e.to_string())?;
+    let data = npy.as_f32().ok_or(format!("{}: not float32", path.display()))?;
+    let [n, 1, h, w] = npy.shape[..] else {
+        return Err(format!("{}: shape {:?} is not (N, 1, H, W)", path.display(), npy.shape));
     };
     if index >= n {
         return Err(format!("{}: pair {index} of {n}", path.display()));
     }
-    let data = &bytes[10 + hlen..];
-    let start = index * h * w * 4;
-    let v = data[start..start + h * w * 4]
-        .chunks_exact(4)
-        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
-        .collect();
-    Ok((w, h, v))
+    Ok((w, h, data[index * h * w..(index + 1) * h * w].to_vec()))
 }
 
 /// The Middlebury-convention view flipped back to the rig's grid and doubled.
