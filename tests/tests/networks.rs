@@ -99,3 +99,26 @@ fn tissue_with_cnn_demosaicing_and_stereonet_matches_ground_truth() {
 fn colorchecker_with_refined_stereonet_matches_ground_truth() {
     run_scene("colorchecker", &["--disparity", "stereonet-refined"]);
 }
+
+/// The network at 1/4 of the rectified size (512x272), its field refined at the classic
+/// search's finest level (1/2: 1024x544), the fast setting of the README's timing table:
+/// it stays within a few hundredths of a pixel of the classic search's EPE on the tissue
+/// scene (measured 0.32-0.36 px against 0.33-0.36) over more of the image (0.94 against
+/// 0.88-0.90 valid).
+#[test]
+fn tissue_with_stereonet_refined_from_quarter_size_matches_ground_truth() {
+    let s = process_scene(
+        "tissue",
+        &["--disparity", "stereonet-refined", "--disparity-scale", "4"],
+        FRAMES,
+    );
+    for (k, f) in s.iter().enumerate() {
+        assert!(f.misses(&TOLERANCES).is_empty(), "frame {k}: {:?}", f.misses(&TOLERANCES));
+        assert!(
+            f.epe_px < 0.45 && f.valid > 0.9,
+            "frame {k}: EPE {:.3} px (want < 0.45), valid {:.3} (want > 0.9)",
+            f.epe_px,
+            f.valid
+        );
+    }
+}

@@ -185,6 +185,8 @@ pub struct PipelineArgs {
     #[arg(long, value_enum, default_value = "classic")]
     pub disparity: DisparityChoice,
     /// The networks run at 1/N of the rectified size (a power of two; 2: 1024x544).
+    /// `stereonet-refined` refines at 1/2 where N is larger (4: the network at 512x272,
+    /// its field refined at 1024x544, about half the time).
     #[arg(long, default_value_t = 2)]
     pub disparity_scale: usize,
     /// Start every frame's network afresh instead of from the previous frame's field.
@@ -203,8 +205,13 @@ impl PipelineArgs {
         }
         if self.disparity.net().is_some() {
             // A network at 1/N size resolves about one of its own pixels: N full-size
-            // pixels is the left-right agreement to ask of it.
-            c.lr_tolerance_px = c.lr_tolerance_px.max(self.disparity_scale as f32);
+            // pixels is the left-right agreement to ask of it. Refined, its field is at
+            // the finer of its level and the classic search's finest level.
+            let mut n = self.disparity_scale;
+            if self.disparity == DisparityChoice::StereonetRefined {
+                n = n.min(1 << c.disparity.finest_level);
+            }
+            c.lr_tolerance_px = c.lr_tolerance_px.max(n as f32);
         }
         c
     }

@@ -214,30 +214,53 @@ pub fn downsample2(src: &Plane) -> Plane {
     out
 }
 
-/// The images one search matches: the 2x reductions ([`downsample2`]) of `img` at levels
-/// `finest..=coarsest`, each high-passed by `p.highpass_radius`; `[0]` is level `finest`.
-/// The finer levels are only reduced, never filtered or kept.
-fn matching_pyramid(img: &Plane, finest: usize, coarsest: usize, p: &DisparityParams) -> Vec<Plane> {
-    let matched = |src: &Plane| {
-        if p.highpass_radius > 0 {
-            highpass_rows(src, p.highpass_radius, p.threads)
-        } else {
-            src.clone()
+/// An image with its 2x reductions ([`downsample2`]) down to a coarsest level, built once
+/// per image and frame for everything that matches it at reduced sizes (a search, a
+/// refinement, a network's input and its coarse anchor).
+pub struct Reductions<'a> {
+    image: &'a Plane,
+    /// Levels `1..=coarsest`.
+    reduced: Vec<Plane>,
+}
+
+impl<'a> Reductions<'a> {
+    /// `image` reduced `coarsest` times.
+    pub fn new(image: &'a Plane, coarsest: usize) -> Self {
+        let mut reduced: Vec<Plane> = Vec::with_capacity(coarsest);
+        for _ in 0..coarsest {
+            let next = downsample2(reduced.last().unwrap_or(image));
+            reduced.push(next);
         }
-    };
-    let mut levels = Vec::with_capacity(coarsest.saturating_sub(finest) + 1);
-    if finest == 0 {
-        levels.push(matched(img));
+        Reductions { image, reduced }
     }
-    let mut reduced: Option<Plane> = None;
-    for level in 1..=coarsest {
-        let next = downsample2(reduced.as_ref().unwrap_or(img));
-        if level >= finest {
-            levels.push(matched(&next));
+
+    /// Level `k` (0: the image itself, `k` at most [`Self::coarsest`]).
+    pub fn level(&self, k: usize) -> &Plane {
+        match k {
+            0 => self.image,
+            k => &self.reduced[k - 1],
         }
-        reduced = Some(next);
     }
-    levels
+
+    /// The coarsest level built.
+    pub fn coarsest(&self) -> usize {
+        self.reduced.len()
+    }
+}
+
+/// The images one search matches: levels `finest..=coarsest` of `img`, each high-passed by
+/// `p.highpass_radius`; `[0]` is level `finest`.
+fn matching_pyramid(img: &Reductions, finest: usize, coarsest: usize, p: &DisparityParams) -> Vec<Plane> {
+    (finest..=coarsest)
+        .map(|level| {
+            let src = img.level(level);
+            if p.highpass_radius > 0 {
+                highpass_rows(src, p.highpass_radius, p.threads)
+            } else {
+                src.clone()
+            }
+        })
+        .collect()
 }
 
 /// Calls `f` on `threads` groups of `items` side by side (group `g` holds items `g`,
@@ -450,34 +473,6 @@ fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: 
     let full = ((2 * r + 1) * (2 * r + 1)) as f64;
     let fin = |v: f32| if v.is_finite() { v as f64 } else { 0.0 };
     let bad = |v: f32| if v.is_finite() { 0.0 } else { 1.0 };
-    // Each window's sum, sum of squares and count of unknown samples, for both images.
-    let stats = |img: &[f32]| {
-        Integral::of(w, h, |x, y| {
-            let v = img[y * w + x];
-            [fin(v), fin(v).powi(2), bad(v)]
-        })
-    };
-    let (n_stats, w_stats) = (stats(&nir.data), stats(&warped));
-    // Each window's sum and sum of squared deviations (for the ZNCC of every offset below)
-    // and, where the window is complete, its standard deviation (for the texture gate).
-    let moments = |stats: &Integral<3>| -> (Vec<(f64, f64)>, Vec<f32>) {
-        let mut m = vec![(0.0, 0.0); n];
-        let mut sd = vec![f32::NAN; n];
-        par_rows(p.threads, w, &mut m, &mut sd, |y, m, sd| {
-            if y < r || y + r >= h {
-                return;
-            }
-            for x in r..w.saturating_sub(r) {
-                let [s, sq, unknown] = stats.sums(x, y, r);
-                let dev = sq - s * s / full;
-                m[x] = (s, dev);
-                if unknown == 0.0 {
-                    sd[x] = (dev.max(0.0) / full).sqrt() as f32;
-                }
-            }
-        });
-        (m, sd)
-    };
     // Texture gate: a window counts only if both images vary well above the noise floor
     // there. Demosaicked noise is spatially correlated, so noise alone can reach a high
     // |ZNCC|; the floor is the 10th percentile of the local standard deviation (uniform
@@ -493,15 +488,49 @@ fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: 
         let p10 = *v[..=k50].select_nth_unstable_by(k10, f32::total_cmp).1;
         (p.texture_factor * p10).min(median)
     };
-    let ((n_mom, n_sd), (w_mom, w_sd)) = (moments(&n_stats), moments(&w_stats));
-    let (n_gate, w_gate) = (gate(&n_sd), gate(&w_sd));
+    // One image's windows: their sum and the ZNCC's normalisation, 1 / sqrt of their sum of
+    // squared deviations, once per window for every offset below (0 where the window is
+    // flat: not matched); where a window is complete, its standard deviation, and the
+    // image's texture gate.
+    let side = |img: &[f32], threads: usize| -> (Vec<(f64, f64)>, Vec<f32>, f32) {
+        // Each window's sum, sum of squares and count of unknown samples.
+        let stats = Integral::of(w, h, |x, y| {
+            let v = img[y * w + x];
+            [fin(v), fin(v).powi(2), bad(v)]
+        });
+        let mut m = vec![(0.0, 0.0); n];
+        let mut sd = vec![f32::NAN; n];
+        par_rows(threads, w, &mut m, &mut sd, |y, m, sd| {
+            if y < r || y + r >= h {
+                return;
+            }
+            for x in r..w.saturating_sub(r) {
+                let [s, sq, unknown] = stats.sums(x, y, r);
+                let dev = sq - s * s / full;
+                m[x] = (s, if dev > 1e-12 * full { 1.0 / dev.sqrt() } else { 0.0 });
+                if unknown == 0.0 {
+                    sd[x] = (dev.max(0.0) / full).sqrt() as f32;
+                }
+            }
+        });
+        let g = gate(&sd);
+        (m, sd, g)
+    };
+    // The two images side by side (the same values on any number of threads).
+    let ((n_mom, n_sd, n_gate), (w_mom, w_sd, w_gate)) = if p.threads > 1 {
+        let half = p.threads / 2;
+        std::thread::scope(|s| {
+            let other = s.spawn(|| side(&warped, half));
+            let reference = side(&nir.data, p.threads - half);
+            (reference, other.join().unwrap_or_else(|e| std::panic::resume_unwind(e)))
+        })
+    } else {
+        (side(&nir.data, 1), side(&warped, 1))
+    };
     let (o_min, o_max) = offsets;
     let count = (o_max - o_min + 1) as usize;
     // zncc[o][pixel]
     let mut zncc = vec![f32::NAN; count * n];
-    // 1 / sqrt of the squared deviations: the ZNCC's normalisation, once per window.
-    let inv_sqrt = |m: &[(f64, f64)]| -> Vec<f64> { m.iter().map(|&(_, v)| 1.0 / v.sqrt()).collect() };
-    let (n_inv, w_inv) = (inv_sqrt(&n_mom), inv_sqrt(&w_mom));
     // The offsets side by side, each thread with one table of products, refilled for each
     // of its offsets.
     in_parallel(p.threads, (o_min..=o_max).zip(zncc.chunks_mut(n)), |offsets| {
@@ -525,12 +554,12 @@ fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: 
                     if !(n_sd[y * w + x] >= n_gate && w_sd[y * w + xs] >= w_gate) {
                         continue;
                     }
-                    let ((sn, vn), (sw, vw)) = (n_mom[y * w + x], w_mom[y * w + xs]);
-                    if vn <= 1e-12 * full || vw <= 1e-12 * full {
+                    let ((sn, n_inv), (sw, w_inv)) = (n_mom[y * w + x], w_mom[y * w + xs]);
+                    if n_inv == 0.0 || w_inv == 0.0 {
                         continue;
                     }
                     let cov = prod.window(x, y, r) - sn * sw / full;
-                    zncc[y * w + x] = (cov * (n_inv[y * w + x] * w_inv[y * w + xs])) as f32;
+                    zncc[y * w + x] = (cov * (n_inv * w_inv)) as f32;
                 }
             }
         }
@@ -865,10 +894,18 @@ pub fn left_right_consistent(left: &Plane, right: &Plane, max_diff: f32) -> Plan
 
 /// Computes the disparity field of a rectified pair (`nir` is the reference view).
 pub fn disparity_coarse_to_fine(nir: &Plane, vis: &Plane, p: &DisparityParams) -> DisparityField {
-    assert_eq!((nir.width, nir.height), (vis.width, vis.height));
+    let top = p.coarsest_level;
+    disparity_coarse_to_fine_reduced(&Reductions::new(nir, top), &Reductions::new(vis, top), p)
+}
+
+/// [`disparity_coarse_to_fine`] of images already reduced to at least `p.coarsest_level`.
+pub fn disparity_coarse_to_fine_reduced(nir: &Reductions, vis: &Reductions, p: &DisparityParams) -> DisparityField {
+    let (n0, v0) = (nir.level(0), vis.level(0));
+    assert_eq!((n0.width, n0.height), (v0.width, v0.height));
+    let top = p.coarsest_level;
+    assert!(nir.coarsest() >= top && vis.coarsest() >= top, "reduced to level {top}");
     // Match local structure, not brightness: the two spectral ranges see different smooth
     // variations (shading of chromophores, oxygenation) but share edges and vessels.
-    let top = p.coarsest_level;
     let finest = p.finest_level.min(top);
     let pyr_n = matching_pyramid(nir, finest, top, p);
     let pyr_v = matching_pyramid(vis, finest, top, p);
@@ -949,8 +986,29 @@ pub fn refine_disparity(
     prior: &DisparityField,
     p: &DisparityParams,
 ) -> DisparityField {
-    assert_eq!((reference.width, reference.height), (other.width, other.height));
     let level = p.finest_level;
+    refine_disparity_reduced(
+        &Reductions::new(reference, level),
+        &Reductions::new(other, level),
+        prior,
+        p,
+    )
+}
+
+/// [`refine_disparity`] of images already reduced to at least `p.finest_level`.
+pub fn refine_disparity_reduced(
+    reference: &Reductions,
+    other: &Reductions,
+    prior: &DisparityField,
+    p: &DisparityParams,
+) -> DisparityField {
+    let (r0, o0) = (reference.level(0), other.level(0));
+    assert_eq!((r0.width, r0.height), (o0.width, o0.height));
+    let level = p.finest_level;
+    assert!(
+        reference.coarsest() >= level && other.coarsest() >= level,
+        "reduced to level {level}"
+    );
     let n = matching_pyramid(reference, level, level, p).remove(0);
     let v = matching_pyramid(other, level, level, p).remove(0);
     let s = (1usize << p.finest_level) as f64;

@@ -101,8 +101,9 @@ fn main() -> Result<(), String> {
             ..NnConfig::default()
         })
         .map_err(|e| e.to_string())?;
-        let mut methods: Vec<(Box<dyn DisparityMethod>, DisparityParams)> = vec![
-            (Box::new(ClassicDisparity), params.clone()),
+        // Each method with its settings and its network's scale (1 for the classic search).
+        let mut methods: Vec<(Box<dyn DisparityMethod>, DisparityParams, usize)> = vec![
+            (Box::new(ClassicDisparity), params.clone(), 1),
             // The networks' per-frame anchor alone: the classic search stopped at 1/8.
             (
                 Box::new(ClassicDisparity),
@@ -111,18 +112,20 @@ fn main() -> Result<(), String> {
                     finest_passes: 1,
                     ..params.clone()
                 },
+                1,
             ),
         ];
-        for refine in [false, true] {
+        for (refine, scale) in [(false, 2), (true, 2), (true, 4)] {
             let net = DisparityNet::new(&rt, NetKind::StereoNet)
                 .map_err(|e| e.to_string())?
                 .with_refinement(refine);
             methods.push((
-                Box::new(NetDisparity::new(net, 2).map_err(|e| e.to_string())?),
+                Box::new(NetDisparity::new(net, scale).map_err(|e| e.to_string())?),
                 params.clone(),
+                scale,
             ));
         }
-        for (m, params) in &mut methods {
+        for (m, params, scale) in &mut methods {
             let anchor = params.finest_level == 3;
             if only.is_some_and(|o| o != m.name() || anchor) {
                 continue;
@@ -165,9 +168,12 @@ fn main() -> Result<(), String> {
                 warm.iter().copied().fold(f64::INFINITY, f64::min),
                 warm.iter().copied().fold(0.0, f64::max),
             );
+            let label = match *scale {
+                1 => m.name().to_string(),
+                s => format!("{} (network at {}x{})", m.name(), 2 * w / s, 2 * h / s),
+            };
             println!(
-                "| {} | {threads} | {first:.0} | {:.0} | {lo:.0}-{hi:.0} | {:.2} | {:.1} |",
-                m.name(),
+                "| {label} | {threads} | {first:.0} | {:.0} | {lo:.0}-{hi:.0} | {:.2} | {:.1} |",
                 median(&mut warm),
                 sum / n.max(1) as f64,
                 100.0 * n as f64 / known.max(1) as f64

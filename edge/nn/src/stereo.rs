@@ -30,7 +30,10 @@
 
 use std::path::Path;
 
-use specfuse_core::disparity::{refine_disparity, DisparityField, DisparityMethod, DisparityParams};
+use specfuse_core::disparity::{
+    disparity_coarse_to_fine_reduced, refine_disparity, refine_disparity_reduced, DisparityField, DisparityMethod,
+    DisparityParams, Reductions,
+};
 use specfuse_core::image::Plane;
 
 use crate::model::{Input, Model};
@@ -601,6 +604,12 @@ impl DisparityMethod for NetDisparity {
         params: &DisparityParams,
     ) -> Result<DisparityField, String> {
         check_pair(reference, other).map_err(|e| e.to_string())?;
+        // Both views reduced once for the frame: the coarse anchor's levels, the network's
+        // input (level log2(scale)) and the refinement's level all come from these.
+        let net_level = self.scale.trailing_zeros() as usize;
+        let top = params.coarsest_level.max(net_level);
+        let (reference, other) = (Reductions::new(reference, top), Reductions::new(other, top));
+        let (reference, other) = (&reference, &other);
         let init = match (self.warm_start, self.warm.take()) {
             (true, Some(mut warm)) => {
                 // Re-anchoring: cells the warm field has carried away from the coarse
@@ -619,30 +628,35 @@ impl DisparityMethod for NetDisparity {
             }
             _ => self.cold_start(reference, other, params),
         };
-        let warm = Some(&init);
-        let (d, low) = self
+        // The network on the reduced views (its input pixels are theirs), its map in
+        // full-size pixels on the level grid.
+        let s = self.scale as f64;
+        let (mut d, low) = self
             .net
             .coarse_to_fine(
-                reference,
-                other,
-                self.scale,
-                (params.min_disparity, params.max_disparity),
-                warm,
+                reference.level(net_level),
+                other.level(net_level),
+                1,
+                (params.min_disparity / s, params.max_disparity / s),
+                Some(&init),
                 true,
             )
             .map_err(|e| e.to_string())?;
+        d.data.iter_mut().for_each(|v| *v *= self.scale as f32);
         self.warm = Some(low);
-        let field = DisparityField::dense(self.scale.trailing_zeros() as usize, d);
+        let field = DisparityField::dense(net_level, d);
         if !self.net.refine {
             return Ok(field);
         }
+        // At the network's level, or the classic search's finest level where that is finer
+        // (a network at 1/4 of the rectified size refined at 1/2).
         let params = DisparityParams {
-            finest_level: field.level,
+            finest_level: field.level.min(params.finest_level),
             threads: self.net.threads,
             ..params.clone()
         }
         .refinement();
-        let refined = refine_disparity(reference, other, &field, &params);
+        let refined = refine_disparity_reduced(reference, other, &field, &params);
         Ok(DisparityField::dense(refined.level, refined.disparity))
     }
 
@@ -656,7 +670,7 @@ impl NetDisparity {
     /// search over the whole working range, stopped at 1/8 resolution (cheap: the fine
     /// levels are what costs), sampled on the network's low grid in its (mirrored,
     /// reduced) pixels; unknown cells take the median of the known ones.
-    fn cold_start(&self, reference: &Plane, other: &Plane, params: &DisparityParams) -> Plane {
+    fn cold_start(&self, reference: &Reductions, other: &Reductions, params: &DisparityParams) -> Plane {
         let mut init = self.coarse_init(reference, other, params);
         let mut known: Vec<f32> = init.data.iter().copied().filter(|v| v.is_finite()).collect();
         let fill = if known.is_empty() {
@@ -676,20 +690,19 @@ impl NetDisparity {
     /// The classic coarse-to-fine search over the whole working range stopped at 1/8
     /// resolution, on the network's low grid in its (mirrored, reduced) pixels; NaN where
     /// the search found nothing.
-    fn coarse_init(&self, reference: &Plane, other: &Plane, params: &DisparityParams) -> Plane {
+    fn coarse_init(&self, reference: &Reductions, other: &Reductions, params: &DisparityParams) -> Plane {
         let coarse = DisparityParams {
             finest_level: params.finest_level.max(3).min(params.coarsest_level),
             finest_passes: 1,
             ..params.clone()
         };
-        let field = specfuse_core::disparity::disparity_coarse_to_fine(reference, other, &coarse);
+        let field = disparity_coarse_to_fine_reduced(reference, other, &coarse);
         let f = self.net.kind.low_factor();
         let s = self.scale as f64;
-        let vw = valid_w(reference.width, self.scale);
-        let (w, h) = (
-            vw.div_ceil(8) * 8,
-            valid_w(reference.height, self.scale).div_ceil(8) * 8,
-        );
+        // The network's input: the reduced view, padded to multiples of 8 ([`prepare`]).
+        let input = reference.level(self.scale.trailing_zeros() as usize);
+        let vw = input.width;
+        let (w, h) = (vw.div_ceil(8) * 8, input.height.div_ceil(8) * 8);
         let (lw, lh) = (w / f, h / f);
         let mut init = Plane::new(lw, lh);
         for j in 0..lh {
