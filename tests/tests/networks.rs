@@ -113,7 +113,11 @@ fn tissue_with_stereonet_refined_from_quarter_size_matches_ground_truth() {
         FRAMES,
     );
     for (k, f) in s.iter().enumerate() {
-        assert!(f.misses(&TOLERANCES).is_empty(), "frame {k}: {:?}", f.misses(&TOLERANCES));
+        assert!(
+            f.misses(&TOLERANCES).is_empty(),
+            "frame {k}: {:?}",
+            f.misses(&TOLERANCES)
+        );
         assert!(
             f.epe_px < 0.45 && f.valid > 0.9,
             "frame {k}: EPE {:.3} px (want < 0.45), valid {:.3} (want > 0.9)",

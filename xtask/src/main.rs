@@ -409,11 +409,64 @@ fn bench_nn() -> Result<()> {
         .arg(format!("sgbm={}", save.display()));
         run(c, &format!("eval disparity ({label})"))?;
     }
-    for method in ["classic", "stereonet", "stereonet-refined"] {
+    for (method, scale) in [
+        ("classic", "2"),
+        ("stereonet", "2"),
+        ("stereonet-refined", "2"),
+        ("stereonet-refined", "4"),
+    ] {
         let mut c = Command::new(&edge);
-        c.args(["bench", "--frames", "3", "--disparity", method]);
-        run(c, &format!("specfuse-edge bench --disparity {method}"))?;
+        c.args([
+            "bench",
+            "--frames",
+            "3",
+            "--disparity",
+            method,
+            "--disparity-scale",
+            scale,
+        ]);
+        run(
+            c,
+            &format!("specfuse-edge bench --disparity {method} --disparity-scale {scale}"),
+        )?;
     }
+    // One direction at 544x1024 as the pipeline runs it, per method, on a simulated pair.
+    let pair = w.join("stereo_544");
+    if !pair.join("disp.npy").exists() {
+        let mut c = Command::new(&sim);
+        c.args([
+            "dataset",
+            "--kind",
+            "stereo",
+            "--count",
+            "2",
+            "--size",
+            "544x1024",
+            "--scale",
+            "1",
+            "--seed",
+            "77",
+            "--tone-curves",
+            "--right-offset",
+            "min",
+            "--out",
+        ])
+        .arg(&pair);
+        run(c, "hil-sim dataset (a 544x1024 pair)")?;
+    }
+    let mut c = cargo();
+    c.args([
+        "run",
+        "--release",
+        "-p",
+        "specfuse-nn",
+        "--example",
+        "disparity_timing",
+        "--",
+    ])
+    .arg(&pair)
+    .arg("6");
+    run(c, "disparity_timing (one direction at 544x1024)")?;
     Ok(())
 }
 
