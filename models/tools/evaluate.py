@@ -664,6 +664,11 @@ LIMITS = {
   constant init within that range of the scene (e.g. the mean disparity of the working
   distance), or iterate by feeding `disparity_low` back.
 - No occlusion or confidence output: occluded pixels get an interpolated disparity.
+- Trained with increasing tone curves only (the paper's augmentation): where one view's
+  contrast is inverted against the other's it fails. On a textured plane shifted by 13.3 px
+  with the other view `0.9 - 0.8 x` of the reference's brightness, `stereonet-refined` was
+  off by 6.1 px (median); with `sqrt(x)` by 0.03 px, as the classic search was with the
+  inverted view (0.05 px: it matches |ZNCC|; `edge/nn/tests/net_disparity.rs`).
 - H and W must be multiples of 8 (pad, e.g. by edge replication, and crop the output).""",
     "raft_gray": """- **Not the paper's weights** (the paper trains on FlyingThings3D / Sintel); trained here from
   scratch for a few minutes on a 2-core CPU on simulator and synthetic pairs only, far from

@@ -6,26 +6,13 @@
 //! Without it these tests fail with the runtime's message, unless SPECFUSE_SKIP_ORT=1 is
 //! set on purpose.
 
-use std::path::{Path, PathBuf};
+mod common;
 
+use std::path::Path;
+
+use common::{models, runtime};
 use specfuse_nn::model::{Input, Model};
-use specfuse_nn::{NnConfig, Runtime};
 use specfuse_proto::files::read_npy;
-
-fn models() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models")
-}
-
-fn runtime() -> Option<Runtime> {
-    match Runtime::start(&NnConfig::default()) {
-        Ok(rt) => Some(rt),
-        Err(e) if std::env::var_os("SPECFUSE_SKIP_ORT").is_some() => {
-            eprintln!("skipped (SPECFUSE_SKIP_ORT): {e}");
-            None
-        }
-        Err(e) => panic!("{e}"),
-    }
-}
 
 fn tensor(dir: &Path, name: &str) -> ([usize; 4], Vec<f32>) {
     let p = dir.join("golden").join(format!("{name}.npy"));

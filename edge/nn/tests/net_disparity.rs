@@ -1,0 +1,133 @@
+//! The pipeline's network disparity method (`NetDisparity`, as `process --disparity
+//! stereonet-refined` builds it) on a pair with a known, constant disparity: a textured
+//! plane whose other view is the reference shifted by a fractional number of pixels,
+//! rendered analytically (no resampling), on views of odd size.
+//!
+//! Needs ONNX Runtime (see `common::runtime`).
+
+mod common;
+
+use common::runtime;
+
+use specfuse_core::disparity::{ClassicDisparity, DisparityMethod, DisparityParams};
+use specfuse_core::image::Plane;
+use specfuse_nn::stereo::{DisparityNet, NetDisparity, NetKind};
+
+/// Smooth value noise in [0, 1): bilinear between hashed lattice values `cell` apart.
+fn value_noise(x: f64, y: f64, cell: f64, seed: u64) -> f64 {
+    let lattice = |i: i64, j: i64| {
+        let mut z =
+            (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (j as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F) ^ seed;
+        z ^= z >> 29;
+        z = z.wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        (z >> 11) as f64 / (1u64 << 53) as f64
+    };
+    let (fx, fy) = (x / cell, y / cell);
+    let (i, j) = (fx.floor() as i64, fy.floor() as i64);
+    let (tx, ty) = (fx - i as f64, fy - j as f64);
+    let top = lattice(i, j) * (1.0 - tx) + lattice(i + 1, j) * tx;
+    let bottom = lattice(i, j + 1) * (1.0 - tx) + lattice(i + 1, j + 1) * tx;
+    top * (1.0 - ty) + bottom * ty
+}
+
+fn texture(x: f64, y: f64) -> f32 {
+    (0.2 + 0.4 * value_noise(x, y, 3.0, 1) + 0.25 * value_noise(x, y, 9.0, 2) + 0.15 * value_noise(x, y, 31.0, 3))
+        as f32
+}
+
+/// The rig's convention: `x_other = x_reference + d`, so `other(x) = reference(x - d)`.
+/// The other view has another brightness mapping, `tone` of the reference's.
+fn pair(w: usize, h: usize, d: f64, tone: impl Fn(f32) -> f32) -> (Plane, Plane) {
+    let mut reference = Plane::new(w, h);
+    let mut other = Plane::new(w, h);
+    for y in 0..h {
+        for x in 0..w {
+            let (xf, yf) = (x as f64, y as f64);
+            reference.data[y * w + x] = texture(xf, yf);
+            other.data[y * w + x] = tone(texture(xf - d, yf));
+        }
+    }
+    (reference, other)
+}
+
+/// The share of finite values and the median and 90th percentile of |d - truth| away from
+/// the borders (the window and the shift's unmatched columns) of a level-1 map.
+fn errors(d: &Plane, truth: f64) -> (f64, f64, f64) {
+    let mut errors: Vec<f64> = Vec::new();
+    for y in 8..d.height - 8 {
+        for x in 16..d.width - 8 {
+            errors.push((d.data[y * d.width + x] as f64 - truth).abs());
+        }
+    }
+    let known = errors.iter().filter(|e| e.is_finite()).count() as f64 / errors.len() as f64;
+    errors.retain(|e| e.is_finite());
+    errors.sort_by(f64::total_cmp);
+    (known, errors[errors.len() / 2], errors[errors.len() * 9 / 10])
+}
+
+const TRUTH: f64 = 13.3;
+
+fn params() -> DisparityParams {
+    DisparityParams {
+        min_disparity: 0.0,
+        max_disparity: 64.0,
+        coarsest_level: 4,
+        ..DisparityParams::default()
+    }
+}
+
+/// With one of the paper's tone curves on the other view (`sqrt`, as in the networks'
+/// training pairs), the network at 1/2 and at 1/4, refined at the classic search's finest
+/// level (1/2) either way, over two frames (a cold start, then the warm start).
+#[test]
+fn the_refined_network_finds_a_constant_disparity_on_odd_sized_views() {
+    let Some(rt) = runtime() else { return };
+    let (w, h) = (517, 301);
+    let (reference, other) = pair(w, h, TRUTH, f32::sqrt);
+    for scale in [2, 4] {
+        let net = DisparityNet::new(&rt, NetKind::StereoNet)
+            .unwrap()
+            .with_refinement(true);
+        let mut method = NetDisparity::new(net, scale).unwrap();
+        for frame in 0..2 {
+            let field = method.estimate(&reference, &other, &params()).unwrap();
+            let d = &field.disparity;
+            assert_eq!(field.level, 1, "scale {scale} frame {frame}: refined at level 1");
+            assert_eq!((d.width, d.height), (w.div_ceil(2), h.div_ceil(2)), "the level-1 grid");
+            let (known, median, p90) = errors(d, TRUTH);
+            eprintln!("scale {scale} frame {frame}: known {known:.3}, |d - {TRUTH}| median {median:.4}, 90th percentile {p90:.4} px");
+            assert!(
+                known > 0.99 && median < 0.1 && p90 < 0.3,
+                "scale {scale} frame {frame}: known {known:.3}, |d - {TRUTH}| median {median:.3}, 90th percentile {p90:.3} px"
+            );
+        }
+    }
+}
+
+/// The networks were trained on increasing tone curves only: with the other view's contrast
+/// inverted they fail (the model card's limitation), where the classic search, which
+/// matches |ZNCC|, does not.
+#[test]
+fn inverted_contrast_defeats_the_network_not_the_classic_search() {
+    let Some(rt) = runtime() else { return };
+    let (reference, other) = pair(517, 301, TRUTH, |v| 0.9 - 0.8 * v);
+    let net = DisparityNet::new(&rt, NetKind::StereoNet)
+        .unwrap()
+        .with_refinement(true);
+    let field = NetDisparity::new(net, 2)
+        .unwrap()
+        .estimate(&reference, &other, &params())
+        .unwrap();
+    let (_, net_median, _) = errors(&field.disparity, TRUTH);
+    let field = ClassicDisparity.estimate(&reference, &other, &params()).unwrap();
+    let (known, classic_median, classic_p90) = errors(&field.disparity, TRUTH);
+    eprintln!("inverted: network median {net_median:.3} px; classic known {known:.3}, median {classic_median:.4}, 90th percentile {classic_p90:.4} px");
+    assert!(
+        net_median > 1.0,
+        "the network now follows inverted contrast (median {net_median:.3} px): update the model card"
+    );
+    assert!(
+        known > 0.99 && classic_median < 0.1 && classic_p90 < 0.3,
+        "classic: known {known:.3}, median {classic_median:.3}, 90th percentile {classic_p90:.3} px"
+    );
+}
