@@ -561,7 +561,10 @@ fn mask_unknown(out: &mut Plane, reference: &Plane, scale: usize) {
 
 /// A network as the pipeline's [`DisparityMethod`]: runs at `1/scale` of the rectified
 /// size (a power of two), warm-started from its own previous output re-anchored to the
-/// coarse classic search ([`REANCHOR_PX`]).
+/// coarse classic search ([`REANCHOR_PX`]); with refinement on, its field is refined at the
+/// finer of its level and the classic search's finest level (`DisparityParams::finest_level`).
+/// Each view is reduced once per frame ([`Reductions`]) for the anchor, the network's input
+/// and the refinement.
 pub struct NetDisparity {
     net: DisparityNet,
     scale: usize,
