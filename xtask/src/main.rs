@@ -339,31 +339,7 @@ fn bench_nn() -> Result<()> {
         }
     }
     let heldout = w.join("stereo_heldout_min");
-    if !heldout.join("disp.npy").exists() {
-        let mut c = Command::new(&sim);
-        c.args([
-            "dataset",
-            "--kind",
-            "stereo",
-            "--count",
-            "24",
-            "--size",
-            "256x320",
-            "--scale",
-            "2",
-            "--seed",
-            "77",
-            "--tone-curves",
-            // As the training sets: the right crop starts where the smallest disparity of the
-            // crop becomes 0, so the disparities are positive (the Middlebury convention every
-            // method searches in).
-            "--right-offset",
-            "min",
-            "--out",
-        ])
-        .arg(&heldout);
-        run(c, "hil-sim dataset (held-out stereo pairs)")?;
-    }
+    stereo_set(&sim, &heldout, "24", "256x320", "2", "held-out stereo pairs")?;
     let middlebury = root().join("../shared/data/stereo/middlebury");
     for (label, data_args, save) in [
         (
@@ -432,28 +408,7 @@ fn bench_nn() -> Result<()> {
     }
     // One direction at 544x1024 as the pipeline runs it, per method, on a simulated pair.
     let pair = w.join("stereo_544");
-    if !pair.join("disp.npy").exists() {
-        let mut c = Command::new(&sim);
-        c.args([
-            "dataset",
-            "--kind",
-            "stereo",
-            "--count",
-            "2",
-            "--size",
-            "544x1024",
-            "--scale",
-            "1",
-            "--seed",
-            "77",
-            "--tone-curves",
-            "--right-offset",
-            "min",
-            "--out",
-        ])
-        .arg(&pair);
-        run(c, "hil-sim dataset (a 544x1024 pair)")?;
-    }
+    stereo_set(&sim, &pair, "2", "544x1024", "1", "a 544x1024 pair")?;
     let mut c = cargo();
     c.args([
         "run",
@@ -468,6 +423,37 @@ fn bench_nn() -> Result<()> {
     .arg("6");
     run(c, "disparity_timing (one direction at 544x1024)")?;
     Ok(())
+}
+
+/// `hil-sim dataset --kind stereo` at `out` unless it is there: `count` crops of `size`
+/// at `scale`, seed 77 (held out from every training set's seed), tone curves, and the
+/// right crop starting where the crop's smallest disparity becomes 0 (`--right-offset
+/// min`, as the training sets: positive disparities, the Middlebury convention every
+/// method searches in).
+fn stereo_set(sim: &Path, out: &Path, count: &str, size: &str, scale: &str, what: &str) -> Result<()> {
+    if out.join("disp.npy").exists() {
+        return Ok(());
+    }
+    let mut c = Command::new(sim);
+    c.args([
+        "dataset",
+        "--kind",
+        "stereo",
+        "--count",
+        count,
+        "--size",
+        size,
+        "--scale",
+        scale,
+        "--seed",
+        "77",
+        "--tone-curves",
+        "--right-offset",
+        "min",
+        "--out",
+    ])
+    .arg(out);
+    run(c, &format!("hil-sim dataset ({what})"))
 }
 
 /// The developer-only training venv with torch, onnx and onnxruntime:

@@ -11,30 +11,7 @@ use std::hint::black_box;
 
 use criterion::{criterion_group, criterion_main, Criterion, SamplingMode};
 use specfuse_core::disparity::{disparity_coarse_to_fine, refine_disparity, DisparityField, DisparityParams};
-use specfuse_core::image::Plane;
-
-/// Value noise: a hashed lattice every `cell` pixels, bilinearly interpolated.
-fn value_noise(x: f64, y: f64, cell: f64, seed: u64) -> f64 {
-    let lattice = |i: i64, j: i64| {
-        let mut z =
-            (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (j as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F) ^ seed;
-        z ^= z >> 29;
-        z = z.wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        (z >> 11) as f64 / (1u64 << 53) as f64
-    };
-    let (fx, fy) = (x / cell, y / cell);
-    let (i, j) = (fx.floor() as i64, fy.floor() as i64);
-    let (tx, ty) = (fx - i as f64, fy - j as f64);
-    let top = lattice(i, j) * (1.0 - tx) + lattice(i + 1, j) * tx;
-    let bottom = lattice(i, j + 1) * (1.0 - tx) + lattice(i + 1, j + 1) * tx;
-    top * (1.0 - ty) + bottom * ty
-}
-
-/// Texture at three scales.
-fn texture(x: f64, y: f64) -> f32 {
-    (0.2 + 0.4 * value_noise(x, y, 3.0, 1) + 0.25 * value_noise(x, y, 9.0, 2) + 0.15 * value_noise(x, y, 31.0, 3))
-        as f32
-}
+use specfuse_core::image::{noise_texture, value_noise, Plane};
 
 fn bench(c: &mut Criterion) {
     let (w, h) = (1024usize, 544usize);
@@ -46,8 +23,8 @@ fn bench(c: &mut Criterion) {
     let mut vis = Plane::new(w, h);
     for (i, (n, v)) in nir.data.iter_mut().zip(vis.data.iter_mut()).enumerate() {
         let (xf, yf) = ((i % w) as f64, (i / w) as f64);
-        *n = texture(xf, yf);
-        *v = 0.9 - 1.7 * texture((xf - a - cy * yf) / (1.0 + b), yf);
+        *n = noise_texture(xf, yf);
+        *v = 0.9 - 1.7 * noise_texture((xf - a - cy * yf) / (1.0 + b), yf);
     }
     let p = DisparityParams {
         min_disparity: -20.0,

@@ -10,30 +10,8 @@ mod common;
 use common::runtime;
 
 use specfuse_core::disparity::{ClassicDisparity, DisparityMethod, DisparityParams};
-use specfuse_core::image::Plane;
+use specfuse_core::image::{noise_texture, Plane};
 use specfuse_nn::stereo::{DisparityNet, NetDisparity, NetKind};
-
-/// Smooth value noise in [0, 1): bilinear between hashed lattice values `cell` apart.
-fn value_noise(x: f64, y: f64, cell: f64, seed: u64) -> f64 {
-    let lattice = |i: i64, j: i64| {
-        let mut z =
-            (i as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ (j as u64).wrapping_mul(0xC2B2_AE3D_27D4_EB4F) ^ seed;
-        z ^= z >> 29;
-        z = z.wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        (z >> 11) as f64 / (1u64 << 53) as f64
-    };
-    let (fx, fy) = (x / cell, y / cell);
-    let (i, j) = (fx.floor() as i64, fy.floor() as i64);
-    let (tx, ty) = (fx - i as f64, fy - j as f64);
-    let top = lattice(i, j) * (1.0 - tx) + lattice(i + 1, j) * tx;
-    let bottom = lattice(i, j + 1) * (1.0 - tx) + lattice(i + 1, j + 1) * tx;
-    top * (1.0 - ty) + bottom * ty
-}
-
-fn texture(x: f64, y: f64) -> f32 {
-    (0.2 + 0.4 * value_noise(x, y, 3.0, 1) + 0.25 * value_noise(x, y, 9.0, 2) + 0.15 * value_noise(x, y, 31.0, 3))
-        as f32
-}
 
 /// The rig's convention: `x_other = x_reference + d`, so `other(x) = reference(x - d)`.
 /// The other view has another brightness mapping, `tone` of the reference's.
@@ -43,8 +21,8 @@ fn pair(w: usize, h: usize, d: f64, tone: impl Fn(f32) -> f32) -> (Plane, Plane)
     for y in 0..h {
         for x in 0..w {
             let (xf, yf) = (x as f64, y as f64);
-            reference.data[y * w + x] = texture(xf, yf);
-            other.data[y * w + x] = tone(texture(xf - d, yf));
+            reference.data[y * w + x] = noise_texture(xf, yf);
+            other.data[y * w + x] = tone(noise_texture(xf - d, yf));
         }
     }
     (reference, other)
