@@ -204,13 +204,13 @@ impl PipelineArgs {
             c.demosaic = m;
         }
         if self.disparity.net().is_some() {
-            // A network at 1/N size resolves about one of its own pixels: N full-size
-            // pixels is the left-right agreement to ask of it. Refined, its field is at
-            // the finer of its level and the classic search's finest level.
-            let mut n = self.disparity_scale;
-            if self.disparity == DisparityChoice::StereonetRefined {
-                n = n.min(1 << c.disparity.finest_level);
-            }
+            // A field at 1/N size resolves about one of its own pixels: N full-size pixels
+            // is the left-right agreement to ask of it.
+            let n = specfuse_nn::stereo::field_scale(
+                self.disparity_scale,
+                self.disparity == DisparityChoice::StereonetRefined,
+                c.disparity.finest_level,
+            );
             c.lr_tolerance_px = c.lr_tolerance_px.max(n as f32);
         }
         c

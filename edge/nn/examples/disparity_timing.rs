@@ -7,7 +7,8 @@
 //! images, and every method runs exactly as the pipeline's forward direction does: the
 //! networks at 1/2 of that size (544x1024), warm-started from the previous frame and
 //! re-anchored to the coarse classic search at 1/8, `stereonet-refined` refined at
-//! 544x1024; `classic` searches down to 544x1024. The same pair is fed every frame (a
+//! 544x1024 (also from the network at 1/4, 272x512, as `--disparity-scale 4` runs it);
+//! `classic` searches down to 544x1024. The same pair is fed every frame (a
 //! static scene): the networks' and the refinement's cost does not depend on the values.
 //!
 //! ```text

@@ -559,6 +559,18 @@ fn mask_unknown(out: &mut Plane, reference: &Plane, scale: usize) {
     }
 }
 
+/// The reduction (a power of two) of the field [`NetDisparity`] returns for a network at
+/// `1/net_scale` of the rectified size: the network's own, or with refinement on the finer
+/// of it and the classic search's finest level `2^finest_level` (a network at 1/4 refined at
+/// 1/2).
+pub fn field_scale(net_scale: usize, refine: bool, finest_level: usize) -> usize {
+    if refine {
+        net_scale.min(1 << finest_level)
+    } else {
+        net_scale
+    }
+}
+
 /// A network as the pipeline's [`DisparityMethod`]: runs at `1/scale` of the rectified
 /// size (a power of two), warm-started from its own previous output re-anchored to the
 /// coarse classic search ([`REANCHOR_PX`]); with refinement on, its field is refined at the
@@ -609,7 +621,7 @@ impl DisparityMethod for NetDisparity {
         check_pair(reference, other).map_err(|e| e.to_string())?;
         // Both views reduced once for the frame: the coarse anchor's levels, the network's
         // input (level log2(scale)) and the refinement's level all come from these.
-        let net_level = self.scale.trailing_zeros() as usize;
+        let net_level = self.net_level();
         let top = params.coarsest_level.max(net_level);
         let (reference, other) = (Reductions::new(reference, top), Reductions::new(other, top));
         let (reference, other) = (&reference, &other);
@@ -651,10 +663,9 @@ impl DisparityMethod for NetDisparity {
         if !self.net.refine {
             return Ok(field);
         }
-        // At the network's level, or the classic search's finest level where that is finer
-        // (a network at 1/4 of the rectified size refined at 1/2).
+        let level = field_scale(self.scale, true, params.finest_level).trailing_zeros() as usize;
         let params = DisparityParams {
-            finest_level: field.level.min(params.finest_level),
+            finest_level: level,
             threads: self.net.threads,
             ..params.clone()
         }
@@ -669,6 +680,11 @@ impl DisparityMethod for NetDisparity {
 }
 
 impl NetDisparity {
+    /// The pyramid level of the network's input and output grid: log2 of its scale.
+    fn net_level(&self) -> usize {
+        self.scale.trailing_zeros() as usize
+    }
+
     /// The initial field of a frame without a warm start: the classic coarse-to-fine
     /// search over the whole working range, stopped at 1/8 resolution (cheap: the fine
     /// levels are what costs), sampled on the network's low grid in its (mirrored,
@@ -703,7 +719,7 @@ impl NetDisparity {
         let f = self.net.kind.low_factor();
         let s = self.scale as f64;
         // The network's input: the reduced view, padded to multiples of 8 ([`prepare`]).
-        let input = reference.level(self.scale.trailing_zeros() as usize);
+        let input = reference.level(self.net_level());
         let vw = input.width;
         let (w, h) = (vw.div_ceil(8) * 8, input.height.div_ceil(8) * 8);
         let (lw, lh) = (w / f, h / f);
@@ -743,6 +759,19 @@ mod tests {
                 "{w}x{h}: 1/{s} is not the least"
             );
         }
+    }
+
+    #[test]
+    fn a_refined_field_is_at_most_at_the_classic_finest_level() {
+        // The pipeline's default: the network at 1/2, the classic search down to level 1.
+        assert_eq!(field_scale(2, true, 1), 2);
+        assert_eq!(field_scale(2, false, 1), 2);
+        // At 1/4 the network's field is refined at 1/2; unrefined it stays at 1/4.
+        assert_eq!(field_scale(4, true, 1), 2);
+        assert_eq!(field_scale(4, false, 1), 4);
+        // Finer than the classic search's finest level is kept.
+        assert_eq!(field_scale(1, true, 1), 1);
+        assert_eq!(field_scale(8, true, 0), 1);
     }
 
     #[test]
