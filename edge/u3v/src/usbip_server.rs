@@ -15,7 +15,9 @@
 //!   transfer (a real device NAKs until then). A halted stream endpoint fails them with -EPIPE.
 //! - CMD_UNLINK: a queued URB is dropped and answered -ECONNRESET; an already answered one 0.
 //!
-//! `faults.disconnected` on the device closes the connection (the host sees an unplug).
+//! `faults.disconnected` on the device closes the connection (the host sees an unplug). As on a bus,
+//! an unplug loses only the URBs in flight: the answers already written reach the host (the server
+//! half-closes and reads on until the host closes, so the close never resets the connection).
 
 use std::collections::VecDeque;
 use std::io::{self, Read, Write};
@@ -25,7 +27,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::mpsc::{self, RecvTimeoutError};
 use std::sync::{Arc, Mutex};
 use std::thread::{self, JoinHandle};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 use std::vec;
 use std::vec::Vec;
 
@@ -43,6 +45,10 @@ use crate::usbip::{
 
 /// Largest transfer buffer the server accepts in one CMD_SUBMIT.
 pub const MAX_URB_BUFFER: usize = 64 << 20;
+
+/// How long a closing connection waits for the host to read the answers already written and close its
+/// end (it does so at once on reading the end; this bounds a host that hangs).
+const LINGER: Duration = Duration::from_secs(3);
 
 /// Vendor / product ids of the emulated cameras (a test id pair; no real vendor is claimed).
 pub const EMULATED_VENDOR_ID: u16 = 0x1209;
@@ -341,6 +347,18 @@ fn serve_urbs(conn: TcpStream, dev: &ServedDevice) -> io::Result<()> {
         ack_buf: vec![0u8; 64 * 1024],
     };
     let r = s.run(&rx);
+    // An unplug loses only what was in flight: the answers already written must reach the host. Closing
+    // a socket with unread input resets the connection and discards what is still queued for sending
+    // (a host that reads late, still submitting), so half-close and read on until the host closes its
+    // end, which it does on reading the end of the answers (or LINGER passes).
+    let _ = s.conn.shutdown(Shutdown::Write);
+    let deadline = Instant::now() + LINGER;
+    while let Some(left) = deadline.checked_duration_since(Instant::now()) {
+        // What the host still submits is dropped; the reader ends when the host has closed.
+        if let Err(RecvTimeoutError::Disconnected) = rx.recv_timeout(left) {
+            break;
+        }
+    }
     // The reader ends when the socket closes.
     let _ = s.conn.shutdown(Shutdown::Both);
     drop(rx);
@@ -376,15 +394,19 @@ impl Session<'_> {
             } else {
                 Duration::from_micros(500)
             };
+            // Requests are taken in the order the host sent them, each followed by what the device
+            // can answer then (an URB queued on a halted endpoint fails before a later
+            // CLEAR_FEATURE(ENDPOINT_HALT) is seen, as on a bus).
             match rx.recv_timeout(wait) {
                 Ok(m) => self.handle(m)?,
                 Err(RecvTimeoutError::Timeout) => {}
                 Err(RecvTimeoutError::Disconnected) => return Ok(()),
             }
+            self.progress()?;
             while let Ok(m) = rx.try_recv() {
                 self.handle(m)?;
+                self.progress()?;
             }
-            self.progress()?;
         }
     }
 

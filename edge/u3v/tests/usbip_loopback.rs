@@ -260,3 +260,100 @@ fn queued_stream_stall_clear_halt_unlink_and_disconnect() {
     let t = UsbipTransport::import(server.addr, "1-1").unwrap();
     assert_eq!(t.device().serial_number, "SF-VIS-0001");
 }
+
+/// An unplug loses only what was in flight: every answer the server wrote before it reaches the
+/// host, also when the host reads late (its receive window full, the answers still queued on the
+/// server) and its submissions still arrive while the server closes. Raw USB/IP on a socket, so the
+/// test controls when the host reads.
+#[test]
+fn answers_written_before_an_unplug_reach_a_host_that_reads_late() {
+    use specfuse_u3v::usbip::{self, Body, Direction, Header, HEADER_LEN, OP_HEADER_LEN, USB_DEVICE_LEN};
+    use std::io::{Read, Write};
+    use std::net::{Shutdown, TcpStream};
+    use std::sync::atomic::{AtomicBool, Ordering};
+
+    let (dev, server) = serve();
+    let mut conn = TcpStream::connect(server.addr).unwrap();
+    conn.write_all(&usbip::encode_req_import("1-1").unwrap()).unwrap();
+    let mut rep = vec![0u8; OP_HEADER_LEN + USB_DEVICE_LEN];
+    conn.read_exact(&mut rep).unwrap();
+    let devid = usbip::decode_rep_import(&rep).unwrap().unwrap().devid();
+
+    // 48 transfers of 256 KiB (12 MiB: more than both sockets buffer), numbered by their bytes.
+    const N: usize = 48;
+    const LEN: usize = 256 << 10;
+    for k in 0..N {
+        dev.lock().unwrap().push_stream_transfer(vec![k as u8 + 1; LEN]);
+    }
+    let submit = move |seq: u32| Header::submit(seq, devid, Direction::In, 2, LEN as u32, [0; 8]).encode();
+    let mut burst = Vec::new();
+    for seq in 1..=N as u32 {
+        burst.extend_from_slice(&submit(seq));
+    }
+    conn.write_all(&burst).unwrap();
+    // The server answers what fits into the sockets, then waits for the host to read.
+    let t0 = std::time::Instant::now();
+    while dev.lock().unwrap().stream_transfers_pending() > N - 8 {
+        assert!(t0.elapsed() < T, "the server took no transfers");
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    std::thread::sleep(Duration::from_millis(100));
+    let answered_before = N - dev.lock().unwrap().stream_transfers_pending();
+    dev.lock().unwrap().faults.disconnected = true;
+
+    // The host goes on submitting (it has not seen the unplug yet) while it reads.
+    let done = Arc::new(AtomicBool::new(false));
+    let sender = {
+        let mut w = conn.try_clone().unwrap();
+        let done = Arc::clone(&done);
+        std::thread::spawn(move || {
+            let mut seq = N as u32 + 1;
+            while !done.load(Ordering::SeqCst) {
+                if w.write_all(&submit(seq)).is_err() {
+                    return;
+                }
+                seq += 1;
+                std::thread::sleep(Duration::from_micros(200));
+            }
+        })
+    };
+    let mut got = Vec::new();
+    let end = loop {
+        let mut h = [0u8; HEADER_LEN];
+        if let Err(e) = conn.read_exact(&mut h) {
+            break e;
+        }
+        let header = Header::decode(&h).unwrap();
+        let Body::RetSubmit {
+            status, actual_length, ..
+        } = header.body
+        else {
+            panic!("{header:?}")
+        };
+        assert_eq!((status, actual_length as usize), (0, LEN), "seqnum {}", header.seqnum);
+        let mut data = vec![0u8; LEN];
+        conn.read_exact(&mut data)
+            .unwrap_or_else(|e| panic!("payload of seqnum {}: {e}", header.seqnum));
+        assert!(
+            data.iter().all(|&b| b == got.len() as u8 + 1),
+            "seqnum {}",
+            header.seqnum
+        );
+        got.push(header.seqnum);
+    };
+    done.store(true, Ordering::SeqCst);
+    let _ = conn.shutdown(Shutdown::Both);
+    sender.join().unwrap();
+    assert_eq!(
+        end.kind(),
+        std::io::ErrorKind::UnexpectedEof,
+        "the link should end after the last answer, not reset ({end}); answers read: {}",
+        got.len()
+    );
+    assert!(
+        got.len() >= answered_before,
+        "{} answers read, {answered_before} taken before the unplug",
+        got.len()
+    );
+    assert_eq!(got, (1..=got.len() as u32).collect::<Vec<_>>());
+}
