@@ -186,39 +186,53 @@ fn usb_source_without_usb_fails_clearly() {
     assert!(e.contains("usbip://") && e.contains("usb:SERIAL"), "{e}");
 }
 
-/// What the host must have counted for the faults the server injected into one camera's blocks: a
-/// fault counts where the host read that block (block ids up to the last leader it saw in that
-/// connection epoch; everything before a disconnect was read).
+/// What the host must have counted for the faults the server injected into one camera's blocks, as
+/// ranges. A fault counts where the host read that block: block ids up to the last leader it saw in
+/// that connection epoch, and everything before a disconnect (the server unplugs between blocks).
+/// Where the host itself ended an epoch (a restart, or the end of the acquisition) it may have left
+/// the block of its last leader half read (a restart drops it uncounted) and may or may not have
+/// read the leaderless or stalled blocks after it, so those count 0 or 1.
 fn expected_counters(
     injections: &[hil_sim::serve::Injection],
     last_block_ids: &[Option<u64>],
-) -> [(&'static str, u64); 9] {
+) -> [(&'static str, u64, u64); 9] {
     use hil_sim::serve::FaultKind as K;
-    let (mut short, mut incomplete, mut trailer, mut dup, mut missing, mut dropped, mut stalls, mut reconnects) =
-        (0, 0, 0, 0, 0, 0, 0, 0);
-    let epochs = last_block_ids.len() as u64;
+    #[derive(Default, Clone, Copy)]
+    struct Range(u64, u64);
+    impl Range {
+        fn add(&mut self, certain: bool) {
+            *self = Range(self.0 + u64::from(certain), self.1 + 1);
+        }
+    }
+    let [mut short, mut incomplete, mut trailer, mut dup, mut missing, mut dropped, mut stalls, mut reconnects] =
+        [Range::default(); 8];
     for i in injections {
         let e = i.generation - 1;
         let last = last_block_ids.get(e as usize).copied().flatten().unwrap_or(0);
+        let unplugged = injections
+            .iter()
+            .any(|j| j.generation == i.generation && j.kind == K::Disconnect);
         let in_range = i.block_id <= last;
-        let read = in_range || e + 1 < epochs;
+        // The host ended this epoch at its own time: its last block and what came after are uncertain.
+        let cut = !unplugged && i.block_id == last;
         match i.kind {
-            K::DropPayload | K::TruncatePayload if in_range => (short, incomplete) = (short + 1, incomplete + 1),
-            K::TrailerStatus(_) if in_range => (trailer, incomplete) = (trailer + 1, incomplete + 1),
-            K::DupLeader if in_range => dup += 1,
+            K::DropPayload | K::TruncatePayload if in_range => {
+                short.add(!cut);
+                incomplete.add(!cut);
+            }
+            K::TrailerStatus(_) if in_range => {
+                trailer.add(!cut);
+                incomplete.add(!cut);
+            }
+            K::DupLeader if in_range => dup.add(true),
             K::LoseLeader | K::Stall => {
-                if read {
-                    if i.kind == K::Stall {
-                        stalls += 1;
-                    } else {
-                        missing += 1;
-                    }
-                }
+                let n = if i.kind == K::Stall { &mut stalls } else { &mut missing };
+                n.add(in_range || unplugged);
                 if in_range {
-                    dropped += 1;
+                    dropped.add(true);
                 }
             }
-            K::Disconnect => reconnects += 1,
+            K::Disconnect => reconnects.add(true),
             _ => {}
         }
     }
@@ -233,6 +247,7 @@ fn expected_counters(
         ("stalls", stalls),
         ("reconnects", reconnects),
     ]
+    .map(|(k, r)| (k, r.0, r.1))
 }
 
 #[test]
@@ -283,8 +298,14 @@ fn acquire_under_faults_counts_them_and_stays_bit_exact() {
         injected_total += inj.len();
         let last: Vec<Option<u64>> = serde_json::from_value(stats[cam]["last_block_ids"].clone()).unwrap();
         let got = &stats[cam]["counters"];
-        for (k, want) in expected_counters(&inj, &last) {
-            assert_eq!(got[k].as_u64(), Some(want), "{cam} {k}: injected {inj:?}\n{stats:#}");
+        for (k, lo, hi) in expected_counters(&inj, &last) {
+            let n = got[k]
+                .as_u64()
+                .unwrap_or_else(|| panic!("{cam} {k} missing\n{stats:#}"));
+            assert!(
+                (lo..=hi).contains(&n),
+                "{cam} {k}: {n}, expected {lo}..={hi}: injected {inj:?}\n{stats:#}"
+            );
         }
         let e = served.emulator_counters(c);
         let ctl = &stats[cam]["control"];
