@@ -190,8 +190,9 @@ fn usb_source_without_usb_fails_clearly() {
 /// ranges. A fault counts where the host read that block: block ids up to the last leader it saw in
 /// that connection epoch, and everything before a disconnect (the server unplugs between blocks).
 /// Where the host itself ended an epoch (a restart, or the end of the acquisition) it may have left
-/// the block of its last leader half read (a restart drops it uncounted) and may or may not have
-/// read the leaderless or stalled blocks after it, so those count 0 or 1.
+/// the block of its last leader half read (a restart drops it uncounted, its duplicate leader
+/// unseen) and may or may not have read the leaderless or stalled blocks after it, so those count
+/// 0 or 1.
 fn expected_counters(
     injections: &[hil_sim::serve::Injection],
     last_block_ids: &[Option<u64>],
@@ -224,7 +225,7 @@ fn expected_counters(
                 trailer.add(!cut);
                 incomplete.add(!cut);
             }
-            K::DupLeader if in_range => dup.add(true),
+            K::DupLeader if in_range => dup.add(!cut),
             K::LoseLeader | K::Stall => {
                 let n = if i.kind == K::Stall { &mut stalls } else { &mut missing };
                 n.add(in_range || unplugged);
