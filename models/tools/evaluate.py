@@ -659,7 +659,10 @@ LIMITS = {
   sets its EPE is above the init's. In use the warm init is its own previous output.
   The edge's `stereonet-refined` method gives back that sub-pixel accuracy: one pass of the
   classic |ZNCC| search's finest level from the network's field, whose local fits replace
-  it where matches surround a pixel (README, Networks).
+  it where matches surround a pixel (README, Networks). On full-scale 544x1024 simulated
+  pairs, run with its refinement at half their size (`specfuse-edge disparity --net-scale
+  2`), it was the most accurate method there: 0.29 px on the pixels every method matched
+  against 0.44 for the classic search, in 109-117 ms per pair (README, Networks).
 - The search covers +-64 input pixels around `disp_init` per call: a cold start needs a
   constant init within that range of the scene (e.g. the mean disparity of the working
   distance), or iterate by feeding `disparity_low` back.

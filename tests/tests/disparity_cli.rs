@@ -4,9 +4,10 @@
 //! compact network (ONNX Runtime from the setup cache, as CI installs it).
 //!
 //! The same for the refined network, and on held-out simulated cross-spectral pairs
-//! (`hil-sim dataset --kind stereo`, seed 77, never drawn by the training sets) the
+//! (`hil-sim dataset --kind stereo`, seeds 77 and 78, never drawn by the training sets) the
 //! refined network must beat the classic search where both give a value (issue 6's
-//! disparity target), through `specfuse-edge eval disparity`.
+//! disparity target), through `specfuse-edge eval disparity`: at 256x320, and at 544x1024
+//! with the network and its refinement at 1/2 (the fast setting).
 //!
 //! The check must only remove pixels (the kept ones keep their values bit for bit) and
 //! what it removes must be worse than what it keeps: on the kept pixels the error is
@@ -161,19 +162,17 @@ fn same_pixel_row(table: &str, method: &str) -> (f64, f64) {
     (cells[0], cells[1])
 }
 
-/// Six held-out simulated pairs (seed 77 as the README's 24, but a set of 6 draws other
-/// scenes). Measured: on the pixels where all three have a value EPE 0.59 (classic), 0.79
-/// (stereonet) and 0.36 px (stereonet-refined), bad-1 17.3, 16.9 and 10.1 %.
-#[test]
-fn refined_network_beats_the_classic_search_on_held_out_simulated_pairs() {
-    let work = bin_dir().join("disparity-heldout");
+/// `hil-sim dataset --kind stereo` with `dataset` (count, size, scale, seed) into a fresh
+/// `name` folder, tone curves and `--right-offset min` as in training, then `eval disparity`
+/// on all of its `pairs` with `eval`; returns the printed tables.
+fn held_out_table(name: &str, dataset: &[&str], pairs: usize, eval: &[&str]) -> String {
+    let work = bin_dir().join(name);
     let _ = std::fs::remove_dir_all(&work);
-    let set = work.join("stereo_heldout_min");
+    let set = work.join("stereo");
     let st = Command::new(bin("hil-sim"))
-        .args([
-            "dataset", "--kind", "stereo", "--count", "6", "--size", "256x320", "--scale", "2",
-        ])
-        .args(["--seed", "77", "--tone-curves", "--right-offset", "min", "--out"])
+        .args(["dataset", "--kind", "stereo"])
+        .args(dataset)
+        .args(["--tone-curves", "--right-offset", "min", "--out"])
         .arg(&set)
         .status()
         .expect("run hil-sim dataset");
@@ -181,21 +180,31 @@ fn refined_network_beats_the_classic_search_on_held_out_simulated_pairs() {
     let o = Command::new(bin("specfuse-edge"))
         .args(["eval", "disparity", "--dataset"])
         .arg(&set)
-        .args([
-            "--dataset-pairs",
-            "6",
-            "--methods",
-            "classic,stereonet,stereonet-refined",
-        ])
+        .args(["--dataset-pairs", &pairs.to_string()])
+        .args(eval)
         .output()
         .expect("run specfuse-edge eval disparity");
-    let table = String::from_utf8_lossy(&o.stdout);
+    let table = String::from_utf8_lossy(&o.stdout).into_owned();
     assert!(
         o.status.success(),
         "eval disparity failed:\n{table}{}",
         String::from_utf8_lossy(&o.stderr)
     );
     println!("{table}");
+    table
+}
+
+/// Six held-out simulated pairs (seed 77 as the README's 24, but a set of 6 draws other
+/// scenes). Measured: on the pixels where all three have a value EPE 0.59 (classic), 0.79
+/// (stereonet) and 0.36 px (stereonet-refined), bad-1 17.3, 16.9 and 10.1 %.
+#[test]
+fn refined_network_beats_the_classic_search_on_held_out_simulated_pairs() {
+    let table = held_out_table(
+        "disparity-heldout",
+        &["--count", "6", "--size", "256x320", "--scale", "2", "--seed", "77"],
+        6,
+        &["--methods", "classic,stereonet,stereonet-refined"],
+    );
     let classic = same_pixel_row(&table, "classic");
     let net = same_pixel_row(&table, "stereonet");
     let refined = same_pixel_row(&table, "stereonet-refined");
@@ -206,5 +215,30 @@ fn refined_network_beats_the_classic_search_on_held_out_simulated_pairs() {
     assert!(
         refined.0 < net.0,
         "the refinement did not improve the network: {refined:?} vs {net:?}"
+    );
+}
+
+/// The fast setting at the target's size: four held-out 544x1024 pairs at full scale (seed
+/// 78, as the README's 8), `stereonet-refined` at `--net-scale 2` (network and refinement
+/// at 272x512) against the classic search to full size (the disparity command's default)
+/// and to 1/2, on the pixels where all have a value.
+#[test]
+fn fast_refined_network_beats_the_classic_search_at_544x1024() {
+    let table = held_out_table(
+        "disparity-heldout-544",
+        &["--count", "4", "--size", "544x1024", "--scale", "1", "--seed", "78"],
+        4,
+        &["--methods", "classic,stereonet-refined", "--scales", "1,2"],
+    );
+    let classic = same_pixel_row(&table, "classic 1/1");
+    let classic_half = same_pixel_row(&table, "classic 1/2");
+    let fast = same_pixel_row(&table, "stereonet-refined 1/2");
+    assert!(
+        fast.0 < 0.9 * classic.0 && fast.1 < classic.1,
+        "stereonet-refined 1/2 {fast:?} vs classic {classic:?} (EPE px, bad-1 %)"
+    );
+    assert!(
+        fast.0 < classic_half.0,
+        "stereonet-refined 1/2 {fast:?} vs classic 1/2 {classic_half:?} (EPE px, bad-1 %)"
     );
 }

@@ -339,7 +339,7 @@ fn bench_nn() -> Result<()> {
         }
     }
     let heldout = w.join("stereo_heldout_min");
-    stereo_set(&sim, &heldout, "24", "256x320", "2", "held-out stereo pairs")?;
+    stereo_set(&sim, &heldout, "24", "256x320", "2", "77", "held-out stereo pairs")?;
     let middlebury = root().join("../shared/data/stereo/middlebury");
     for (label, data_args, save) in [
         (
@@ -385,6 +385,22 @@ fn bench_nn() -> Result<()> {
         .arg(format!("sgbm={}", save.display()));
         run(c, &format!("eval disparity ({label})"))?;
     }
+    // The target's size: 544x1024 pairs at full scale, every method also at 1/2 (the
+    // networks' fast setting: network and refinement at 272x512).
+    let set544 = w.join("stereo_544x8");
+    stereo_set(&sim, &set544, "8", "544x1024", "1", "78", "held-out 544x1024 pairs")?;
+    let mut c = Command::new(&edge);
+    c.args(["eval", "disparity", "--dataset"]).arg(&set544).args([
+        "--dataset-pairs",
+        "8",
+        "--methods",
+        "classic,stereonet-refined",
+        "--scales",
+        "1,2",
+        "--lr-check",
+        "1",
+    ]);
+    run(c, "eval disparity (544x1024, scales 1 and 1/2)")?;
     for (method, scale) in [
         ("classic", "2"),
         ("stereonet", "2"),
@@ -408,7 +424,7 @@ fn bench_nn() -> Result<()> {
     }
     // One direction at 544x1024 as the pipeline runs it, per method, on a simulated pair.
     let pair = w.join("stereo_544");
-    stereo_set(&sim, &pair, "2", "544x1024", "1", "a 544x1024 pair")?;
+    stereo_set(&sim, &pair, "2", "544x1024", "1", "77", "a 544x1024 pair")?;
     let mut c = cargo();
     c.args([
         "run",
@@ -426,11 +442,11 @@ fn bench_nn() -> Result<()> {
 }
 
 /// `hil-sim dataset --kind stereo` at `out` unless it is there: `count` crops of `size`
-/// at `scale`, seed 77 (held out from every training set's seed), tone curves, and the
-/// right crop starting where the crop's smallest disparity becomes 0 (`--right-offset
-/// min`, as the training sets: positive disparities, the Middlebury convention every
-/// method searches in).
-fn stereo_set(sim: &Path, out: &Path, count: &str, size: &str, scale: &str, what: &str) -> Result<()> {
+/// at `scale`, `seed` (77 or 78: held out from every training set's seed), tone curves,
+/// and the right crop starting where the crop's smallest disparity becomes 0
+/// (`--right-offset min`, as the training sets: positive disparities, the Middlebury
+/// convention every method searches in).
+fn stereo_set(sim: &Path, out: &Path, count: &str, size: &str, scale: &str, seed: &str, what: &str) -> Result<()> {
     if out.join("disp.npy").exists() {
         return Ok(());
     }
@@ -446,7 +462,7 @@ fn stereo_set(sim: &Path, out: &Path, count: &str, size: &str, scale: &str, what
         "--scale",
         scale,
         "--seed",
-        "77",
+        seed,
         "--tone-curves",
         "--right-offset",
         "min",

@@ -60,6 +60,13 @@ pub struct EvalDisparityArgs {
     /// right view's disparity from the mirrored pair; inconsistent pixels dropped).
     #[arg(long, value_name = "PX")]
     pub lr_check: Option<f32>,
+    /// Comma-separated reductions to run every method at, each a row of its own (`stereonet
+    /// 1/2`), the map upsampled to the pair: a network (and its refinement) at 1/N of the
+    /// pair, as `specfuse-edge disparity --net-scale N`; the classic search down to 1/N
+    /// (finest level log2 N). Default: the disparity command's (the classic search to full
+    /// size, the networks at 1 up to 544x1024).
+    #[arg(long, value_name = "N,...")]
+    pub scales: Option<String>,
     #[command(flatten)]
     pub nn: NnArgs,
 }
@@ -328,6 +335,18 @@ pub fn run(a: &EvalDisparityArgs) -> Result<()> {
                 .with_context(|| format!("--score {s:?}: expected NAME=DIR"))
         })
         .collect::<Result<_>>()?;
+    let scales: Option<Vec<usize>> = a
+        .scales
+        .as_deref()
+        .map(|list| {
+            list.split(',')
+                .map(|n| match n.trim().parse::<usize>() {
+                    Ok(n) if n.is_power_of_two() => Ok(n),
+                    _ => bail!("--scales {list:?}: {n:?} is not a power of two (1, 2, 4, ...)"),
+                })
+                .collect::<Result<_>>()
+        })
+        .transpose()?;
     let mut nets = Vec::new();
     for m in &methods {
         if *m != DisparityChoice::Classic {
@@ -352,31 +371,45 @@ pub fn run(a: &EvalDisparityArgs) -> Result<()> {
         // Every row's estimates, kept for the comparison on common pixels.
         let mut rows: Vec<(String, Vec<Vec<f32>>)> = Vec::new();
         let checks: Vec<Option<f32>> = std::iter::once(None).chain(a.lr_check.map(Some)).collect();
-        for m in &methods {
+        // (method, its reduction: None for the default).
+        let runs: Vec<(DisparityChoice, Option<usize>)> = methods
+            .iter()
+            .flat_map(|&m| match &scales {
+                Some(list) => list.iter().map(|&n| (m, Some(n))).collect(),
+                None => vec![(m, None)],
+            })
+            .collect();
+        for &(m, scale) in &runs {
+            let method = match scale {
+                Some(n) => format!("{} 1/{n}", m.name()),
+                None => m.name().to_string(),
+            };
             for check in &checks {
                 let name = match check {
-                    None => m.name().to_string(),
-                    Some(px) => format!("{} + left-right check {px} px", m.name()),
+                    None => method.clone(),
+                    Some(px) => format!("{method} + left-right check {px} px"),
                 };
                 let mut score = Score::default();
                 let mut ests = Vec::new();
                 for p in pairs {
                     let t = Instant::now();
                     let est = match (m, check) {
-                        (DisparityChoice::Classic, None) => classic_middlebury(&p.left, &p.right, p.max_disp),
+                        (DisparityChoice::Classic, None) => {
+                            classic_middlebury(&p.left, &p.right, p.max_disp, scale.unwrap_or(1))
+                        }
                         (DisparityChoice::Classic, Some(px)) => {
-                            classic_middlebury_checked(&p.left, &p.right, p.max_disp, *px)
+                            classic_middlebury_checked(&p.left, &p.right, p.max_disp, *px, scale.unwrap_or(1))
                         }
                         (_, check) => {
-                            let net = &mut nets.iter_mut().find(|(k, _)| k == m).expect("loaded").1;
-                            // As the disparity command does by default (1 up to 544x1024).
-                            let scale = specfuse_nn::stereo::net_scale_for(p.left.width, p.left.height);
+                            let net = &mut nets.iter_mut().find(|(k, _)| *k == m).expect("loaded").1;
+                            // As the disparity command does (by default 1 up to 544x1024).
+                            let scale = scale
+                                .unwrap_or_else(|| specfuse_nn::stereo::net_scale_for(p.left.width, p.left.height));
                             match check {
-                                None => net.disparity_middlebury(&p.left, &p.right, p.max_disp, scale)?,
-                                Some(px) => {
-                                    net.disparity_middlebury_checked(&p.left, &p.right, p.max_disp, *px, scale)?
-                                }
+                                None => net.disparity_middlebury(&p.left, &p.right, p.max_disp, scale),
+                                Some(px) => net.disparity_middlebury_checked(&p.left, &p.right, p.max_disp, *px, scale),
                             }
+                            .with_context(|| format!("{}: {} at 1/{scale}", p.name, m.name()))?
                         }
                     };
                     score.ms.push(t.elapsed().as_secs_f64() * 1e3);

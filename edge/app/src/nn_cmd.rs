@@ -361,8 +361,8 @@ impl DisparityCmd {
         let t = Instant::now();
         let d = match self.method.net() {
             None => match self.lr_check {
-                None => classic_middlebury(&left, &right, max_disp),
-                Some(px) => classic_middlebury_checked(&left, &right, max_disp, px),
+                None => classic_middlebury(&left, &right, max_disp, 1),
+                Some(px) => classic_middlebury_checked(&left, &right, max_disp, px, 1),
             },
             Some(_) => {
                 let scale = self
@@ -409,9 +409,10 @@ impl DisparityCmd {
 
 /// The classic search on a Middlebury-convention pair: the pipeline's convention is
 /// `x_other = x_ref + d`, so the interval is `-max_disp..0` and `D = -d`. The pyramid
-/// depth follows the image size (the coarsest level at least ~48 pixels wide) and the
-/// result is sampled at full resolution.
-pub fn classic_middlebury(left: &Plane, right: &Plane, max_disp: f64) -> Plane {
+/// depth follows the image size (the coarsest level at least ~48 pixels wide), the search
+/// runs down to `1/scale` (a power of two: finest level log2(scale), 1 in the disparity
+/// command) and the result is sampled at full resolution.
+pub fn classic_middlebury(left: &Plane, right: &Plane, max_disp: f64, scale: usize) -> Plane {
     let mut levels = 0;
     while levels < 5 && (left.width >> (levels + 1)) >= 48 && (left.height >> (levels + 1)) >= 32 {
         levels += 1;
@@ -420,7 +421,7 @@ pub fn classic_middlebury(left: &Plane, right: &Plane, max_disp: f64) -> Plane {
         min_disparity: -max_disp,
         max_disparity: 0.0,
         coarsest_level: levels,
-        finest_level: 0,
+        finest_level: (scale.trailing_zeros() as usize).min(levels),
         // One direction at a time here: all the cores.
         threads: std::thread::available_parallelism().map_or(1, |n| n.get()),
         ..DisparityParams::default()
@@ -439,9 +440,9 @@ pub fn classic_middlebury(left: &Plane, right: &Plane, max_disp: f64) -> Plane {
 
 /// [`classic_middlebury`] with a left-right consistency check: the right view's
 /// disparity is the same search on the mirrored pair with the right view as reference.
-pub fn classic_middlebury_checked(left: &Plane, right: &Plane, max_disp: f64, max_diff: f32) -> Plane {
-    let dl = classic_middlebury(left, right, max_disp);
-    let dr = mirrored(&classic_middlebury(&mirrored(right), &mirrored(left), max_disp));
+pub fn classic_middlebury_checked(left: &Plane, right: &Plane, max_disp: f64, max_diff: f32, scale: usize) -> Plane {
+    let dl = classic_middlebury(left, right, max_disp, scale);
+    let dr = mirrored(&classic_middlebury(&mirrored(right), &mirrored(left), max_disp, scale));
     specfuse_core::disparity::left_right_consistent(&dl, &dr, max_diff)
 }
 
