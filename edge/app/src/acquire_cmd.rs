@@ -1556,6 +1556,31 @@ fn latch(cam: &mut CameraHandle, rig: &Rig, clock: &mut ClockMap, settings: &mut
 const LATCH_INTERVAL: Duration = Duration::from_secs(1);
 /// After the master's last frame, the slave waits this long for its own last one.
 const SLAVE_GRACE: Duration = Duration::from_secs(5);
+
+/// The frames' pace within one epoch: their mean interval, from the first to the last arrival
+/// (never the time waited since, which would grow the longer the last frame is awaited).
+#[derive(Default)]
+struct Pace {
+    first: Option<Instant>,
+    last: Option<Instant>,
+    frames: u32,
+}
+
+impl Pace {
+    fn frame(&mut self, now: Instant) {
+        self.first.get_or_insert(now);
+        self.last = Some(now);
+        self.frames += 1;
+    }
+
+    /// The mean interval between frames once two have come.
+    fn interval(&self) -> Option<Duration> {
+        match (self.first, self.last) {
+            (Some(first), Some(last)) if self.frames >= 2 => Some((last - first) / (self.frames - 1)),
+            _ => None,
+        }
+    }
+}
 /// Latch attempts per clock sample: the one with the shortest round trip is kept.
 const LATCH_TRIES: usize = 4;
 
@@ -1612,8 +1637,8 @@ fn stream_camera(
     let mut last_progress = Instant::now();
     let mut last_host_ns = i64::MIN;
     let mut master_done_seen: Option<Instant> = None;
-    // (first frame's arrival, frames, stream start): the slave's pace.
-    let mut frame_arrivals: (Option<Instant>, u32, Instant) = (None, 0, Instant::now());
+    // The slave's pace in this epoch.
+    let mut pace = Pace::default();
     let n = (width * height) as usize;
     let mut resume: Option<(Resume, Vec<Vec<u8>>)> = None;
     let result = loop {
@@ -1673,6 +1698,8 @@ fn stream_camera(
             latch(&mut cam, rig, &mut clock, &mut settings);
             last_latch = Instant::now();
             epoch += 1;
+            // A reconnect's or restart's pause is no frame interval.
+            pace = Pace::default();
             last_block_ids.push(asm.last_block_id());
             if reconnected {
                 asm.reset();
@@ -1703,18 +1730,17 @@ fn stream_camera(
                 // The slave's frame of the master's last strobe may still be on its way (rendering,
                 // transfer); a strobe lost on the cable ends the wait after a grace period.
                 // Frames come as fast as the emulator or camera delivers them: wait three of the
-                // slave's own frame intervals, at least SLAVE_GRACE, at most the stall timeout.
-                let interval = match frame_arrivals {
-                    (Some(first), n, _) if n >= 2 => first.elapsed() / (n - 1),
-                    (_, _, since) => since.elapsed(),
-                };
-                let grace = (3 * interval).clamp(SLAVE_GRACE, opts.timeout.max(SLAVE_GRACE));
+                // slave's own frame intervals in this epoch, at least SLAVE_GRACE, at most half the
+                // stall timeout (that long while the pace is unknown), so that the wait ends here
+                // and the frames it lacks count as unpaired, not as a stall.
+                let most = (opts.timeout / 2).max(SLAVE_GRACE);
+                let grace = pace.interval().map_or(most, |i| (3 * i).clamp(SLAVE_GRACE, most));
                 if last_host_ns >= done - 1 - rig.tolerance_ns || seen.max(last_progress).elapsed() > grace {
                     break Ok(());
                 }
             }
         }
-        if last_progress.elapsed() > opts.timeout {
+        if last_progress.elapsed() > opts.timeout && master_done_seen.is_none() {
             break Err(anyhow::anyhow!(
                 "{}: no frame for {:?} (counters {:?})",
                 cam.identity.model,
@@ -1769,8 +1795,7 @@ fn stream_camera(
                             .host_ns(timestamp)
                             .unwrap_or_else(|| rig.t0.elapsed().as_nanos() as i64);
                         last_host_ns = host_ns;
-                        frame_arrivals.0.get_or_insert_with(Instant::now);
-                        frame_arrivals.1 += 1;
+                        pace.frame(Instant::now());
                         let f = Frame {
                             epoch,
                             block_id: leader.block_id,
@@ -2314,6 +2339,21 @@ mod tests {
         );
         assert_eq!(f.enums["PixelFormat"]["Mono10p"], u64::from(PixelFormat::MONO10P.0));
         assert_eq!(f.register("DeviceSerialNumber").unwrap(), (0x144, 64));
+    }
+
+    #[test]
+    fn the_slave_pace_is_its_frame_interval_however_long_it_has_waited_since() {
+        let t0 = Instant::now();
+        let mut p = Pace::default();
+        assert_eq!(p.interval(), None);
+        p.frame(t0);
+        assert_eq!(p.interval(), None, "one frame has no interval");
+        for k in 1..=4u32 {
+            p.frame(t0 + Duration::from_millis(100) * k);
+        }
+        assert_eq!(p.interval(), Some(Duration::from_millis(100)));
+        std::thread::sleep(Duration::from_millis(30));
+        assert_eq!(p.interval(), Some(Duration::from_millis(100)), "waiting is no interval");
     }
 
     #[test]
