@@ -194,6 +194,17 @@ fn held_out_table(name: &str, dataset: &[&str], pairs: usize, eval: &[&str]) -> 
     table
 }
 
+/// Asserts that row `better` of the same-pixel table has at least 10 % less EPE and a lower
+/// bad-1 rate than row `than`; returns `better`'s (EPE px, bad-1 %).
+fn more_accurate(table: &str, better: &str, than: &str) -> (f64, f64) {
+    let (a, b) = (same_pixel_row(table, better), same_pixel_row(table, than));
+    assert!(
+        a.0 < 0.9 * b.0 && a.1 < b.1,
+        "{better} {a:?} vs {than} {b:?} (EPE px, bad-1 % on the same pixels)"
+    );
+    a
+}
+
 /// Six held-out simulated pairs (seed 77 as the README's 24, but a set of 6 draws other
 /// scenes). Measured: on the pixels where all three have a value EPE 0.59 (classic), 0.79
 /// (stereonet) and 0.36 px (stereonet-refined), bad-1 17.3, 16.9 and 10.1 %.
@@ -205,13 +216,8 @@ fn refined_network_beats_the_classic_search_on_held_out_simulated_pairs() {
         6,
         &["--methods", "classic,stereonet,stereonet-refined"],
     );
-    let classic = same_pixel_row(&table, "classic");
     let net = same_pixel_row(&table, "stereonet");
-    let refined = same_pixel_row(&table, "stereonet-refined");
-    assert!(
-        refined.0 < 0.9 * classic.0 && refined.1 < classic.1,
-        "refined {refined:?} vs classic {classic:?} (EPE px, bad-1 %)"
-    );
+    let refined = more_accurate(&table, "stereonet-refined", "classic");
     assert!(
         refined.0 < net.0,
         "the refinement did not improve the network: {refined:?} vs {net:?}"
@@ -230,13 +236,8 @@ fn fast_refined_network_beats_the_classic_search_at_544x1024() {
         4,
         &["--methods", "classic,stereonet-refined", "--scales", "1,2"],
     );
-    let classic = same_pixel_row(&table, "classic 1/1");
+    let fast = more_accurate(&table, "stereonet-refined 1/2", "classic 1/1");
     let classic_half = same_pixel_row(&table, "classic 1/2");
-    let fast = same_pixel_row(&table, "stereonet-refined 1/2");
-    assert!(
-        fast.0 < 0.9 * classic.0 && fast.1 < classic.1,
-        "stereonet-refined 1/2 {fast:?} vs classic {classic:?} (EPE px, bad-1 %)"
-    );
     assert!(
         fast.0 < classic_half.0,
         "stereonet-refined 1/2 {fast:?} vs classic 1/2 {classic_half:?} (EPE px, bad-1 %)"
