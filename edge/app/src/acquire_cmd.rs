@@ -1554,8 +1554,10 @@ fn latch(cam: &mut CameraHandle, rig: &Rig, clock: &mut ClockMap, settings: &mut
 
 /// The clock latches of a stream are this far apart.
 const LATCH_INTERVAL: Duration = Duration::from_secs(1);
-/// After the master's last frame, the slave waits this long for its own last one.
+/// After the master's last frame, the slave waits at least this long for its own last one.
 const SLAVE_GRACE: Duration = Duration::from_secs(5);
+/// Latch attempts per clock sample: the one with the shortest round trip is kept.
+const LATCH_TRIES: usize = 4;
 
 /// The frames' pace within one epoch: their mean interval, from the first to the last arrival
 /// (never the time waited since, which would grow the longer the last frame is awaited).
@@ -1581,8 +1583,6 @@ impl Pace {
         }
     }
 }
-/// Latch attempts per clock sample: the one with the shortest round trip is kept.
-const LATCH_TRIES: usize = 4;
 
 /// Streams one started camera (`started`: its transfer sizes and image size) until the acquisition is
 /// over, the rig is told to stop ([`Rig::stop`]), or `timeout` passes without progress. The master (and
