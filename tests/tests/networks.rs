@@ -126,3 +126,85 @@ fn tissue_with_stereonet_refined_from_quarter_size_matches_ground_truth() {
         );
     }
 }
+
+/// PSNR of each method in an `eval demosaic` table (`| method | PSNR dB | ...`).
+fn psnr_rows(table: &str) -> Vec<(String, f64)> {
+    table
+        .lines()
+        .filter_map(|l| {
+            let cells: Vec<&str> = l.split('|').map(str::trim).collect();
+            let psnr = cells.get(2)?.parse().ok()?;
+            Some((cells.get(1)?.to_string(), psnr))
+        })
+        .collect()
+}
+
+/// The demosaicing CNNs beat PPID, the best classic method, by at least 2 dB (the
+/// issue's target) on the held-out scenes: the built-in tissue and ColorChecker cubes
+/// (their own seeds, which no training set draws), both sensors, noise-free and with
+/// the simulated units' sensor noise (x0.3), scored against the band-integrated cube.
+/// The NIR frames (512x512) are not whole 5x5 periods: before the padding repeated the
+/// image's last row and column, the ColorChecker's NIR rows were only +1.5 / +1.6 dB.
+#[test]
+fn cnn_demosaicing_beats_ppid_by_2_db_on_held_out_scenes() {
+    let work = bin_dir().join("e2e-nn").join("demosaic-vs-ppid");
+    let _ = std::fs::remove_dir_all(&work);
+    let sim = work.join("sim");
+    specfuse_e2e::run_ok(
+        Command::new(bin("hil-sim"))
+            .args(["render", "--scene", "tissue", "--frames", "0", "--out"])
+            .arg(&sim),
+        "hil-sim render",
+    );
+    let mut rows = Vec::new();
+    for scene in ["tissue", "colorchecker"] {
+        let cube = work.join(scene).join("ref.hdr");
+        specfuse_e2e::run_ok(
+            Command::new(bin("hil-sim"))
+                .args(["cube", "--scene", scene, "--out"])
+                .arg(&cube),
+            "hil-sim cube",
+        );
+        for sensor in ["vis", "nir"] {
+            for noise in ["0", "0.3"] {
+                let o = Command::new(bin("specfuse-edge"))
+                    .args([
+                        "eval",
+                        "demosaic",
+                        "--methods",
+                        "ppid,cnn",
+                        "--noise-scale",
+                        noise,
+                        "--cube",
+                    ])
+                    .arg(&cube)
+                    .arg("--sensor")
+                    .arg(sim.join(format!("{sensor}_sensor.xml")))
+                    .output()
+                    .expect("run specfuse-edge eval demosaic");
+                let table = String::from_utf8_lossy(&o.stdout);
+                assert!(
+                    o.status.success(),
+                    "eval demosaic {scene} {sensor} failed:\n{table}\n{}",
+                    String::from_utf8_lossy(&o.stderr)
+                );
+                let psnr = psnr_rows(&table);
+                let of = |m: &str| psnr.iter().find(|(n, _)| n == m).map(|r| r.1);
+                let (Some(ppid), Some(cnn)) = (of("ppid"), of("cnn")) else {
+                    panic!("no ppid and cnn rows in:\n{table}");
+                };
+                println!(
+                    "{scene} {sensor} noise x{noise}: PPID {ppid:.2} dB, CNN {cnn:.2} dB ({:+.2})",
+                    cnn - ppid
+                );
+                rows.push((format!("{scene} {sensor} noise x{noise}"), ppid, cnn));
+            }
+        }
+    }
+    let short: Vec<String> = rows
+        .iter()
+        .filter(|(_, ppid, cnn)| cnn - ppid < 2.0)
+        .map(|(what, ppid, cnn)| format!("{what}: CNN {cnn:.2} dB, PPID {ppid:.2} dB"))
+        .collect();
+    assert!(short.is_empty(), "CNN less than 2 dB above PPID:\n{}", short.join("\n"));
+}

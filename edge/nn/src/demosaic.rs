@@ -12,7 +12,12 @@
 //! mosaic.
 //!
 //! Images whose size is not a multiple of n are padded on the right and bottom by
-//! repeating the last whole pattern period (the phase stays right) and cropped after.
+//! repeating their last row and column, and cropped after. (Repeating the last whole
+//! pattern period instead keeps the phase but puts a copy of the image 1..n pixels back
+//! beside its border, a false edge: on 65x65 validation patches of the training sets
+//! cropped to 61..64 pixels, the last 5 rows and columns were 1.1-1.9 dB (NIR) and 2.1 dB
+//! (VIS) worse that way, and the bottom rows of the ColorChecker's 512x512 NIR frame carried
+//! 72 % of its error; README, Networks.)
 //! Large images can run in tiles that overlap by a margin (a multiple of n) wider than the
 //! network's receptive field, so tiled output equals untiled output away from numerical
 //! noise. Non-finite samples (saturation, dead pixels: radiometry marks them NaN) enter as
@@ -249,10 +254,10 @@ impl CnnDemosaicer {
                 });
         }
         let window = (ix0, iy0, pw, ph);
-        copy_window(src, width, height, n, window, &mut self.input);
+        copy_window(src, width, height, window, &mut self.input);
         let guide = match (ppi, self.guide.as_mut()) {
             (Some(ppi), Some(g)) => {
-                copy_window(ppi, width, height, n, window, &mut g.window);
+                copy_window(ppi, width, height, window, &mut g.window);
                 Some(&g.window[..])
             }
             _ => None,
@@ -314,51 +319,28 @@ impl specfuse_core::demosaic::MosaicDemosaic for CnnDemosaicer {
 }
 
 /// The `pw x ph` window at `(ix0, iy0)` of the `width x height` plane `src` into `out`,
-/// non-finite values as 0; rows and columns past the image repeat the last whole pattern
-/// period before them (the phase stays right).
+/// non-finite values as 0; rows and columns past the image repeat its last row and column.
 fn copy_window(
     src: &[f32],
     width: usize,
     height: usize,
-    n: usize,
     (ix0, iy0, pw, ph): (usize, usize, usize, usize),
     out: &mut Vec<f32>,
 ) {
     out.resize(pw * ph, 0.0);
     for (y, out_row) in out.chunks_exact_mut(pw).enumerate() {
-        let sy = phase_clamp(iy0 + y, height, n);
+        let sy = (iy0 + y).min(height - 1);
         let row = &src[sy * width..(sy + 1) * width];
         for (x, o) in out_row.iter_mut().enumerate() {
-            let v = row[phase_clamp(ix0 + x, width, n)];
+            let v = row[(ix0 + x).min(width - 1)];
             *o = if v.is_finite() { v } else { 0.0 };
         }
     }
 }
 
-/// `i` if inside `0..len`, else the pixel with the same phase (mod n) in the last whole
-/// period inside the image.
-fn phase_clamp(i: usize, len: usize, n: usize) -> usize {
-    if i < len {
-        return i;
-    }
-    let periods = (i + 1 - len).div_ceil(n);
-    i.saturating_sub(periods * n).min(len - 1)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn padding_keeps_the_phase() {
-        // len 11, n 4: 11 -> 7, 12 -> 8, 13 -> 9, 14 -> 10, 15 -> 11 -> 7? (15 - 8 = 7)
-        for i in 11..20 {
-            let j = phase_clamp(i, 11, 4);
-            assert!(j < 11);
-            assert_eq!(j % 4, i % 4, "{i} -> {j}");
-        }
-        assert_eq!(phase_clamp(5, 11, 4), 5);
-    }
 
     #[test]
     fn pattern_names() {
