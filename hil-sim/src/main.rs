@@ -33,7 +33,7 @@ enum Cmd {
     /// Simulate a raw mosaic from a hyperspectral ENVI cube (band-integrated with the
     /// sensor's responses); writes OUT, OUT's `<stem>_white.pgm` and `ref_bands.hdr` beside it.
     Mosaic {
-        /// ENVI float32 cube with `wavelength` (nm) covering the sensor's responses.
+        /// ENVI cube (float32 BSQ as written here, or a camera's or ENVI's u8/i16/u16/i32/u32/f64, BSQ/BIL/BIP) with `wavelength` (nm or micrometres) covering the sensor's responses.
         #[arg(long)]
         cube: PathBuf,
         /// XIMEA sensor calibration file.

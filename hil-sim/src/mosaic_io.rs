@@ -23,7 +23,7 @@ pub struct HsCube {
     pub data: Vec<f32>,
 }
 
-/// Reads an ENVI float32 cube; it must carry `wavelength` (nm).
+/// Reads an ENVI cube (any layout [`read_envi`] reads); it must carry `wavelength`.
 pub fn read_cube(path: &Path) -> Result<HsCube> {
     let (h, data) = read_envi(path).with_context(|| format!("reading cube {}", path.display()))?;
     if h.wavelength.len() != h.bands {

@@ -1,4 +1,5 @@
-//! File formats the project writes and reads: ENVI float32 BSQ cubes, Netpbm PGM, PFM,
+//! File formats the project writes and reads: ENVI cubes (written float32 BSQ; read also
+//! as cameras write them: integer or f64 samples, BIL/BIP), Netpbm PGM, PFM,
 //! NumPy `.npy` arrays.
 //!
 //! Conventions, fixed here once:
@@ -405,8 +406,64 @@ fn brace_list(v: &str) -> Vec<String> {
         .collect()
 }
 
-/// Reads an ENVI float32 cube written by [`write_envi`] (BSQ, data type 4, either byte
-/// order, header offset honoured). Returns the header and the BSQ samples.
+/// The data file of the ENVI header `hdr` when reading: the first that exists of the
+/// header's name without `.hdr` (`cube.img.hdr` -> `cube.img`, `cube.hdr` -> `cube`) and
+/// that name with `.raw` ([`write_envi`]'s), `.img`, `.dat`, `.bsq`, `.bil` or `.bip`.
+pub fn envi_data_file(hdr: &Path) -> Result<PathBuf, FileError> {
+    let stem = hdr.with_extension("");
+    let mut tried = vec![stem.clone()];
+    tried.extend(
+        ["raw", "img", "dat", "bsq", "bil", "bip"]
+            .iter()
+            .map(|e| stem.with_extension(e)),
+    );
+    tried
+        .iter()
+        .find(|p| p.is_file() && p.as_path() != hdr)
+        .cloned()
+        .ok_or_else(|| {
+            let names: Vec<String> = tried.iter().map(|p| p.display().to_string()).collect();
+            fmt_err(
+                hdr,
+                format!("no data file beside the header (looked for {})", names.join(", ")),
+            )
+        })
+}
+
+/// Sample types of ENVI's `data type` field that [`read_envi`] reads: (code, bytes).
+const ENVI_TYPES: [(u32, usize); 8] = [(1, 1), (2, 2), (3, 4), (4, 4), (5, 8), (12, 2), (13, 4), (14, 8)];
+
+/// One sample of ENVI `data type` `code` from `b` (its size), as f32.
+fn envi_sample(code: u32, b: &[u8], big: bool) -> f32 {
+    macro_rules! num {
+        ($t:ty) => {{
+            let a = b.try_into().expect("sample size");
+            (if big {
+                <$t>::from_be_bytes(a)
+            } else {
+                <$t>::from_le_bytes(a)
+            }) as f32
+        }};
+    }
+    match code {
+        1 => b[0] as f32,
+        2 => num!(i16),
+        3 => num!(i32),
+        4 => num!(f32),
+        5 => num!(f64),
+        12 => num!(u16),
+        13 => num!(u32),
+        14 => num!(i64),
+        _ => unreachable!("checked against ENVI_TYPES"),
+    }
+}
+
+/// Reads an ENVI cube: what [`write_envi`] writes (float32 BSQ) and what cameras and
+/// ENVI write: `data type` 1, 2, 3, 4, 5, 12, 13 or 14 (u8, i16, i32, f32, f64, u16, u32,
+/// i64), `interleave` bsq, bil or bip, either `byte order`, `header offset`. Samples equal
+/// to `data ignore value` become NaN; with a `reflectance scale factor` the samples are
+/// divided by it (reflectance 1 = 1.0). Wavelengths in micrometres (`wavelength units`)
+/// are converted to nanometres. Returns the header and the samples in BSQ order.
 pub fn read_envi(hdr: &Path) -> Result<(EnviHeader, Vec<f32>), FileError> {
     let text = fs::read_to_string(hdr).map_err(io_err(hdr))?;
     let fields = parse_envi_header(&text).map_err(|w| fmt_err(hdr, w))?;
@@ -417,14 +474,38 @@ pub fn read_envi(hdr: &Path) -> Result<(EnviHeader, Vec<f32>), FileError> {
             .map_err(|_| fmt_err(hdr, format!("field \"{k}\" = {v:?} is not a number")))
     };
     let (samples, lines, bands) = (num("samples")?, num("lines")?, num("bands")?);
-    if get("data type") != Some("4") {
-        return Err(fmt_err(hdr, "only \"data type = 4\" (float32) is supported"));
+    let code: u32 = match get("data type") {
+        None => return Err(fmt_err(hdr, "missing field \"data type\"")),
+        Some(v) => v.parse().unwrap_or(0),
+    };
+    let Some(&(_, size)) = ENVI_TYPES.iter().find(|(c, _)| *c == code) else {
+        return Err(fmt_err(
+            hdr,
+            format!(
+                "\"data type = {}\" is not supported (1, 2, 3, 4, 5, 12, 13 or 14: u8, i16, i32, f32, f64, u16, u32, i64; \
+                 complex types are not)",
+                get("data type").unwrap_or_default()
+            ),
+        ));
+    };
+    let interleave = get("interleave").unwrap_or("bsq").to_ascii_lowercase();
+    if !["bsq", "bil", "bip"].contains(&interleave.as_str()) {
+        return Err(fmt_err(
+            hdr,
+            format!("\"interleave = {interleave}\" is not bsq, bil or bip"),
+        ));
     }
-    if !get("interleave").is_some_and(|v| v.eq_ignore_ascii_case("bsq")) {
-        return Err(fmt_err(hdr, "only \"interleave = bsq\" is supported"));
-    }
-    let big = get("byte order") == Some("1");
-    let offset = get("header offset").map(|v| v.parse().unwrap_or(0)).unwrap_or(0usize);
+    let big = match get("byte order") {
+        None | Some("0") => false,
+        Some("1") => true,
+        Some(v) => return Err(fmt_err(hdr, format!("\"byte order = {v}\" is not 0 or 1"))),
+    };
+    let offset = match get("header offset") {
+        None => 0usize,
+        Some(v) => v
+            .parse()
+            .map_err(|_| fmt_err(hdr, format!("field \"header offset\" = {v:?} is not a number")))?,
+    };
     let floats = |k: &str| -> Result<Vec<f64>, FileError> {
         get(k)
             .map(brace_list)
@@ -436,37 +517,74 @@ pub fn read_envi(hdr: &Path) -> Result<(EnviHeader, Vec<f32>), FileError> {
             })
             .collect()
     };
+    let scalar = |k: &str| -> Result<Option<f64>, FileError> {
+        get(k)
+            .map(|v| {
+                v.trim()
+                    .parse::<f64>()
+                    .map_err(|_| fmt_err(hdr, format!("field \"{k}\" = {v:?} is not a number")))
+            })
+            .transpose()
+    };
+    let micrometres = get("wavelength units").is_some_and(|u| {
+        let u = u.trim().to_ascii_lowercase();
+        u.starts_with("micro") || u == "um" || u == "\u{b5}m"
+    });
+    let to_nm = |v: Vec<f64>| -> Vec<f64> {
+        if micrometres {
+            v.into_iter().map(|w| w * 1000.0).collect()
+        } else {
+            v
+        }
+    };
     let header = EnviHeader {
         samples,
         lines,
         bands,
-        wavelength: floats("wavelength")?,
-        fwhm: floats("fwhm")?,
+        wavelength: to_nm(floats("wavelength")?),
+        fwhm: to_nm(floats("fwhm")?),
         description: get("description")
             .map(|d| d.trim_start_matches('{').trim_end_matches('}').trim().to_string())
             .unwrap_or_default(),
         band_names: get("band names").map(brace_list).unwrap_or_default(),
     };
-    let raw_path = envi_data_path(hdr);
+    let ignore = scalar("data ignore value")?;
+    let scale = match scalar("reflectance scale factor")? {
+        Some(f) if !(f.is_finite() && f > 0.0) => {
+            return Err(fmt_err(
+                hdr,
+                format!("\"reflectance scale factor = {f}\" must be a positive number"),
+            ))
+        }
+        f => f,
+    };
+    let raw_path = envi_data_file(hdr)?;
     let raw = fs::read(&raw_path).map_err(io_err(&raw_path))?;
     let n = samples * lines * bands;
-    if raw.len() < offset + 4 * n {
+    if raw.len() < offset + size * n {
         return Err(fmt_err(
             &raw_path,
-            format!("truncated: {} bytes, header needs {}", raw.len(), offset + 4 * n),
+            format!("truncated: {} bytes, header needs {}", raw.len(), offset + size * n),
         ));
     }
-    let data = raw[offset..offset + 4 * n]
-        .chunks_exact(4)
-        .map(|c| {
-            let b = [c[0], c[1], c[2], c[3]];
-            if big {
-                f32::from_be_bytes(b)
-            } else {
-                f32::from_le_bytes(b)
-            }
-        })
-        .collect();
+    let raw = &raw[offset..offset + size * n];
+    let plane = samples * lines;
+    let mut data = vec![0f32; n];
+    for (i, b) in raw.chunks_exact(size).enumerate() {
+        // File order -> BSQ index (band, line, sample).
+        let (band, line, sample) = match interleave.as_str() {
+            "bsq" => (i / plane, (i / samples) % lines, i % samples),
+            "bil" => ((i / samples) % bands, i / (samples * bands), i % samples),
+            _ => (i % bands, i / (samples * bands), (i / bands) % samples),
+        };
+        let mut v = envi_sample(code, b, big);
+        if ignore.is_some_and(|g| v as f64 == g) {
+            v = f32::NAN;
+        } else if let Some(f) = scale {
+            v = (v as f64 / f) as f32;
+        }
+        data[band * plane + line * samples + sample] = v;
+    }
     Ok((header, data))
 }
 
@@ -907,6 +1025,87 @@ mod tests {
         assert!(e.contains("bad.raw") && e.contains("truncated"), "{e}");
         fs::write(&hdr, "ENVI\nsamples = x\n").unwrap();
         assert!(read_envi(&hdr).unwrap_err().to_string().contains("\"samples\""));
+    }
+
+    /// A camera's cube: u16 big-endian, BIL, after a 5-byte header offset, in a data file
+    /// named like the header without `.hdr`, with an ignore value, a reflectance scale
+    /// factor and wavelengths in micrometres; and the same samples as f64 BIP, little-endian,
+    /// in a `.img` file. Both read back as the BSQ reflectance they encode.
+    #[test]
+    fn envi_camera_layouts_read_back_as_bsq_reflectance() {
+        let (samples, lines, bands) = (3usize, 2usize, 4usize);
+        // Sample value of (band, line, sample): distinct, and 65535 at one place (ignored).
+        let value = |b: usize, l: usize, s: usize| -> u16 {
+            if (b, l, s) == (2, 1, 0) {
+                65535
+            } else {
+                (1000 * b + 100 * l + 10 * s + 7) as u16
+            }
+        };
+        let mut bil = vec![0xAAu8; 5];
+        for l in 0..lines {
+            for b in 0..bands {
+                for s in 0..samples {
+                    bil.extend_from_slice(&value(b, l, s).to_be_bytes());
+                }
+            }
+        }
+        let hdr = tmp("camera.img.hdr");
+        fs::write(tmp("camera.img"), &bil).unwrap();
+        fs::write(
+            &hdr,
+            "ENVI\nsamples = 3\nlines = 2\nbands = 4\nheader offset = 5\ndata type = 12\n\
+             interleave = BIL\nbyte order = 1\ndata ignore value = 65535\nreflectance scale factor = 10000\n\
+             wavelength units = Micrometers\nwavelength = {0.45, 0.55,\n 0.65, 0.75}\n",
+        )
+        .unwrap();
+        let (h, d) = read_envi(&hdr).unwrap();
+        assert_eq!((h.samples, h.lines, h.bands), (samples, lines, bands));
+        assert_eq!(h.wavelength, vec![450.0, 550.0, 650.0, 750.0]);
+        let plane = samples * lines;
+        for b in 0..bands {
+            for l in 0..lines {
+                for s in 0..samples {
+                    let v = d[b * plane + l * samples + s];
+                    if (b, l, s) == (2, 1, 0) {
+                        assert!(v.is_nan(), "ignored sample read as {v}");
+                    } else {
+                        assert_eq!(v, (value(b, l, s) as f64 / 10000.0) as f32, "({b}, {l}, {s})");
+                    }
+                }
+            }
+        }
+        let mut bip = Vec::new();
+        for l in 0..lines {
+            for s in 0..samples {
+                for b in 0..bands {
+                    bip.extend_from_slice(&(value(b, l, s) as f64).to_le_bytes());
+                }
+            }
+        }
+        let hdr2 = tmp("camera_bip.hdr");
+        fs::write(tmp("camera_bip.img"), &bip).unwrap();
+        fs::write(
+            &hdr2,
+            "ENVI\nsamples = 3\nlines = 2\nbands = 4\ndata type = 5\ninterleave = bip\nbyte order = 0\n",
+        )
+        .unwrap();
+        let (_, d2) = read_envi(&hdr2).unwrap();
+        for b in 0..bands {
+            for l in 0..lines {
+                for s in 0..samples {
+                    assert_eq!(d2[b * plane + l * samples + s], value(b, l, s) as f32);
+                }
+            }
+        }
+        // Unsupported and missing pieces are errors that name the field or the files.
+        fs::write(&hdr2, "ENVI\nsamples = 3\nlines = 2\nbands = 4\ndata type = 6\n").unwrap();
+        let e = read_envi(&hdr2).unwrap_err().to_string();
+        assert!(e.contains("camera_bip.hdr") && e.contains("data type = 6"), "{e}");
+        let lone = tmp("lone.hdr");
+        fs::write(&lone, "ENVI\nsamples = 1\nlines = 1\nbands = 1\ndata type = 4\n").unwrap();
+        let e = read_envi(&lone).unwrap_err().to_string();
+        assert!(e.contains("no data file") && e.contains("lone.raw"), "{e}");
     }
 
     /// `{'descr': '<f4', 'fortran_order': False, 'shape': (2,), }` is 57 characters; the

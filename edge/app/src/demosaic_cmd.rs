@@ -398,7 +398,7 @@ pub enum EvalCmd {
     /// Mosaic a hyperspectral cube with a sensor's responses (as `hil-sim mosaic`),
     /// demosaic with each method and score against the band-integrated reference.
     Demosaic {
-        /// ENVI float32 cube with `wavelength` (nm) covering the sensor's responses.
+        /// ENVI cube (float32 BSQ as written here, or a camera's or ENVI's u8/i16/u16/i32/u32/f64, BSQ/BIL/BIP) with `wavelength` (nm or micrometres) covering the sensor's responses.
         #[arg(long)]
         cube: std::path::PathBuf,
         /// XIMEA sensor calibration file.
@@ -423,7 +423,7 @@ pub enum EvalCmd {
     /// Mosaic a cube, demosaic, and score the bands with and without the unit's
     /// correction matrix against the cube smoothed by each band's Gaussian.
     Correction {
-        /// ENVI float32 cube with `wavelength` (nm) covering the sensor's responses.
+        /// ENVI cube (float32 BSQ as written here, or a camera's or ENVI's u8/i16/u16/i32/u32/f64, BSQ/BIL/BIP) with `wavelength` (nm or micrometres) covering the sensor's responses.
         #[arg(long)]
         cube: std::path::PathBuf,
         /// XIMEA sensor calibration file with a correction matrix.
