@@ -568,23 +568,35 @@ pub fn read_envi(hdr: &Path) -> Result<(EnviHeader, Vec<f32>), FileError> {
         ));
     }
     let raw = &raw[offset..offset + size * n];
-    let plane = samples * lines;
-    let mut data = vec![0f32; n];
-    for (i, b) in raw.chunks_exact(size).enumerate() {
-        // File order -> BSQ index (band, line, sample).
-        let (band, line, sample) = match interleave.as_str() {
-            "bsq" => (i / plane, (i / samples) % lines, i % samples),
-            "bil" => ((i / samples) % bands, i / (samples * bands), i % samples),
-            _ => (i % bands, i / (samples * bands), (i / bands) % samples),
-        };
-        let mut v = envi_sample(code, b, big);
+    let value = |b: &[u8]| -> f32 {
+        let v = envi_sample(code, b, big);
         if ignore.is_some_and(|g| v as f64 == g) {
-            v = f32::NAN;
+            f32::NAN
         } else if let Some(f) = scale {
-            v = (v as f64 / f) as f32;
+            (v as f64 / f) as f32
+        } else {
+            v
         }
-        data[band * plane + line * samples + sample] = v;
-    }
+    };
+    let samples_in_file = raw.chunks_exact(size);
+    let data = if interleave == "bsq" {
+        samples_in_file.map(value).collect()
+    } else {
+        // File order -> BSQ index (band, line, sample).
+        let plane = samples * lines;
+        let bil = interleave == "bil";
+        let mut data = vec![0f32; n];
+        for (i, b) in samples_in_file.enumerate() {
+            let line = i / (samples * bands);
+            let (band, sample) = if bil {
+                ((i / samples) % bands, i % samples)
+            } else {
+                (i % bands, (i / bands) % samples)
+            };
+            data[band * plane + line * samples + sample] = value(b);
+        }
+        data
+    };
     Ok((header, data))
 }
 
