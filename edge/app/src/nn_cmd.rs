@@ -171,11 +171,11 @@ impl DisparityChoice {
             return Ok(None);
         };
         let net = DisparityNet::new(rt, kind)?.with_refinement(self == DisparityChoice::StereonetRefined);
-        if kind == NetKind::Raft && rt.config().models_dir.is_none() && std::env::var_os("SPECFUSE_MODELS").is_none() {
+        if kind == NetKind::Raft && rt.uses_repository_models() {
             eprintln!(
                 "specfuse-edge: note: the repository's raft_gray weights trained for 6 CPU-minutes and are worse than their \
                  own initialisation on held-out pairs (models/raft_gray/card.md); stereonet or classic give better maps. \
-                 A model with the same contract in --models-dir (or SPECFUSE_MODELS) replaces them."
+                 A model with the same contract in another --models-dir (or SPECFUSE_MODELS) replaces them."
             );
         }
         Ok(Some(net))

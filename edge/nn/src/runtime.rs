@@ -328,6 +328,19 @@ impl Runtime {
         models_dir(&self.config)
     }
 
+    /// Whether the models come from the repository's own `models/` (the committed weights),
+    /// however that folder was named (default search, `SPECFUSE_MODELS` or the config).
+    pub fn uses_repository_models(&self) -> bool {
+        let same = |a: &Path, b: &Path| match (a.canonicalize(), b.canonicalize()) {
+            (Ok(a), Ok(b)) => a == b,
+            _ => a == b,
+        };
+        match (self.models_dir(), repository_models_dir()) {
+            (Some(used), Some(repo)) => same(&used, &repo),
+            _ => false,
+        }
+    }
+
     /// Builds a session for `path` (optimised, with the configured provider).
     pub fn session(&self, path: &Path) -> Result<Session, NnError> {
         let model_err = |m: String| NnError::Model {
@@ -384,6 +397,12 @@ pub fn models_dir(config: &NnConfig) -> Option<PathBuf> {
     if let Some(d) = std::env::var_os("SPECFUSE_MODELS") {
         return Some(PathBuf::from(d));
     }
+    repository_models_dir()
+}
+
+/// The first `models/` with a model in it above the working directory or the executable:
+/// the repository's.
+fn repository_models_dir() -> Option<PathBuf> {
     search_roots()
         .into_iter()
         .map(|r| r.join("models"))
