@@ -162,15 +162,15 @@ fn same_pixel_row(table: &str, method: &str) -> (f64, f64) {
     (cells[0], cells[1])
 }
 
-/// `hil-sim dataset --kind stereo` with `dataset` (count, size, scale, seed) into a fresh
-/// `name` folder, tone curves and `--right-offset min` as in training, then `eval disparity`
-/// on all of its `pairs` with `eval`; returns the printed tables.
-fn held_out_table(name: &str, dataset: &[&str], pairs: usize, eval: &[&str]) -> String {
+/// `hil-sim dataset --kind stereo` of `pairs` pairs with `dataset` (size, scale, seed) into a
+/// fresh `name` folder, tone curves and `--right-offset min` as in training, then `eval
+/// disparity` on all of them with `eval`; returns the printed tables.
+fn held_out_table(name: &str, pairs: usize, dataset: &[&str], eval: &[&str]) -> String {
     let work = bin_dir().join(name);
     let _ = std::fs::remove_dir_all(&work);
     let set = work.join("stereo");
     let st = Command::new(bin("hil-sim"))
-        .args(["dataset", "--kind", "stereo"])
+        .args(["dataset", "--kind", "stereo", "--count", &pairs.to_string()])
         .args(dataset)
         .args(["--tone-curves", "--right-offset", "min", "--out"])
         .arg(&set)
@@ -212,8 +212,8 @@ fn more_accurate(table: &str, better: &str, than: &str) -> (f64, f64) {
 fn refined_network_beats_the_classic_search_on_held_out_simulated_pairs() {
     let table = held_out_table(
         "disparity-heldout",
-        &["--count", "6", "--size", "256x320", "--scale", "2", "--seed", "77"],
         6,
+        &["--size", "256x320", "--scale", "2", "--seed", "77"],
         &["--methods", "classic,stereonet,stereonet-refined"],
     );
     let net = same_pixel_row(&table, "stereonet");
@@ -232,8 +232,8 @@ fn refined_network_beats_the_classic_search_on_held_out_simulated_pairs() {
 fn fast_refined_network_beats_the_classic_search_at_544x1024() {
     let table = held_out_table(
         "disparity-heldout-544",
-        &["--count", "4", "--size", "544x1024", "--scale", "1", "--seed", "78"],
         4,
+        &["--size", "544x1024", "--scale", "1", "--seed", "78"],
         &["--methods", "classic,stereonet-refined", "--scales", "1,2"],
     );
     let fast = more_accurate(&table, "stereonet-refined 1/2", "classic 1/1");

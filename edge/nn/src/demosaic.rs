@@ -14,10 +14,10 @@
 //! Images whose size is not a multiple of n are padded on the right and bottom by
 //! repeating their last row and column, and cropped after. (Repeating the last whole
 //! pattern period instead keeps the phase but puts a copy of the image 1..n pixels back
-//! beside its border, a false edge: on 65x65 validation patches of the training sets
-//! cropped to 61..64 pixels, the last 5 rows and columns were 1.1-1.9 dB (NIR) and 2.1 dB
-//! (VIS) worse that way, and the bottom rows of the ColorChecker's 512x512 NIR frame carried
-//! 72 % of its error; README, Networks.)
+//! beside its border, a false edge: on validation patches cropped by 1..4 pixels, the last
+//! n rows and columns were 1.1-1.9 dB (NIR) and 2.1 dB (VIS) worse that way, and the border
+//! of the ColorChecker's 512x512 NIR frame carried 72 % of its error; `models/tools/padding.py`,
+//! README, Networks.)
 //! Large images can run in tiles that overlap by a margin (a multiple of n) wider than the
 //! network's receptive field, so tiled output equals untiled output away from numerical
 //! noise. Non-finite samples (saturation, dead pixels: radiometry marks them NaN) enter as
