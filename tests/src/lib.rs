@@ -165,6 +165,62 @@ impl FrameScore {
     }
 }
 
+/// A test's output folder, made empty at the start and removed when the test passes, so
+/// that a whole test run does not fill the disk with recordings (a fused full-size frame
+/// is 364 MB). It is kept when the test fails (to look at), and always with
+/// `SPECFUSE_KEEP_TEST_OUTPUT=1`. Use [`WorkDir::kept`] for outputs that are read after
+/// the tests (`cargo xtask ci` scores the end-to-end recordings with the Python tools).
+pub struct WorkDir {
+    path: PathBuf,
+    keep: bool,
+}
+
+impl WorkDir {
+    /// An empty folder at `path` (what was there before is removed), removed again when
+    /// dropped unless the thread is panicking.
+    pub fn new(path: impl Into<PathBuf>) -> Self {
+        let path = path.into();
+        let _ = std::fs::remove_dir_all(&path);
+        std::fs::create_dir_all(&path).unwrap_or_else(|e| panic!("creating {}: {e}", path.display()));
+        let keep = std::env::var_os("SPECFUSE_KEEP_TEST_OUTPUT").is_some_and(|v| v != "0");
+        WorkDir { path, keep }
+    }
+
+    /// An empty folder at `path` that stays after the test.
+    pub fn kept(path: impl Into<PathBuf>) -> Self {
+        let mut w = WorkDir::new(path);
+        w.keep = true;
+        w
+    }
+}
+
+impl std::ops::Deref for WorkDir {
+    type Target = Path;
+    fn deref(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl AsRef<Path> for WorkDir {
+    fn as_ref(&self) -> &Path {
+        &self.path
+    }
+}
+
+impl AsRef<std::ffi::OsStr> for WorkDir {
+    fn as_ref(&self) -> &std::ffi::OsStr {
+        self.path.as_os_str()
+    }
+}
+
+impl Drop for WorkDir {
+    fn drop(&mut self) {
+        if !self.keep && !std::thread::panicking() {
+            let _ = std::fs::remove_dir_all(&self.path);
+        }
+    }
+}
+
 /// Where the workspace's binaries are: `$SPECFUSE_BIN_DIR`, else `target/debug` (or the
 /// profile folder the tests run from).
 pub fn bin_dir() -> PathBuf {

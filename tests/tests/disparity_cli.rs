@@ -17,7 +17,7 @@
 use std::path::{Path, PathBuf};
 use std::process::Command;
 
-use specfuse_e2e::{bin, bin_dir};
+use specfuse_e2e::{bin, bin_dir, WorkDir};
 use specfuse_proto::files::{read_pfm, read_pgm};
 
 fn venus() -> PathBuf {
@@ -166,8 +166,7 @@ fn same_pixel_row(table: &str, method: &str) -> (f64, f64) {
 /// fresh `name` folder, tone curves and `--right-offset min` as in training, then `eval
 /// disparity` on all of them with `eval`; returns the printed tables.
 fn held_out_table(name: &str, pairs: usize, dataset: &[&str], eval: &[&str]) -> String {
-    let work = bin_dir().join(name);
-    let _ = std::fs::remove_dir_all(&work);
+    let work = WorkDir::new(bin_dir().join(name));
     let set = work.join("stereo");
     let st = Command::new(bin("hil-sim"))
         .args(["dataset", "--kind", "stereo", "--count", &pairs.to_string()])

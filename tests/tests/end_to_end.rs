@@ -2,19 +2,17 @@
 //! (`specfuse-host record`) as real processes on loopback; the host's recording is scored
 //! against `hil-sim render` ground truth of the same scene and seed.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 use std::time::{Duration, Instant};
 
-use specfuse_e2e::{bin, bin_dir, score_frame, spawn_live_edge, TOLERANCES};
+use specfuse_e2e::{bin, bin_dir, score_frame, spawn_live_edge, WorkDir, TOLERANCES};
 
 const FRAMES: u64 = 2;
 
-fn work_dir(name: &str) -> PathBuf {
-    let d = bin_dir().join("e2e").join(name);
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+/// Kept after the test: `cargo xtask ci` scores these recordings with the Python tools.
+fn work_dir(name: &str) -> WorkDir {
+    WorkDir::kept(bin_dir().join("e2e").join(name))
 }
 
 /// Waits for a child with a deadline; kills it when the deadline passes.

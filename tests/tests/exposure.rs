@@ -73,9 +73,7 @@ fn acquire_and_process(w: &Path, addr: &str, run_files: &Path, exposure_us: &str
 
 #[test]
 fn a_shorter_exposure_is_scaled_out_of_the_reflectance() {
-    let w = Path::new(env!("CARGO_TARGET_TMPDIR")).join("exposure");
-    let _ = std::fs::remove_dir_all(&w);
-    std::fs::create_dir_all(&w).unwrap();
+    let w = specfuse_e2e::WorkDir::new(Path::new(env!("CARGO_TARGET_TMPDIR")).join("exposure"));
     let truth = w.join("truth");
     ok(
         Command::new(bin("hil-sim"))

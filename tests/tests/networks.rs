@@ -10,17 +10,18 @@
 
 use std::process::Command;
 
-use specfuse_e2e::{bin, bin_dir, score_frame, TOLERANCES};
+use specfuse_e2e::{bin, bin_dir, score_frame, WorkDir, TOLERANCES};
 
 const FRAMES: u64 = 2;
 
 /// Renders `frames` frames of `scene`, runs `process` with `methods` on them and returns
 /// each frame's score against the ground truth.
 fn process_scene(scene: &str, methods: &[&str], frames: u64) -> Vec<specfuse_e2e::FrameScore> {
-    let work = bin_dir()
-        .join("e2e-nn")
-        .join(format!("{scene}-{frames}-{}", methods.join("-")));
-    let _ = std::fs::remove_dir_all(&work);
+    let work = WorkDir::new(
+        bin_dir()
+            .join("e2e-nn")
+            .join(format!("{scene}-{frames}-{}", methods.join("-"))),
+    );
     let truth = work.join("truth");
     let st = Command::new(bin("hil-sim"))
         .args(["render", "--scene", scene, "--frames", &frames.to_string(), "--out"])
@@ -147,8 +148,7 @@ fn psnr_rows(table: &str) -> Vec<(String, f64)> {
 /// image's last row and column, the ColorChecker's NIR rows were only +1.5 / +1.6 dB.
 #[test]
 fn cnn_demosaicing_beats_ppid_by_2_db_on_held_out_scenes() {
-    let work = bin_dir().join("e2e-nn").join("demosaic-vs-ppid");
-    let _ = std::fs::remove_dir_all(&work);
+    let work = WorkDir::new(bin_dir().join("e2e-nn").join("demosaic-vs-ppid"));
     let sim = work.join("sim");
     specfuse_e2e::run_ok(
         Command::new(bin("hil-sim"))

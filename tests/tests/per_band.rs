@@ -5,16 +5,13 @@
 //! bands before fusing; with the same rig calibration minus the per-band scales it cannot. Both
 //! are scored against the ground truth (which is independent of the lens).
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::process::Command;
 
-use specfuse_e2e::{bin, run_ok as ok, score_frame, TOLERANCES};
+use specfuse_e2e::{bin, run_ok as ok, score_frame, WorkDir, TOLERANCES};
 
-fn work(name: &str) -> PathBuf {
-    let d = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn work(name: &str) -> WorkDir {
+    WorkDir::new(Path::new(env!("CARGO_TARGET_TMPDIR")).join(name))
 }
 
 #[test]

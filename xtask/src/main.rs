@@ -207,6 +207,11 @@ fn ci() -> Result<()> {
     if !score(&py, &work, &["colorchecker", "tissue"])? {
         bail!("score_fusion.py: the host's recordings fall short of the ground-truth tolerances");
     }
+    // Scored: the recordings (1.5 GB per scene) are not needed any more. The other tests'
+    // outputs are removed by the tests themselves when they pass (specfuse_e2e::WorkDir).
+    for d in [&e2e, &work] {
+        std::fs::remove_dir_all(d).with_context(|| format!("removing {}", d.display()))?;
+    }
     println!("xtask ci: all checks passed");
     Ok(())
 }

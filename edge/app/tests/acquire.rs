@@ -19,8 +19,8 @@ fn acquire_matches_render(pixel_format: &str, frames: u64) {
     let served =
         hil_sim::serve::start(simulator(seed), "127.0.0.1:0", &hil_sim::serve::ServeOptions::default()).unwrap();
     let source = format!("usbip://{}", served.addr());
-    let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("acquire_{pixel_format}"));
-    let _ = std::fs::remove_dir_all(&out);
+    let out =
+        specfuse_e2e::WorkDir::new(Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("acquire_{pixel_format}")));
     edge(&[
         "acquire",
         "--source",
@@ -67,8 +67,7 @@ fn acquire_matches_render(pixel_format: &str, frames: u64) {
 #[test]
 fn acquire_in_process_is_bit_exact_with_render() {
     let (seed, frames) = (4243, 2);
-    let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("acquire_inproc");
-    let _ = std::fs::remove_dir_all(&out);
+    let out = specfuse_e2e::WorkDir::new(Path::new(env!("CARGO_TARGET_TMPDIR")).join("acquire_inproc"));
     let source = format!("inproc:colorchecker:{seed}");
     edge(&[
         "acquire",
@@ -147,8 +146,7 @@ fn configured_settings_survive_a_power_cycle_in_the_user_set() {
         line("Some(Nir)").contains("exposure 4000 us") && line("Some(Nir)").contains("trigger On"),
         "{list}"
     );
-    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("acquire_user_set");
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = specfuse_e2e::WorkDir::new(Path::new(env!("CARGO_TARGET_TMPDIR")).join("acquire_user_set"));
     edge(&[
         "acquire",
         "--source",
@@ -279,8 +277,7 @@ fn acquire_under_faults_counts_them_and_stays_bit_exact() {
         },
     )
     .unwrap();
-    let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("acquire_faults");
-    let _ = std::fs::remove_dir_all(&out);
+    let out = specfuse_e2e::WorkDir::new(Path::new(env!("CARGO_TARGET_TMPDIR")).join("acquire_faults"));
     edge(&[
         "acquire",
         "--source",
@@ -378,8 +375,7 @@ fn acquire_from_a_separate_hil_sim_process() {
         .and_then(|r| r.split_whitespace().next())
         .unwrap_or_else(|| panic!("unexpected first line from hil-sim serve: {line:?}"))
         .to_string();
-    let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("acquire_process");
-    let _ = std::fs::remove_dir_all(&out);
+    let out = specfuse_e2e::WorkDir::new(Path::new(env!("CARGO_TARGET_TMPDIR")).join("acquire_process"));
     edge(&[
         "acquire",
         "--source",
@@ -410,8 +406,9 @@ fn unplugged_mid_stream(unplugged: Camera, seed: u64) {
     let frames = 4u64;
     let served =
         hil_sim::serve::start(simulator(seed), "127.0.0.1:0", &hil_sim::serve::ServeOptions::default()).unwrap();
-    let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("acquire_unplug_{unplugged:?}"));
-    let _ = std::fs::remove_dir_all(&out);
+    let out = specfuse_e2e::WorkDir::new(
+        Path::new(env!("CARGO_TARGET_TMPDIR")).join(format!("acquire_unplug_{unplugged:?}")),
+    );
     std::thread::scope(|s| {
         s.spawn(|| {
             // Unplug once frame 0 is written.
@@ -504,8 +501,7 @@ fn lost_strobe_shifts_block_ids_and_pairing_follows_time() {
         },
     )
     .unwrap();
-    let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("acquire_lost_strobe");
-    let _ = std::fs::remove_dir_all(&out);
+    let out = specfuse_e2e::WorkDir::new(Path::new(env!("CARGO_TARGET_TMPDIR")).join("acquire_lost_strobe"));
     edge(&[
         "acquire",
         "--source",

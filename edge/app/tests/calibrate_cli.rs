@@ -40,11 +40,8 @@ fn render(dir: &Path, chromatic: f64) -> Simulator {
     sim
 }
 
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("specfuse-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn scratch(name: &str) -> specfuse_e2e::WorkDir {
+    specfuse_e2e::WorkDir::new(std::env::temp_dir().join(format!("specfuse-{name}-{}", std::process::id())))
 }
 
 fn f(v: &Value) -> f64 {
@@ -69,7 +66,7 @@ fn calibrate_cli_on_raw_mosaics_with_per_band_matches_the_truth() {
         "--no-k3",
     ];
     let mut args: Vec<String> = common.iter().map(|a| a.to_string()).collect();
-    let run = s(dir.clone());
+    let run = s(dir.to_path_buf());
     args.extend(
         [
             "--run",
@@ -239,7 +236,11 @@ fn per_band_calibration_measures_a_simulated_chromatic_focal_shift() {
     let dir = scratch("calibrate-cli-chromatic");
     let sim = render(&dir, k);
     let s = |p: PathBuf| p.to_string_lossy().into_owned();
-    let (run, out, report) = (s(dir.clone()), s(dir.join("est.toml")), s(dir.join("report.json")));
+    let (run, out, report) = (
+        s(dir.to_path_buf()),
+        s(dir.join("est.toml")),
+        s(dir.join("report.json")),
+    );
     let stdout = edge(&[
         "calibrate",
         "--run",

@@ -13,11 +13,8 @@ use specfuse_proto::files::{read_envi, write_pgm};
 const W: usize = 24;
 const H: usize = 16;
 
-fn scratch(name: &str) -> PathBuf {
-    let d = std::env::temp_dir().join(format!("specfuse-{name}-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&d);
-    std::fs::create_dir_all(&d).unwrap();
-    d
+fn scratch(name: &str) -> specfuse_e2e::WorkDir {
+    specfuse_e2e::WorkDir::new(std::env::temp_dir().join(format!("specfuse-{name}-{}", std::process::id())))
 }
 
 fn sensor() -> PathBuf {

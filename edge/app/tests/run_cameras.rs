@@ -130,9 +130,7 @@ fn envi_cube(path: &Path) -> Vec<f32> {
 fn run_over_usbip_streams_what_process_computes() {
     let t0 = Instant::now();
     let deadline = t0 + Duration::from_secs(300);
-    let work = Path::new(env!("CARGO_TARGET_TMPDIR")).join("run_cameras");
-    let _ = std::fs::remove_dir_all(&work);
-    std::fs::create_dir_all(&work).unwrap();
+    let work = specfuse_e2e::WorkDir::new(Path::new(env!("CARGO_TARGET_TMPDIR")).join("run_cameras"));
     let (sim, host) = (bin("hil-sim"), bin("specfuse-host"));
     let seed = SEED.to_string();
     let render = |frames: u64, out: &Path| {

@@ -51,8 +51,7 @@ fn simulator_killed_and_restarted_mid_stream() {
         .unwrap()
         .port();
     let first = serve(port, seed);
-    let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("acquire_sim_restart");
-    let _ = std::fs::remove_dir_all(&out);
+    let out = specfuse_e2e::WorkDir::new(Path::new(env!("CARGO_TARGET_TMPDIR")).join("acquire_sim_restart"));
     let restarted = std::thread::scope(|s| {
         let watcher = s.spawn(|| {
             // Kill the simulator once frame 0 is written, start a new one 0.5 s later.

@@ -46,15 +46,8 @@ pub fn assert_raw_frames(
     }
 }
 
-/// The workspace's binaries: `$SPECFUSE_BIN_DIR`, else the profile folder the tests run from.
-#[allow(dead_code)]
-pub fn bin_dir() -> std::path::PathBuf {
-    if let Some(d) = std::env::var_os("SPECFUSE_BIN_DIR") {
-        return d.into();
-    }
-    let exe = std::env::current_exe().unwrap();
-    exe.parent().and_then(std::path::Path::parent).unwrap().to_path_buf()
-}
+#[allow(unused_imports)]
+pub use specfuse_e2e::bin_dir;
 
 /// A child process (a `hil-sim serve`) killed however the test ends.
 #[allow(dead_code)]
