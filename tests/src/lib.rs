@@ -93,18 +93,8 @@ pub fn score_frame(truth: &Path, result: &Path, index: u64) -> Result<FrameScore
         .map(|i| ((gd.data[i] - od.data[i]) as f64).abs() * 1e3)
         .collect();
     derr.sort_by(f64::total_cmp);
-    let gf = read_pfm(&gt_dir.join("gt_flow.pfm"))?;
-    let of = read_pfm(&stem("_flow.pfm"))?;
-    let (mut epe, mut epe_n) = (0.0, 0usize);
-    for i in 0..n {
-        if mask.data[i] > 0 && gf.data[3 * i + 2] > 0.5 && of.data[3 * i].is_finite() && of.data[3 * i + 1].is_finite()
-        {
-            let dx = (gf.data[3 * i] - of.data[3 * i]) as f64;
-            let dy = (gf.data[3 * i + 1] - of.data[3 * i + 1]) as f64;
-            epe += (dx * dx + dy * dy).sqrt();
-            epe_n += 1;
-        }
-    }
+    let errors = flow_errors(truth, result, index)?;
+    let (epe, epe_n) = errors.iter().flatten().fold((0.0, 0usize), |(s, n), e| (s + e, n + 1));
     let valid = mask.data.iter().filter(|&&m| m > 0).count() as f64 / n as f64;
     Ok(FrameScore {
         sam_deg: if sam_n > 0 { sam / sam_n as f64 } else { f64::INFINITY },
@@ -117,6 +107,87 @@ pub fn score_frame(truth: &Path, result: &Path, index: u64) -> Result<FrameScore
         epe_px: if epe_n > 0 { epe / epe_n as f64 } else { f64::INFINITY },
         valid,
         max_wavelength_diff_nm: max_wl,
+    })
+}
+
+/// Per pixel of frame `index`: the end-point error of `result`'s NIR-to-VIS correspondence
+/// (`_flow.pfm`) against the truth's, where `result` marks the pixel valid, both flows are
+/// finite and the truth sees the point in both views; `None` elsewhere.
+pub fn flow_errors(truth: &Path, result: &Path, index: u64) -> Result<Vec<Option<f64>>, FileError> {
+    let gf = read_pfm(&truth.join(format!("frame_{index:06}")).join("gt_flow.pfm"))?;
+    let stem = |s: &str| PathBuf::from(format!("{}/frame_{index:06}{s}", result.display()));
+    let of = read_pfm(&stem("_flow.pfm"))?;
+    let mask = read_pgm(&stem("_mask.pgm"))?;
+    if (gf.width, gf.height) != (of.width, of.height) || mask.data.len() != gf.width * gf.height {
+        return Err(FileError::Format {
+            path: stem("_flow.pfm"),
+            what: format!(
+                "{}x{} flow and mask against the truth's {}x{}",
+                of.width, of.height, gf.width, gf.height
+            ),
+        });
+    }
+    Ok((0..mask.data.len())
+        .map(|i| {
+            let (g, o) = (&gf.data[3 * i..3 * i + 3], &of.data[3 * i..3 * i + 3]);
+            (mask.data[i] > 0 && g[2] > 0.5 && o[0].is_finite() && o[1].is_finite()).then(|| {
+                let (dx, dy) = ((g[0] - o[0]) as f64, (g[1] - o[1]) as f64);
+                (dx * dx + dy * dy).sqrt()
+            })
+        })
+        .collect())
+}
+
+/// Two results of the same frame compared on the pixels both trust: methods that mark
+/// different pixels valid cannot be ranked by each one's EPE over its own pixels.
+#[derive(Clone, Debug)]
+pub struct PairedFlow {
+    /// Fraction of the frame where both have an error ([`flow_errors`]).
+    pub common: f64,
+    /// Mean end-point error of each on those pixels, px.
+    pub epe: [f64; 2],
+    /// Fraction of those pixels with an error above 1 px, each.
+    pub bad1: [f64; 2],
+    /// Fraction of the frame where only this one has an error, and its EPE there.
+    pub only: [(f64, f64); 2],
+}
+
+/// [`PairedFlow`] of `results[0]` and `results[1]` for frame `index` of `truth`.
+pub fn paired_flow(truth: &Path, results: [&Path; 2], index: u64) -> Result<PairedFlow, FileError> {
+    let (a, b) = (
+        flow_errors(truth, results[0], index)?,
+        flow_errors(truth, results[1], index)?,
+    );
+    if a.len() != b.len() {
+        return Err(FileError::Format {
+            path: results[1].to_path_buf(),
+            what: "frame size differs from the first result's".into(),
+        });
+    }
+    let n = a.len() as f64;
+    let mean = |v: &[f64]| {
+        if v.is_empty() {
+            f64::NAN
+        } else {
+            v.iter().sum::<f64>() / v.len() as f64
+        }
+    };
+    let both: Vec<(f64, f64)> = a.iter().zip(&b).filter_map(|(x, y)| Some(((*x)?, (*y)?))).collect();
+    let (ea, eb): (Vec<f64>, Vec<f64>) = both.iter().copied().unzip();
+    let bad = |v: &[f64]| v.iter().filter(|&&e| e > 1.0).count() as f64 / v.len().max(1) as f64;
+    let only = |x: &[Option<f64>], y: &[Option<f64>]| {
+        let v: Vec<f64> = x
+            .iter()
+            .zip(y)
+            .filter_map(|(x, y)| if y.is_none() { *x } else { None })
+            .collect();
+        (v.len() as f64 / n, mean(&v))
+    };
+    Ok(PairedFlow {
+        common: both.len() as f64 / n,
+        epe: [mean(&ea), mean(&eb)],
+        bad1: [bad(&ea), bad(&eb)],
+        only: [only(&a, &b), only(&b, &a)],
     })
 }
 

@@ -8,34 +8,31 @@
 //! first frame: README, Networks; its frames must not drift from the first one, though.
 //! Refined by the classic search's finest level it is.)
 
+use std::path::Path;
 use std::process::Command;
 
-use specfuse_e2e::{bin, bin_dir, score_frame, WorkDir, TOLERANCES};
+use specfuse_e2e::{bin, bin_dir, paired_flow, score_frame, WorkDir, TOLERANCES};
 
 const FRAMES: u64 = 2;
 
-/// Renders `frames` frames of `scene`, runs `process` with `methods` on them and returns
-/// each frame's score against the ground truth.
-fn process_scene(scene: &str, methods: &[&str], frames: u64) -> Vec<specfuse_e2e::FrameScore> {
-    let work = WorkDir::new(
-        bin_dir()
-            .join("e2e-nn")
-            .join(format!("{scene}-{frames}-{}", methods.join("-"))),
-    );
-    let truth = work.join("truth");
+/// `hil-sim render` of `frames` frames of `scene` into `truth`.
+fn render(scene: &str, frames: u64, truth: &Path) {
     let st = Command::new(bin("hil-sim"))
         .args(["render", "--scene", scene, "--frames", &frames.to_string(), "--out"])
-        .arg(&truth)
+        .arg(truth)
         .status()
         .expect("run hil-sim");
     assert!(st.success(), "hil-sim render failed");
-    let out = work.join("out");
+}
+
+/// `specfuse-edge process` of the frames in `truth` into `out` with `methods`.
+fn process(truth: &Path, out: &Path, methods: &[&str]) {
     let o = Command::new(bin("specfuse-edge"))
         .arg("process")
         .arg("--input")
-        .arg(&truth)
+        .arg(truth)
         .arg("--out")
-        .arg(&out)
+        .arg(out)
         .args(methods)
         .output()
         .expect("run specfuse-edge process");
@@ -46,10 +43,25 @@ fn process_scene(scene: &str, methods: &[&str], frames: u64) -> Vec<specfuse_e2e
     );
     assert!(o.status.success(), "specfuse-edge process {methods:?} failed:\n{log}");
     // The start-up log names the runtime and its execution provider.
-    assert!(
-        log.contains("ONNX Runtime 1.") && log.contains("execution provider CPU"),
-        "{log}"
+    if methods.iter().any(|m| m.contains("stereonet") || *m == "cnn") {
+        assert!(
+            log.contains("ONNX Runtime 1.") && log.contains("execution provider CPU"),
+            "{log}"
+        );
+    }
+}
+
+/// Renders `frames` frames of `scene`, runs `process` with `methods` on them and returns
+/// each frame's score against the ground truth.
+fn process_scene(scene: &str, methods: &[&str], frames: u64) -> Vec<specfuse_e2e::FrameScore> {
+    let work = WorkDir::new(
+        bin_dir()
+            .join("e2e-nn")
+            .join(format!("{scene}-{frames}-{}", methods.join("-"))),
     );
+    let (truth, out) = (work.join("truth"), work.join("out"));
+    render(scene, frames, &truth);
+    process(&truth, &out, methods);
     (0..frames)
         .map(|k| {
             let s = score_frame(&truth, &out, k).expect("read results and ground truth");
@@ -124,6 +136,35 @@ fn tissue_with_stereonet_refined_from_quarter_size_matches_ground_truth() {
             "frame {k}: EPE {:.3} px (want < 0.45), valid {:.3} (want > 0.9)",
             f.epe_px,
             f.valid
+        );
+    }
+}
+
+/// The methods mark different pixels valid, so each one's EPE over its own pixels does not
+/// rank them; on the pixels both trust, the refined network (at 1024x544, warm-started) is
+/// more accurate than the classic default on the tissue scene. Measured on frames 0-2:
+/// EPE 0.273-0.305 against 0.296-0.335 px, bad-1 4.0-4.5 against 5.5-6.5 %, on 0.87-0.89
+/// of the frame. (On the ColorChecker it is not: 0.067-0.090 against 0.048-0.081 px;
+/// README, What is not met yet.)
+#[test]
+fn refined_stereonet_beats_the_classic_search_on_the_same_tissue_pixels() {
+    let work = WorkDir::new(bin_dir().join("e2e-nn").join("same-pixels-tissue"));
+    let truth = work.join("truth");
+    render("tissue", FRAMES, &truth);
+    let (classic, refined) = (work.join("classic"), work.join("refined"));
+    process(&truth, &classic, &[]);
+    process(&truth, &refined, &["--disparity", "stereonet-refined"]);
+    for k in 0..FRAMES {
+        let p = paired_flow(&truth, [&classic, &refined], k).expect("read results and ground truth");
+        println!("same pixels, tissue frame {k}: classic vs stereonet-refined {p:?}");
+        assert!(p.common > 0.8, "frame {k}: only {:.2} of the frame in common", p.common);
+        assert!(
+            p.epe[1] < p.epe[0] && p.bad1[1] < p.bad1[0],
+            "frame {k}: refined EPE {:.3} px, bad-1 {:.3} against classic {:.3} px, {:.3}",
+            p.epe[1],
+            p.bad1[1],
+            p.epe[0],
+            p.bad1[0]
         );
     }
 }

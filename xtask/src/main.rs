@@ -1,4 +1,4 @@
-//! `cargo xtask <setup|demo|ci|bench|bench-acquire|bench-nn|train>`: the project's habits as commands.
+//! `cargo xtask <setup|demo|ci|bench|bench-acquire|bench-nn|bench-pipeline|bench-calib|train>`: the project's habits as commands.
 //!
 //! - `setup`: the project-local Python venv (`.cache/venv`) with numpy and spectral for the
 //!   independent format checks in `../shared/tools`, and the onnxruntime wheel whose
@@ -13,6 +13,9 @@
 //! - `bench-nn`: the networks next to the classic methods and OpenCV SGBM, in one run
 //!   (held-out simulated scenes and pairs, Middlebury with tone curves), then the
 //!   pipeline with each disparity method.
+//! - `bench-pipeline`: that last part alone: the pipeline's correspondence accuracy per
+//!   disparity setting on both scenes, also on the pixels each shares with the classic
+//!   default.
 //! - `train <model> [--minutes M]`: retrain one network (developer-only: torch in
 //!   `.cache/train-venv`, datasets from `hil-sim dataset` in `.cache/datasets`), export it
 //!   to ONNX with golden tensors, evaluate it and write its card in `models/<model>/`.
@@ -427,6 +430,7 @@ fn bench_nn() -> Result<()> {
             &format!("specfuse-edge bench --disparity {method} --disparity-scale {scale}"),
         )?;
     }
+    pipeline_accuracy(&sim, &edge, &w)?;
     // One direction at 544x1024 as the pipeline runs it, per method, on a simulated pair.
     let pair = w.join("stereo_544");
     stereo_set(&sim, &pair, "2", "544x1024", "1", "77", "a 544x1024 pair")?;
@@ -443,6 +447,88 @@ fn bench_nn() -> Result<()> {
     .arg(&pair)
     .arg("6");
     run(c, "disparity_timing (one direction at 544x1024)")?;
+    Ok(())
+}
+
+/// [`pipeline_accuracy`] alone (release build).
+fn bench_pipeline() -> Result<()> {
+    let mut c = cargo();
+    c.args(["build", "--release", "-p", "specfuse-edge", "-p", "hil-sim"]);
+    run(c, "cargo build --release -p specfuse-edge -p hil-sim")?;
+    setup()?;
+    let w = root().join(".cache/bench");
+    std::fs::create_dir_all(&w)?;
+    pipeline_accuracy(&bin("hil-sim", true), &bin("specfuse-edge", true), &w)
+}
+
+/// The pipeline's correspondence accuracy per disparity setting on 3 frames of both
+/// scenes (`hil-sim render`, `specfuse-edge process`): each setting's EPE over the pixels
+/// it marks valid (what `score_fusion.py` reports), and, since the settings trust
+/// different pixels, its EPE and bad-1 against the classic default's on the pixels both
+/// trust. The recordings (1.2 GB per run) are removed once scored.
+fn pipeline_accuracy(sim: &Path, edge: &Path, w: &Path) -> Result<()> {
+    const FRAMES: u64 = 3;
+    let settings: [(&str, &[&str]); 4] = [
+        ("classic", &[]),
+        ("stereonet", &["--disparity", "stereonet", "--disparity-scale", "2"]),
+        (
+            "stereonet-refined",
+            &["--disparity", "stereonet-refined", "--disparity-scale", "2"],
+        ),
+        (
+            "stereonet-refined, network at 512x272",
+            &["--disparity", "stereonet-refined", "--disparity-scale", "4"],
+        ),
+    ];
+    let mut rows = Vec::new();
+    for scene in ["tissue", "colorchecker"] {
+        let work = specfuse_e2e::WorkDir::new(w.join(format!("pipeline-{scene}")));
+        let truth = work.join("truth");
+        let mut c = Command::new(sim);
+        c.args(["render", "--scene", scene, "--frames", &FRAMES.to_string(), "--out"])
+            .arg(&truth);
+        run(c, &format!("hil-sim render --scene {scene} --frames {FRAMES}"))?;
+        let classic = work.join("classic");
+        for (i, (label, args)) in settings.iter().enumerate() {
+            let out = if i == 0 {
+                classic.clone()
+            } else {
+                work.join(format!("setting-{i}"))
+            };
+            let mut c = Command::new(edge);
+            c.arg("process")
+                .arg("--input")
+                .arg(&truth)
+                .arg("--out")
+                .arg(&out)
+                .args(*args);
+            run(c, &format!("specfuse-edge process {} ({scene})", args.join(" ")))?;
+            for k in 0..FRAMES {
+                let own = specfuse_e2e::score_frame(&truth, &out, k)?;
+                let same = specfuse_e2e::paired_flow(&truth, [&classic, &out], k)?;
+                rows.push(format!(
+                    "| {scene} | {label} | {k} | {:.3} | {:.2} | {:.2} | {:.3} / {:.3} | {:.1} / {:.1} |",
+                    own.epe_px,
+                    own.valid,
+                    same.common,
+                    same.epe[1],
+                    same.epe[0],
+                    100.0 * same.bad1[1],
+                    100.0 * same.bad1[0],
+                ));
+            }
+            if i > 0 {
+                std::fs::remove_dir_all(&out).with_context(|| format!("removing {}", out.display()))?;
+            }
+        }
+    }
+    println!();
+    println!("The pipeline's NIR-to-VIS correspondence per disparity setting (process, 3 frames):");
+    println!("| scene | disparity | frame | EPE px | valid | same pixels as classic | EPE px: this / classic | bad-1 %: this / classic |");
+    println!("|---|---|---:|---:|---:|---:|---:|---:|");
+    for r in rows {
+        println!("{r}");
+    }
     Ok(())
 }
 
@@ -620,8 +706,11 @@ fn main() -> Result<()> {
         "bench" => bench(),
         "bench-acquire" => bench_acquire(),
         "bench-nn" => bench_nn(),
+        "bench-pipeline" => bench_pipeline(),
         "bench-calib" => bench_calib(),
         "train" => train(&std::env::args().skip(2).collect::<Vec<_>>()),
-        _ => bail!("usage: cargo xtask <setup|demo|ci|bench|bench-acquire|bench-nn|bench-calib|train MODEL>"),
+        _ => bail!(
+            "usage: cargo xtask <setup|demo|ci|bench|bench-acquire|bench-nn|bench-pipeline|bench-calib|train MODEL>"
+        ),
     }
 }
