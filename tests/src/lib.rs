@@ -374,3 +374,48 @@ pub fn run_ok(c: &mut Command, what: &str) -> String {
     );
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::WorkDir;
+
+    fn scratch(name: &str) -> std::path::PathBuf {
+        std::env::temp_dir().join(format!("specfuse-workdir-{name}-{}", std::process::id()))
+    }
+
+    #[test]
+    fn a_work_dir_starts_empty_and_is_removed_when_the_test_passes() {
+        let path = scratch("pass");
+        std::fs::create_dir_all(path.join("old")).unwrap();
+        {
+            let w = WorkDir::new(&path);
+            assert_eq!(std::fs::read_dir(&*w).unwrap().count(), 0, "old contents removed");
+            std::fs::write(w.join("frame.raw"), b"data").unwrap();
+        }
+        // (Unless the developer asked to keep the outputs.)
+        if std::env::var_os("SPECFUSE_KEEP_TEST_OUTPUT").is_none() {
+            assert!(!path.exists());
+        }
+        let _ = std::fs::remove_dir_all(&path);
+    }
+
+    #[test]
+    fn a_work_dir_is_kept_when_the_test_fails_or_when_asked() {
+        let failed = scratch("fail");
+        let f = failed.clone();
+        let panicked = std::thread::spawn(move || {
+            let w = WorkDir::new(&f);
+            std::fs::write(w.join("frame.raw"), b"data").unwrap();
+            panic!("a failing test");
+        })
+        .join();
+        assert!(panicked.is_err());
+        assert!(failed.join("frame.raw").is_file(), "kept for a look after a failure");
+        let kept = scratch("kept");
+        drop(WorkDir::kept(&kept));
+        assert!(kept.is_dir());
+        for p in [failed, kept] {
+            std::fs::remove_dir_all(p).unwrap();
+        }
+    }
+}
