@@ -218,5 +218,6 @@ mod tests {
             .unwrap_err()
             .to_string()
             .contains("colorchecker, tissue, checkerboard"));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

@@ -424,10 +424,9 @@ mod tests {
     use std::net::TcpListener;
     use std::thread;
 
-    fn tmp(name: &str) -> PathBuf {
-        let d = std::env::temp_dir().join(format!("specfuse-host-{}-{name}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&d);
-        d
+    /// An empty output folder, removed when the test passes.
+    fn tmp(name: &str) -> specfuse_e2e::WorkDir {
+        specfuse_e2e::WorkDir::new(std::env::temp_dir().join(format!("specfuse-host-{}-{name}", std::process::id())))
     }
 
     const W: u32 = 6;
@@ -653,7 +652,8 @@ mod tests {
             let _w = MessageWriter::new(s, descriptor()).unwrap();
             let _ = rx.recv();
         });
-        let mut a = args(&addr, &tmp("timeout"), Some(1));
+        let out = tmp("timeout");
+        let mut a = args(&addr, &out, Some(1));
         a.timeout_s = 0.3;
         let e = record(&a).unwrap_err();
         tx.send(()).unwrap();
