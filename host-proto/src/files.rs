@@ -407,15 +407,15 @@ fn brace_list(v: &str) -> Vec<String> {
 }
 
 /// The data file of the ENVI header `hdr` when reading: the first that exists of the
-/// header's name without `.hdr` (`cube.img.hdr` -> `cube.img`, `cube.hdr` -> `cube`) and
-/// that name with `.raw` ([`write_envi`]'s), `.img`, `.dat`, `.bsq`, `.bil` or `.bip`.
+/// header's name without `.hdr` (`cube.img.hdr` -> `cube.img`, `cube.hdr` -> `cube`),
+/// [`write_envi`]'s own ([`envi_data_path`]: `.hdr` -> `.raw`), and the header's name with
+/// `.img`, `.dat`, `.bsq`, `.bil` or `.bip` in place of `.hdr`.
 pub fn envi_data_file(hdr: &Path) -> Result<PathBuf, FileError> {
-    let stem = hdr.with_extension("");
-    let mut tried = vec![stem.clone()];
+    let mut tried = vec![hdr.with_extension(""), envi_data_path(hdr)];
     tried.extend(
-        ["raw", "img", "dat", "bsq", "bil", "bip"]
+        ["img", "dat", "bsq", "bil", "bip"]
             .iter()
-            .map(|e| stem.with_extension(e)),
+            .map(|e| hdr.with_extension(e)),
     );
     tried
         .iter()
@@ -433,8 +433,9 @@ pub fn envi_data_file(hdr: &Path) -> Result<PathBuf, FileError> {
 /// Sample types of ENVI's `data type` field that [`read_envi`] reads: (code, bytes).
 const ENVI_TYPES: [(u32, usize); 8] = [(1, 1), (2, 2), (3, 4), (4, 4), (5, 8), (12, 2), (13, 4), (14, 8)];
 
-/// One sample of ENVI `data type` `code` from `b` (its size), as f32.
-fn envi_sample(code: u32, b: &[u8], big: bool) -> f32 {
+/// One sample of ENVI `data type` `code` from `b` (its size), as f64 (exact for every
+/// type but i64, so that `data ignore value` compares before the f32 the cube holds).
+fn envi_sample(code: u32, b: &[u8], big: bool) -> f64 {
     macro_rules! num {
         ($t:ty) => {{
             let a = b.try_into().expect("sample size");
@@ -442,11 +443,11 @@ fn envi_sample(code: u32, b: &[u8], big: bool) -> f32 {
                 <$t>::from_be_bytes(a)
             } else {
                 <$t>::from_le_bytes(a)
-            }) as f32
+            }) as f64
         }};
     }
     match code {
-        1 => b[0] as f32,
+        1 => b[0] as f64,
         2 => num!(i16),
         3 => num!(i32),
         4 => num!(f32),
@@ -570,12 +571,10 @@ pub fn read_envi(hdr: &Path) -> Result<(EnviHeader, Vec<f32>), FileError> {
     let raw = &raw[offset..offset + size * n];
     let value = |b: &[u8]| -> f32 {
         let v = envi_sample(code, b, big);
-        if ignore.is_some_and(|g| v as f64 == g) {
+        if ignore.is_some_and(|g| v == g) {
             f32::NAN
-        } else if let Some(f) = scale {
-            (v as f64 / f) as f32
         } else {
-            v
+            (scale.map_or(v, |f| v / f)) as f32
         }
     };
     let samples_in_file = raw.chunks_exact(size);
@@ -1022,6 +1021,11 @@ mod tests {
         assert_eq!(h2, h);
         assert_eq!(d2, d);
         assert_eq!(fs::metadata(envi_data_path(&hdr)).unwrap().len(), 48);
+        // A header named with two extensions: its data file is `cube.img.raw`, found again.
+        let twice = tmp("twice.img.hdr");
+        let d3: Vec<f32> = d.iter().map(|v| v + 0.5).collect();
+        write_envi(&twice, &h, &d3).unwrap();
+        assert_eq!(read_envi(&twice).unwrap().1, d3);
     }
 
     #[test]
