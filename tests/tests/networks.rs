@@ -11,38 +11,33 @@
 use std::path::Path;
 use std::process::Command;
 
-use specfuse_e2e::{bin, bin_dir, paired_flow, score_frame, WorkDir, TOLERANCES};
+use specfuse_e2e::{bin, bin_dir, paired_flow, run_ok, score_frame, WorkDir, TOLERANCES};
 
 const FRAMES: u64 = 2;
 
 /// `hil-sim render` of `frames` frames of `scene` into `truth`.
 fn render(scene: &str, frames: u64, truth: &Path) {
-    let st = Command::new(bin("hil-sim"))
-        .args(["render", "--scene", scene, "--frames", &frames.to_string(), "--out"])
-        .arg(truth)
-        .status()
-        .expect("run hil-sim");
-    assert!(st.success(), "hil-sim render failed");
+    run_ok(
+        Command::new(bin("hil-sim"))
+            .args(["render", "--scene", scene, "--frames", &frames.to_string(), "--out"])
+            .arg(truth),
+        "hil-sim render",
+    );
 }
 
 /// `specfuse-edge process` of the frames in `truth` into `out` with `methods`.
 fn process(truth: &Path, out: &Path, methods: &[&str]) {
-    let o = Command::new(bin("specfuse-edge"))
-        .arg("process")
-        .arg("--input")
-        .arg(truth)
-        .arg("--out")
-        .arg(out)
-        .args(methods)
-        .output()
-        .expect("run specfuse-edge process");
-    let log = format!(
-        "{}{}",
-        String::from_utf8_lossy(&o.stdout),
-        String::from_utf8_lossy(&o.stderr)
+    let log = run_ok(
+        Command::new(bin("specfuse-edge"))
+            .arg("process")
+            .arg("--input")
+            .arg(truth)
+            .arg("--out")
+            .arg(out)
+            .args(methods),
+        &format!("specfuse-edge process {methods:?}"),
     );
-    assert!(o.status.success(), "specfuse-edge process {methods:?} failed:\n{log}");
-    // The start-up log names the runtime and its execution provider.
+    // The start-up log (stderr) names the runtime and its execution provider.
     if methods.iter().any(|m| m.contains("stereonet") || *m == "cnn") {
         assert!(
             log.contains("ONNX Runtime 1.") && log.contains("execution provider CPU"),
@@ -191,7 +186,7 @@ fn psnr_rows(table: &str) -> Vec<(String, f64)> {
 fn cnn_demosaicing_beats_ppid_by_2_db_on_held_out_scenes() {
     let work = WorkDir::new(bin_dir().join("e2e-nn").join("demosaic-vs-ppid"));
     let sim = work.join("sim");
-    specfuse_e2e::run_ok(
+    run_ok(
         Command::new(bin("hil-sim"))
             .args(["render", "--scene", "tissue", "--frames", "0", "--out"])
             .arg(&sim),
@@ -200,7 +195,7 @@ fn cnn_demosaicing_beats_ppid_by_2_db_on_held_out_scenes() {
     let mut rows = Vec::new();
     for scene in ["tissue", "colorchecker"] {
         let cube = work.join(scene).join("ref.hdr");
-        specfuse_e2e::run_ok(
+        run_ok(
             Command::new(bin("hil-sim"))
                 .args(["cube", "--scene", scene, "--out"])
                 .arg(&cube),
