@@ -84,10 +84,10 @@ def patches(model: str, n: int, dirs: list[str]) -> None:
 
 
 def read_cube(hdr: str) -> np.ndarray:
-    text = open(hdr).read()
-    field = lambda k: int(text.split(f"{k} = ")[1].split("\n")[0])  # noqa: E731
-    raw = hdr[: -len(".hdr")] + ".raw"
-    return np.fromfile(raw, dtype="<f4").reshape(field("bands"), field("lines"), field("samples"))
+    """An ENVI cube as (bands, lines, samples), read by Python's `spectral`."""
+    import spectral
+
+    return np.transpose(np.asarray(spectral.envi.open(hdr).load(), np.float32), (2, 0, 1))
 
 
 def frame(d: str, methods: list[str]) -> None:
