@@ -93,7 +93,7 @@ pub fn score_frame(truth: &Path, result: &Path, index: u64) -> Result<FrameScore
         .map(|i| ((gd.data[i] - od.data[i]) as f64).abs() * 1e3)
         .collect();
     derr.sort_by(f64::total_cmp);
-    let errors = flow_errors(truth, result, index)?;
+    let (_, errors) = flow_errors(truth, result, index)?;
     let (epe, epe_n) = errors.iter().flatten().fold((0.0, 0usize), |(s, n), e| (s + e, n + 1));
     let valid = mask.data.iter().filter(|&&m| m > 0).count() as f64 / n as f64;
     Ok(FrameScore {
@@ -112,8 +112,9 @@ pub fn score_frame(truth: &Path, result: &Path, index: u64) -> Result<FrameScore
 
 /// Per pixel of frame `index`: the end-point error of `result`'s NIR-to-VIS correspondence
 /// (`_flow.pfm`) against the truth's, where `result` marks the pixel valid, both flows are
-/// finite and the truth sees the point in both views; `None` elsewhere.
-pub fn flow_errors(truth: &Path, result: &Path, index: u64) -> Result<Vec<Option<f64>>, FileError> {
+/// finite and the truth sees the point in both views; `None` elsewhere. Returns the
+/// frame's width and the errors, row by row.
+pub fn flow_errors(truth: &Path, result: &Path, index: u64) -> Result<(usize, Vec<Option<f64>>), FileError> {
     let gf = read_pfm(&truth.join(format!("frame_{index:06}")).join("gt_flow.pfm"))?;
     let stem = |s: &str| PathBuf::from(format!("{}/frame_{index:06}{s}", result.display()));
     let of = read_pfm(&stem("_flow.pfm"))?;
@@ -127,7 +128,7 @@ pub fn flow_errors(truth: &Path, result: &Path, index: u64) -> Result<Vec<Option
             ),
         });
     }
-    Ok((0..mask.data.len())
+    let errors = (0..mask.data.len())
         .map(|i| {
             let (g, o) = (&gf.data[3 * i..3 * i + 3], &of.data[3 * i..3 * i + 3]);
             (mask.data[i] > 0 && g[2] > 0.5 && o[0].is_finite() && o[1].is_finite()).then(|| {
@@ -135,7 +136,8 @@ pub fn flow_errors(truth: &Path, result: &Path, index: u64) -> Result<Vec<Option
                 (dx * dx + dy * dy).sqrt()
             })
         })
-        .collect())
+        .collect();
+    Ok((gf.width, errors))
 }
 
 /// Two results of the same frame compared on the pixels both trust: methods that mark
@@ -150,11 +152,15 @@ pub struct PairedFlow {
     pub bad1: [f64; 2],
     /// Fraction of the frame where only this one has an error, and its EPE there.
     pub only: [(f64, f64); 2],
+    /// Of those pixels, the share that lies left or right of every pixel the other one
+    /// has in the same row (at the image's borders, where the other found no match), and
+    /// this one's EPE there.
+    pub only_beyond_other: [(f64, f64); 2],
 }
 
 /// [`PairedFlow`] of `results[0]` and `results[1]` for frame `index` of `truth`.
 pub fn paired_flow(truth: &Path, results: [&Path; 2], index: u64) -> Result<PairedFlow, FileError> {
-    let (a, b) = (
+    let ((w, a), (_, b)) = (
         flow_errors(truth, results[0], index)?,
         flow_errors(truth, results[1], index)?,
     );
@@ -183,11 +189,28 @@ pub fn paired_flow(truth: &Path, results: [&Path; 2], index: u64) -> Result<Pair
             .collect();
         (v.len() as f64 / n, mean(&v))
     };
+    let beyond = |x: &[Option<f64>], y: &[Option<f64>]| {
+        let (mut count, mut v) = (0usize, Vec::new());
+        for (xr, yr) in x.chunks(w).zip(y.chunks(w)) {
+            let first = yr.iter().position(Option::is_some);
+            let last = yr.iter().rposition(Option::is_some);
+            for (c, (e, o)) in xr.iter().zip(yr).enumerate() {
+                if let (Some(e), None) = (e, o) {
+                    count += 1;
+                    if first.is_none_or(|f| c < f) || last.is_none_or(|l| c > l) {
+                        v.push(*e);
+                    }
+                }
+            }
+        }
+        (v.len() as f64 / count.max(1) as f64, mean(&v))
+    };
     Ok(PairedFlow {
         common: both.len() as f64 / n,
         epe: [mean(&ea), mean(&eb)],
         bad1: [bad(&ea), bad(&eb)],
         only: [only(&a, &b), only(&b, &a)],
+        only_beyond_other: [beyond(&a, &b), beyond(&b, &a)],
     })
 }
 

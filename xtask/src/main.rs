@@ -507,7 +507,7 @@ fn pipeline_accuracy(sim: &Path, edge: &Path, w: &Path) -> Result<()> {
                 let own = specfuse_e2e::score_frame(&truth, &out, k)?;
                 let same = specfuse_e2e::paired_flow(&truth, [&classic, &out], k)?;
                 rows.push(format!(
-                    "| {scene} | {label} | {k} | {:.3} | {:.2} | {:.2} | {:.3} / {:.3} | {:.1} / {:.1} |",
+                    "| {scene} | {label} | {k} | {:.3} | {:.2} | {:.2} | {:.3} / {:.3} | {:.1} / {:.1} | {:.3} / {:.3} | {:.2} / {:.2} | {:.0} / {:.0} % |",
                     own.epe_px,
                     own.valid,
                     same.common,
@@ -515,6 +515,12 @@ fn pipeline_accuracy(sim: &Path, edge: &Path, w: &Path) -> Result<()> {
                     same.epe[0],
                     100.0 * same.bad1[1],
                     100.0 * same.bad1[0],
+                    same.only[1].0,
+                    same.only[0].0,
+                    same.only[1].1,
+                    same.only[0].1,
+                    100.0 * same.only_beyond_other[1].0,
+                    100.0 * same.only_beyond_other[0].0,
                 ));
             }
             if i > 0 {
@@ -524,8 +530,9 @@ fn pipeline_accuracy(sim: &Path, edge: &Path, w: &Path) -> Result<()> {
     }
     println!();
     println!("The pipeline's NIR-to-VIS correspondence per disparity setting (process, 3 frames):");
-    println!("| scene | disparity | frame | EPE px | valid | same pixels as classic | EPE px: this / classic | bad-1 %: this / classic |");
-    println!("|---|---|---:|---:|---:|---:|---:|---:|");
+    println!("Same pixels: where both this setting and classic are valid. Only-valid: where one of them is valid alone (share of the frame, its EPE there, and the share of those beyond the other's valid pixels in their row: the image's borders).");
+    println!("| scene | disparity | frame | EPE px | valid | same pixels as classic | EPE px: this / classic | bad-1 %: this / classic | only-valid share: this / classic | EPE there px | beyond the other's row span |");
+    println!("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for r in rows {
         println!("{r}");
     }
