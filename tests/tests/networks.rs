@@ -185,13 +185,9 @@ fn psnr_rows(table: &str) -> Vec<(String, f64)> {
 #[test]
 fn cnn_demosaicing_beats_ppid_by_2_db_on_held_out_scenes() {
     let work = WorkDir::new(bin_dir().join("e2e-nn").join("demosaic-vs-ppid"));
+    // The sensor files (no frames).
     let sim = work.join("sim");
-    run_ok(
-        Command::new(bin("hil-sim"))
-            .args(["render", "--scene", "tissue", "--frames", "0", "--out"])
-            .arg(&sim),
-        "hil-sim render",
-    );
+    render("tissue", 0, &sim);
     let mut rows = Vec::new();
     for scene in ["tissue", "colorchecker"] {
         let cube = work.join(scene).join("ref.hdr");
