@@ -242,3 +242,59 @@ fn fast_refined_network_beats_the_classic_search_at_544x1024() {
         "stereonet-refined 1/2 {fast:?} vs classic 1/2 {classic_half:?} (EPE px, bad-1 %)"
     );
 }
+
+/// Bad input is an error that names the file, the option or the folder, and no map is
+/// written: a pair of two sizes (venus and tsukuba), a missing output folder (caught before
+/// the work), a non-positive `--max-disp`.
+#[test]
+fn bad_input_is_a_clear_error_and_writes_nothing() {
+    let work = WorkDir::new(bin_dir().join("disparity-bad-input"));
+    let mb = venus().join("..");
+    let out = work.join("d.pfm");
+    let missing = work.join("no-such-folder").join("d.pfm");
+    let cases: [(&str, PathBuf, &Path, &[&str]); 3] = [
+        ("is 434x383 but", mb.join("tsukuba/im4.png"), &out, &[]),
+        ("the folder", venus().join("im6.png"), &missing, &[]),
+        (
+            "--max-disp 0 must be positive",
+            venus().join("im6.png"),
+            &out,
+            &["--max-disp", "0"],
+        ),
+    ];
+    for method in ["classic", "stereonet-refined"] {
+        for (expected, right, out, extra) in &cases {
+            let o = Command::new(bin("specfuse-edge"))
+                .args(["disparity", "--method", method, "--left"])
+                .arg(venus().join("im2.png"))
+                .arg("--right")
+                .arg(right)
+                .arg("--out")
+                .arg(out)
+                .args(*extra)
+                .env("RUST_BACKTRACE", "0")
+                .output()
+                .expect("run specfuse-edge disparity");
+            let err = String::from_utf8_lossy(&o.stderr);
+            assert!(!o.status.success(), "{method} {expected}: accepted");
+            assert!(err.contains(expected), "{method}: expected '{expected}' in:\n{err}");
+            assert!(!err.contains("panicked"), "{method}: a panic:\n{err}");
+            assert!(
+                !out.exists() && !missing.exists(),
+                "{method} {expected}: a map was written"
+            );
+        }
+    }
+    // The missing folder names itself.
+    let o = Command::new(bin("specfuse-edge"))
+        .args(["disparity", "--left"])
+        .arg(venus().join("im2.png"))
+        .arg("--right")
+        .arg(venus().join("im6.png"))
+        .arg("--out")
+        .arg(&missing)
+        .output()
+        .expect("run specfuse-edge disparity");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains(&missing.parent().unwrap().display().to_string()), "{err}");
+}

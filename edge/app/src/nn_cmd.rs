@@ -356,6 +356,18 @@ impl DisparityCmd {
                 right.height
             );
         }
+        // Before the work: a missing output folder would only show at the write.
+        let folder = match self.out.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p,
+            _ => Path::new("."),
+        };
+        if !folder.is_dir() {
+            bail!(
+                "--out {}: the folder {} does not exist (create it first)",
+                self.out.display(),
+                folder.display()
+            );
+        }
         let max_disp = self.max_disp.unwrap_or((left.width / 4) as f64);
         if !(max_disp > 0.0 && max_disp.is_finite()) {
             bail!("--max-disp {max_disp} must be positive");
