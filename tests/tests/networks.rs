@@ -240,3 +240,77 @@ fn cnn_demosaicing_beats_ppid_by_2_db_on_held_out_scenes() {
         .collect();
     assert!(short.is_empty(), "CNN less than 2 dB above PPID:\n{}", short.join("\n"));
 }
+
+/// `eval demosaic` on a cube in camera counts scores the VIS CNN as on the same cube in
+/// reflectance: the networks take white-referenced reflectance, and a cube beyond it is
+/// scaled into that range. The tissue cube is written again as a camera or ENVI would
+/// store it: unsigned 16-bit counts (x 12000), band-interleaved by line, wavelengths in
+/// micrometres. Unscaled, the CNN fell 2.2 dB below its reflectance score and under PPID.
+#[test]
+fn a_cube_in_camera_counts_scores_the_cnn_as_in_reflectance() {
+    let work = WorkDir::new(bin_dir().join("e2e-nn").join("demosaic-counts"));
+    let sim = work.join("sim");
+    render("tissue", 0, &sim);
+    let cube = work.join("tissue").join("ref.hdr");
+    run_ok(
+        Command::new(bin("hil-sim"))
+            .args(["cube", "--scene", "tissue", "--out"])
+            .arg(&cube),
+        "hil-sim cube",
+    );
+    let (hdr, data) = specfuse_proto::files::read_envi(&cube).expect("the reflectance cube");
+    let (w, h, bands) = (hdr.samples, hdr.lines, hdr.bands);
+    // BSQ in memory -> BIL u16 on disk.
+    let mut raw = Vec::with_capacity(w * h * bands * 2);
+    for y in 0..h {
+        for b in 0..bands {
+            for x in 0..w {
+                let v = (data[(b * h + y) * w + x] * 12000.0).round().clamp(0.0, 65535.0) as u16;
+                raw.extend_from_slice(&v.to_le_bytes());
+            }
+        }
+    }
+    let counts = work.join("counts.hdr");
+    std::fs::write(work.join("counts.img"), raw).unwrap();
+    let um: Vec<String> = hdr.wavelength.iter().map(|nm| format!("{:.4}", nm / 1000.0)).collect();
+    std::fs::write(
+        &counts,
+        format!(
+            "ENVI\nsamples = {w}\nlines = {h}\nbands = {bands}\nheader offset = 0\nfile type = ENVI Standard\n\
+             data type = 12\ninterleave = bil\nbyte order = 0\nwavelength units = Micrometers\nwavelength = {{{}}}\n",
+            um.join(", ")
+        ),
+    )
+    .unwrap();
+    let score = |c: &Path| {
+        let o = Command::new(bin("specfuse-edge"))
+            .args(["eval", "demosaic", "--methods", "ppid,cnn", "--cube"])
+            .arg(c)
+            .arg("--sensor")
+            .arg(sim.join("vis_sensor.xml"))
+            .output()
+            .expect("run specfuse-edge eval demosaic");
+        let table = String::from_utf8_lossy(&o.stdout);
+        assert!(
+            o.status.success(),
+            "eval demosaic {}:\n{table}\n{}",
+            c.display(),
+            String::from_utf8_lossy(&o.stderr)
+        );
+        let psnr = psnr_rows(&table);
+        let of = |m: &str| psnr.iter().find(|(n, _)| n == m).map(|r| r.1).expect(m);
+        (of("ppid"), of("cnn"))
+    };
+    let (ppid_r, cnn_r) = score(&cube);
+    let (ppid_c, cnn_c) = score(&counts);
+    println!("reflectance: PPID {ppid_r:.2}, CNN {cnn_r:.2} dB; counts: PPID {ppid_c:.2}, CNN {cnn_c:.2} dB");
+    assert!(
+        (ppid_c - ppid_r).abs() < 0.05,
+        "PPID {ppid_c:.2} on counts, {ppid_r:.2} on reflectance"
+    );
+    assert!(
+        (cnn_c - cnn_r).abs() < 0.3,
+        "CNN {cnn_c:.2} dB on counts, {cnn_r:.2} on reflectance"
+    );
+    assert!(cnn_c > ppid_c + 1.0, "CNN {cnn_c:.2} dB, PPID {ppid_c:.2} on counts");
+}

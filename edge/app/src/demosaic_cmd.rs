@@ -262,6 +262,19 @@ fn best_of(runs: usize, mut f: impl FnMut()) -> f64 {
         .fold(f64::INFINITY, f64::min)
 }
 
+/// The factor that brings a mosaic whose 99.9th percentile lies above white-referenced
+/// reflectance (1.5) down to 1 at that percentile; `None` for a mosaic already in that range
+/// (or without finite positive samples).
+fn reflectance_scale(mosaic: &[f32]) -> Option<f32> {
+    let mut v: Vec<f32> = mosaic.iter().copied().filter(|v| v.is_finite()).collect();
+    if v.is_empty() {
+        return None;
+    }
+    let k = ((v.len() - 1) as f64 * 0.999).round() as usize;
+    let p = *v.select_nth_unstable_by(k, f32::total_cmp).1;
+    (p > 1.5).then(|| 1.0 / p)
+}
+
 /// `specfuse-edge eval demosaic`.
 pub fn eval_demosaic(
     cube_path: &Path,
@@ -275,7 +288,7 @@ pub fn eval_demosaic(
         bail!("--noise-scale {noise_scale} must be a non-negative number");
     }
     let cal = read_sensor(sensor)?;
-    let cube = read_cube(cube_path)?;
+    let mut cube = read_cube(cube_path)?;
     let bi = integrator(&cal, sensor, &cube, cube_path, allow_partial)?;
     let (w, h, pw, ph) = (cube.width, cube.height, cal.pattern_width, cal.pattern_height);
     if w < 11 || h < 11 || w < pw || h < ph {
@@ -286,6 +299,18 @@ pub fn eval_demosaic(
     }
     let mut mosaic = vec![0f32; w * h];
     bi.mosaic(&cube.data, w, h, &mut mosaic);
+    // The networks (and the noise model) take white-referenced reflectance, about 0..1.3. A
+    // cube in other units (camera counts, radiance, 8-bit) is scaled into that range; the
+    // scores do not change for the linear methods (PSNR is relative to the reference's peak).
+    if let Some(s) = reflectance_scale(&mosaic) {
+        eprintln!(
+            "specfuse-edge: {}: the mosaic reaches {:.4} (99.9th percentile), beyond white-referenced reflectance; cube scaled by {s:.4e} so that it is 1 (the networks' input range)",
+            cube_path.display(),
+            1.0 / s
+        );
+        cube.data.iter_mut().for_each(|v| *v *= s);
+        mosaic.iter_mut().for_each(|v| *v *= s);
+    }
     if noise_scale > 0.0 {
         // The sensor noise of the networks' training sets (hil_sim::dataset): shot + read
         // noise in white-referenced units, seeded, on the mosaic only.
@@ -474,5 +499,26 @@ impl EvalCmd {
                 allow_partial_coverage,
             ),
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::reflectance_scale;
+
+    #[test]
+    fn only_mosaics_beyond_reflectance_are_scaled_and_to_one_at_the_99_9th_percentile() {
+        // 10,000 samples 0..0.9999: reflectance, left as it is.
+        let refl: Vec<f32> = (0..10_000).map(|i| i as f32 / 10_000.0).collect();
+        assert_eq!(reflectance_scale(&refl), None);
+        // The same in 12-bit counts, with unknown samples: scaled so that the 99.9th
+        // percentile (9990 of 10,000 samples) becomes 1.
+        let mut counts: Vec<f32> = refl.iter().map(|v| v * 4095.0).collect();
+        counts.extend([f32::NAN; 10]);
+        let s = reflectance_scale(&counts).expect("counts are scaled");
+        let p = 0.999 * 4095.0;
+        assert!((s * p - 1.0).abs() < 1e-3, "scale {s}: percentile maps to {}", s * p);
+        assert_eq!(reflectance_scale(&[f32::NAN; 4]), None);
+        assert_eq!(reflectance_scale(&[]), None);
     }
 }
