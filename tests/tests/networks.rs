@@ -164,6 +164,40 @@ fn refined_stereonet_beats_the_classic_search_on_the_same_tissue_pixels() {
     }
 }
 
+/// PPID's and the CNN's PSNR (dB) from `eval demosaic` of `cube` with `sensor`, the mosaic
+/// with the sensor noise times `noise`.
+fn ppid_and_cnn(cube: &Path, sensor: &Path, noise: &str) -> (f64, f64) {
+    let o = Command::new(bin("specfuse-edge"))
+        .args([
+            "eval",
+            "demosaic",
+            "--methods",
+            "ppid,cnn",
+            "--noise-scale",
+            noise,
+            "--cube",
+        ])
+        .arg(cube)
+        .arg("--sensor")
+        .arg(sensor)
+        .output()
+        .expect("run specfuse-edge eval demosaic");
+    let table = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success(),
+        "eval demosaic {} with {} failed:\n{table}\n{}",
+        cube.display(),
+        sensor.display(),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let psnr = psnr_rows(&table);
+    let of = |m: &str| psnr.iter().find(|(n, _)| n == m).map(|r| r.1);
+    let (Some(ppid), Some(cnn)) = (of("ppid"), of("cnn")) else {
+        panic!("no ppid and cnn rows in:\n{table}");
+    };
+    (ppid, cnn)
+}
+
 /// PSNR of each method in an `eval demosaic` table (`| method | PSNR dB | ...`).
 fn psnr_rows(table: &str) -> Vec<(String, f64)> {
     table
@@ -199,32 +233,7 @@ fn cnn_demosaicing_beats_ppid_by_2_db_on_held_out_scenes() {
         );
         for sensor in ["vis", "nir"] {
             for noise in ["0", "0.3"] {
-                let o = Command::new(bin("specfuse-edge"))
-                    .args([
-                        "eval",
-                        "demosaic",
-                        "--methods",
-                        "ppid,cnn",
-                        "--noise-scale",
-                        noise,
-                        "--cube",
-                    ])
-                    .arg(&cube)
-                    .arg("--sensor")
-                    .arg(sim.join(format!("{sensor}_sensor.xml")))
-                    .output()
-                    .expect("run specfuse-edge eval demosaic");
-                let table = String::from_utf8_lossy(&o.stdout);
-                assert!(
-                    o.status.success(),
-                    "eval demosaic {scene} {sensor} failed:\n{table}\n{}",
-                    String::from_utf8_lossy(&o.stderr)
-                );
-                let psnr = psnr_rows(&table);
-                let of = |m: &str| psnr.iter().find(|(n, _)| n == m).map(|r| r.1);
-                let (Some(ppid), Some(cnn)) = (of("ppid"), of("cnn")) else {
-                    panic!("no ppid and cnn rows in:\n{table}");
-                };
+                let (ppid, cnn) = ppid_and_cnn(&cube, &sim.join(format!("{sensor}_sensor.xml")), noise);
                 println!(
                     "{scene} {sensor} noise x{noise}: PPID {ppid:.2} dB, CNN {cnn:.2} dB ({:+.2})",
                     cnn - ppid
@@ -282,27 +291,9 @@ fn a_cube_in_camera_counts_scores_the_cnn_as_in_reflectance() {
         ),
     )
     .unwrap();
-    let score = |c: &Path| {
-        let o = Command::new(bin("specfuse-edge"))
-            .args(["eval", "demosaic", "--methods", "ppid,cnn", "--cube"])
-            .arg(c)
-            .arg("--sensor")
-            .arg(sim.join("vis_sensor.xml"))
-            .output()
-            .expect("run specfuse-edge eval demosaic");
-        let table = String::from_utf8_lossy(&o.stdout);
-        assert!(
-            o.status.success(),
-            "eval demosaic {}:\n{table}\n{}",
-            c.display(),
-            String::from_utf8_lossy(&o.stderr)
-        );
-        let psnr = psnr_rows(&table);
-        let of = |m: &str| psnr.iter().find(|(n, _)| n == m).map(|r| r.1).expect(m);
-        (of("ppid"), of("cnn"))
-    };
-    let (ppid_r, cnn_r) = score(&cube);
-    let (ppid_c, cnn_c) = score(&counts);
+    let sensor = sim.join("vis_sensor.xml");
+    let (ppid_r, cnn_r) = ppid_and_cnn(&cube, &sensor, "0");
+    let (ppid_c, cnn_c) = ppid_and_cnn(&counts, &sensor, "0");
     println!("reflectance: PPID {ppid_r:.2}, CNN {cnn_r:.2} dB; counts: PPID {ppid_c:.2}, CNN {cnn_c:.2} dB");
     assert!(
         (ppid_c - ppid_r).abs() < 0.05,
