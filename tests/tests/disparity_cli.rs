@@ -245,7 +245,8 @@ fn fast_refined_network_beats_the_classic_search_at_544x1024() {
 
 /// Bad input is an error that names the file, the option or the folder, and no map is
 /// written: a pair of two sizes (venus and tsukuba), a missing output folder (caught before
-/// the work), a non-positive `--max-disp`.
+/// the work), a non-positive `--max-disp`. A pair too small for the classic search is not an
+/// error: its map has no valid pixel, and a warning says why.
 #[test]
 fn bad_input_is_a_clear_error_and_writes_nothing() {
     let work = WorkDir::new(bin_dir().join("disparity-bad-input"));
@@ -285,6 +286,28 @@ fn bad_input_is_a_clear_error_and_writes_nothing() {
             );
         }
     }
+    // A pair too small for the classic search: a map with no valid pixel, and a warning
+    // that says why and what to try.
+    let (w, h) = (24, 20);
+    let tex = |x: usize, y: usize| (128.0 + 100.0 * ((x * 7 + y * 13) as f64 * 0.7).sin()) as u16;
+    let (l, r) = (work.join("small_l.pgm"), work.join("small_r.pgm"));
+    let left: Vec<u16> = (0..w * h).map(|i| tex(i % w, i / w)).collect();
+    let right: Vec<u16> = (0..w * h).map(|i| tex(i % w + 3, i / w)).collect();
+    specfuse_proto::files::write_pgm(&l, w, h, 255, &left).unwrap();
+    specfuse_proto::files::write_pgm(&r, w, h, 255, &right).unwrap();
+    let o = Command::new(bin("specfuse-edge"))
+        .args(["disparity", "--left"])
+        .arg(&l)
+        .arg("--right")
+        .arg(&r)
+        .arg("--out")
+        .arg(&out)
+        .output()
+        .expect("run specfuse-edge disparity");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.success(), "{err}");
+    assert!(read_pfm(&out).unwrap().data.iter().all(|v| !v.is_finite()));
+    assert!(err.contains("matched no pixel") && err.contains("24x20"), "{err}");
     // The missing folder names itself.
     let o = Command::new(bin("specfuse-edge"))
         .args(["disparity", "--left"])

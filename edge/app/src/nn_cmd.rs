@@ -414,6 +414,13 @@ impl DisparityCmd {
         specfuse_proto::files::write_pfm(&self.out, d.width, d.height, 1, &data)
             .with_context(|| format!("writing {}", self.out.display()))?;
         let valid = data.iter().filter(|v| v.is_finite()).count();
+        if valid == 0 && self.method.net().is_none() {
+            // The coarsest level scores a pixel only if its whole range lies in the image.
+            eprintln!(
+                "specfuse-edge: warning: the classic search matched no pixel. It matches 9x9 windows of high-passed images, and at its coarsest level only pixels whose whole range 0..{max_disp} lies inside the right image: a pair this small ({}x{}), a --max-disp close to the width or a pair without texture leaves none. Try a smaller --max-disp or a network method",
+                left.width, left.height
+            );
+        }
         println!(
             "specfuse-edge: {} ({}x{}, {}, {:.1} % valid, {ms:.0} ms)",
             self.out.display(),
