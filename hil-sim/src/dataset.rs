@@ -61,7 +61,7 @@ use specfuse_core::reference::{reflectance_scaled, DarkModel};
 use specfuse_core::sensor::SensorCalibration;
 use specfuse_proto::files::{write_atomic, write_npy_f32, write_npy_u8};
 
-use crate::mosaic::BandIntegrator;
+use crate::mosaic::{quantile, BandIntegrator};
 use crate::render::{RigCamera, Simulator};
 use crate::rng::Rng;
 use crate::scene::Scene;
@@ -753,16 +753,6 @@ pub fn downsample_disparity(src: &[f32], w: usize, h: usize, k: usize) -> Vec<f3
         }
     }
     out
-}
-
-/// The `q`-quantile (0..1) of finite values (NaN if none).
-fn quantile(values: &[f32], q: f64) -> f32 {
-    let mut v: Vec<f32> = values.iter().copied().filter(|v| v.is_finite()).collect();
-    if v.is_empty() {
-        return f32::NAN;
-    }
-    let k = ((v.len() - 1) as f64 * q).round() as usize;
-    *v.select_nth_unstable_by(k, f32::total_cmp).1
 }
 
 /// Normalises to `[0, 1]` by the 1st / 99th percentiles (clamped); returns them.

@@ -218,14 +218,25 @@ impl BandIntegrator {
     }
 }
 
-/// The 99th percentile of the finite values (0 if none).
-pub fn percentile_99(values: &[f32]) -> f32 {
+/// The `q`-quantile (0..1) of the finite values, the nearest rank by a selection (NaN if
+/// none).
+pub fn quantile(values: &[f32], q: f64) -> f32 {
     let mut v: Vec<f32> = values.iter().copied().filter(|v| v.is_finite()).collect();
     if v.is_empty() {
-        return 0.0;
+        return f32::NAN;
     }
-    let k = ((v.len() - 1) as f64 * 0.99).round() as usize;
+    let k = ((v.len() - 1) as f64 * q).round() as usize;
     *v.select_nth_unstable_by(k, f32::total_cmp).1
+}
+
+/// The 99th percentile of the finite values (0 if none).
+pub fn percentile_99(values: &[f32]) -> f32 {
+    let p = quantile(values, 0.99);
+    if p.is_nan() {
+        0.0
+    } else {
+        p
+    }
 }
 
 /// Digital numbers: `round(v * scale)` clipped to `0..=maxval` (non-finite to 0).

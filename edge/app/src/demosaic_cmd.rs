@@ -264,14 +264,9 @@ fn best_of(runs: usize, mut f: impl FnMut()) -> f64 {
 
 /// The factor that brings a mosaic whose 99.9th percentile lies above white-referenced
 /// reflectance (1.5) down to 1 at that percentile; `None` for a mosaic already in that range
-/// (or without finite positive samples).
+/// (or without finite samples).
 fn reflectance_scale(mosaic: &[f32]) -> Option<f32> {
-    let mut v: Vec<f32> = mosaic.iter().copied().filter(|v| v.is_finite()).collect();
-    if v.is_empty() {
-        return None;
-    }
-    let k = ((v.len() - 1) as f64 * 0.999).round() as usize;
-    let p = *v.select_nth_unstable_by(k, f32::total_cmp).1;
+    let p = hil_sim::mosaic::quantile(mosaic, 0.999);
     (p > 1.5).then(|| 1.0 / p)
 }
 
