@@ -153,9 +153,8 @@ pub struct PairedFlow {
     /// Fraction of the frame where only this one has an error, and its EPE there.
     pub only: [(f64, f64); 2],
     /// Of those pixels, the share that lies left or right of every pixel the other one
-    /// has in the same row (at the image's borders, where the other found no match), and
-    /// this one's EPE there.
-    pub only_beyond_other: [(f64, f64); 2],
+    /// has in the same row (at the image's borders, where the other found no match).
+    pub only_beyond_other: [f64; 2],
 }
 
 /// [`PairedFlow`] of `results[0]` and `results[1]` for frame `index` of `truth`.
@@ -190,20 +189,20 @@ pub fn paired_flow(truth: &Path, results: [&Path; 2], index: u64) -> Result<Pair
         (v.len() as f64 / n, mean(&v))
     };
     let beyond = |x: &[Option<f64>], y: &[Option<f64>]| {
-        let (mut count, mut v) = (0usize, Vec::new());
+        let (mut count, mut outside) = (0usize, 0usize);
         for (xr, yr) in x.chunks(w).zip(y.chunks(w)) {
             let first = yr.iter().position(Option::is_some);
             let last = yr.iter().rposition(Option::is_some);
             for (c, (e, o)) in xr.iter().zip(yr).enumerate() {
-                if let (Some(e), None) = (e, o) {
+                if e.is_some() && o.is_none() {
                     count += 1;
                     if first.is_none_or(|f| c < f) || last.is_none_or(|l| c > l) {
-                        v.push(*e);
+                        outside += 1;
                     }
                 }
             }
         }
-        (v.len() as f64 / count.max(1) as f64, mean(&v))
+        outside as f64 / count.max(1) as f64
     };
     Ok(PairedFlow {
         common: both.len() as f64 / n,

@@ -519,8 +519,8 @@ fn pipeline_accuracy(sim: &Path, edge: &Path, w: &Path) -> Result<()> {
                     same.only[0].0,
                     same.only[1].1,
                     same.only[0].1,
-                    100.0 * same.only_beyond_other[1].0,
-                    100.0 * same.only_beyond_other[0].0,
+                    100.0 * same.only_beyond_other[1],
+                    100.0 * same.only_beyond_other[0],
                 ));
             }
             if i > 0 {
