@@ -253,9 +253,11 @@ fn bad_input_is_a_clear_error_and_writes_nothing() {
     let mb = venus().join("..");
     let out = work.join("d.pfm");
     let missing = work.join("no-such-folder").join("d.pfm");
+    // The missing folder's error names it.
+    let folder = format!("the folder {} does not exist", missing.parent().unwrap().display());
     let cases: [(&str, PathBuf, &Path, &[&str]); 3] = [
         ("is 434x383 but", mb.join("tsukuba/im4.png"), &out, &[]),
-        ("the folder", venus().join("im6.png"), &missing, &[]),
+        (&folder, venus().join("im6.png"), &missing, &[]),
         (
             "--max-disp 0 must be positive",
             venus().join("im6.png"),
@@ -308,16 +310,4 @@ fn bad_input_is_a_clear_error_and_writes_nothing() {
     assert!(o.status.success(), "{err}");
     assert!(read_pfm(&out).unwrap().data.iter().all(|v| !v.is_finite()));
     assert!(err.contains("matched no pixel") && err.contains("24x20"), "{err}");
-    // The missing folder names itself.
-    let o = Command::new(bin("specfuse-edge"))
-        .args(["disparity", "--left"])
-        .arg(venus().join("im2.png"))
-        .arg("--right")
-        .arg(venus().join("im6.png"))
-        .arg("--out")
-        .arg(&missing)
-        .output()
-        .expect("run specfuse-edge disparity");
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains(&missing.parent().unwrap().display().to_string()), "{err}");
 }

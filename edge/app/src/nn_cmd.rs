@@ -416,8 +416,9 @@ impl DisparityCmd {
         let valid = data.iter().filter(|v| v.is_finite()).count();
         if valid == 0 && self.method.net().is_none() {
             // The coarsest level scores a pixel only if its whole range lies in the image.
+            let side = 2 * DisparityParams::default().window_radius + 1;
             eprintln!(
-                "specfuse-edge: warning: the classic search matched no pixel. It matches 9x9 windows of high-passed images, and at its coarsest level only pixels whose whole range 0..{max_disp} lies inside the right image: a pair this small ({}x{}), a --max-disp close to the width or a pair without texture leaves none. Try a smaller --max-disp or a network method",
+                "specfuse-edge: warning: the classic search matched no pixel. It matches {side}x{side} windows of high-passed images, and at its coarsest level only pixels whose whole range 0..{max_disp} lies inside the right image: a pair this small ({}x{}), a --max-disp close to the width or a pair without texture leaves none. Try a smaller --max-disp or a network method",
                 left.width, left.height
             );
         }
