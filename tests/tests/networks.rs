@@ -25,6 +25,16 @@ fn render(scene: &str, frames: u64, truth: &Path) {
     );
 }
 
+/// `hil-sim cube` of `scene` (the dense reference cube, reflectance) at `hdr`.
+fn reference_cube(scene: &str, hdr: &Path) {
+    run_ok(
+        Command::new(bin("hil-sim"))
+            .args(["cube", "--scene", scene, "--out"])
+            .arg(hdr),
+        "hil-sim cube",
+    );
+}
+
 /// `specfuse-edge process` of the frames in `truth` into `out` with `methods`.
 fn process(truth: &Path, out: &Path, methods: &[&str]) {
     let log = run_ok(
@@ -225,12 +235,7 @@ fn cnn_demosaicing_beats_ppid_by_2_db_on_held_out_scenes() {
     let mut rows = Vec::new();
     for scene in ["tissue", "colorchecker"] {
         let cube = work.join(scene).join("ref.hdr");
-        run_ok(
-            Command::new(bin("hil-sim"))
-                .args(["cube", "--scene", scene, "--out"])
-                .arg(&cube),
-            "hil-sim cube",
-        );
+        reference_cube(scene, &cube);
         for sensor in ["vis", "nir"] {
             for noise in ["0", "0.3"] {
                 let (ppid, cnn) = ppid_and_cnn(&cube, &sim.join(format!("{sensor}_sensor.xml")), noise);
@@ -261,12 +266,7 @@ fn a_cube_in_camera_counts_scores_the_cnn_as_in_reflectance() {
     let sim = work.join("sim");
     render("tissue", 0, &sim);
     let cube = work.join("tissue").join("ref.hdr");
-    run_ok(
-        Command::new(bin("hil-sim"))
-            .args(["cube", "--scene", "tissue", "--out"])
-            .arg(&cube),
-        "hil-sim cube",
-    );
+    reference_cube("tissue", &cube);
     let (hdr, data) = specfuse_proto::files::read_envi(&cube).expect("the reflectance cube");
     let (w, h, bands) = (hdr.samples, hdr.lines, hdr.bands);
     // BSQ in memory -> BIL u16 on disk.
