@@ -657,7 +657,8 @@ LIMITS = {
 - Given an already accurate initialisation (the "warm" rows: ground truth + a few px) it
   can lose accuracy at sharp depth edges (it smooths at 1/4 resolution): on the synthetic
   sets its EPE is above the init's. In use the warm init is its own previous output.
-  The edge's `stereonet-refined` method gives back that sub-pixel accuracy: one pass of the
+  The edge's `stereonet` method (`stereonet-raw` is this network alone) gives back that
+  sub-pixel accuracy: one pass of the
   classic |ZNCC| search's finest level from the network's field, whose local fits replace
   it where matches surround a pixel (README, Networks). On full-scale 544x1024 simulated
   pairs, run with its refinement at half their size (`specfuse-edge disparity --net-scale
@@ -666,10 +667,12 @@ LIMITS = {
 - The search covers +-64 input pixels around `disp_init` per call: a cold start needs a
   constant init within that range of the scene (e.g. the mean disparity of the working
   distance), or iterate by feeding `disparity_low` back.
-- No occlusion or confidence output: occluded pixels get an interpolated disparity.
+- No occlusion or confidence output: occluded pixels get an interpolated disparity. The
+  edge's `specfuse-edge disparity` therefore checks its map left-right at 1 px by default
+  (`--dense` for the map as it comes).
 - Trained with increasing tone curves only (the paper's augmentation): where one view's
   contrast is inverted against the other's it fails. On a textured plane shifted by 13.3 px
-  with the other view `0.9 - 0.8 x` of the reference's brightness, `stereonet-refined` was
+  with the other view `0.9 - 0.8 x` of the reference's brightness, the refined network was
   off by 6.1 px (median); with `sqrt(x)` by 0.03 px, as the classic search was with the
   inverted view (0.05 px: it matches |ZNCC|; `edge/nn/tests/net_disparity.rs`).
 - H and W must be multiples of 8 (pad, e.g. by edge replication, and crop the output).""",

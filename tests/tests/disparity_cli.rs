@@ -1,13 +1,15 @@
 //! `specfuse-edge disparity` on a real rectified pair with ground truth (Middlebury 2001
 //! venus, `../shared/data/stereo/middlebury`: im2/im6, disp2.pgm = 8 x disparity, 0 =
-//! unknown), with and without the left-right check, for the classic search and the
-//! compact network (ONNX Runtime from the setup cache, as CI installs it).
+//! unknown), with and without the left-right check, for the classic search, the compact
+//! network as it comes (`stereonet-raw`) and refined (`stereonet`; ONNX Runtime from the
+//! setup cache, as CI installs it). A network's map is checked at 1 px unless `--dense`.
 //!
-//! The same for the refined network, and on held-out simulated cross-spectral pairs
-//! (`hil-sim dataset --kind stereo`, seeds 77 and 78, never drawn by the training sets) the
-//! refined network must beat the classic search where both give a value (issue 6's
-//! disparity target), through `specfuse-edge eval disparity`: at 256x320, and at 544x1024
-//! with the network and its refinement at 1/2 (the fast setting).
+//! On held-out simulated cross-spectral pairs (`hil-sim dataset --kind stereo`, seeds 77
+//! and 78, never drawn by the training sets) `stereonet` must beat the classic search
+//! (issue 6's disparity target), through `specfuse-edge eval disparity`: where both give a
+//! value, and as the disparity command writes each by default (EPE where a value, bad-1
+//! over all known pixels); at 256x320, and at 544x1024 with the network and its refinement
+//! at 1/2 (the fast setting).
 //!
 //! The check must only remove pixels (the kept ones keep their values bit for bit) and
 //! what it removes must be worse than what it keeps: on the kept pixels the error is
@@ -56,12 +58,29 @@ fn venus_truth() -> Vec<Option<f32>> {
     gt_pgm.data.iter().map(|&v| (v > 0).then_some(v as f32 / 8.0)).collect()
 }
 
+/// The method's map without and with a 1 px check; for a network also its default map,
+/// which must be the checked one to the bit.
 fn check_method(method: &str) {
     let gt = venus_truth();
     let work = bin_dir().join("disparity-cli");
     std::fs::create_dir_all(&work).unwrap();
-    let raw = disparity(method, None, &[], &work.join(format!("{method}.pfm")));
+    let net = method != "classic";
+    let unchecked: &[&str] = if net { &["--dense"] } else { &[] };
+    let raw = disparity(method, None, unchecked, &work.join(format!("{method}.pfm")));
     let checked = disparity(method, Some("1"), &[], &work.join(format!("{method}_lr.pfm")));
+    let default = disparity(method, None, &[], &work.join(format!("{method}_default.pfm")));
+    let same = |a: &[f32], b: &[f32]| a.iter().zip(b).all(|(x, y)| x.to_bits() == y.to_bits());
+    if net {
+        assert!(
+            same(&default, &checked),
+            "{method}: the default map is not the 1 px check's"
+        );
+    } else {
+        assert!(
+            same(&default, &raw),
+            "classic: the default map is not the unchecked one"
+        );
+    }
     let mean = |v: &[f64]| v.iter().sum::<f64>() / v.len().max(1) as f64;
     let (mut all, mut kept, mut removed) = (Vec::new(), Vec::new(), Vec::new());
     for ((&r, &c), g) in raw.iter().zip(&checked).zip(&gt) {
@@ -106,20 +125,20 @@ fn left_right_check_removes_the_wrong_pixels_of_the_classic_search() {
 }
 
 #[test]
-fn left_right_check_removes_the_wrong_pixels_of_stereonet() {
-    check_method("stereonet");
+fn left_right_check_removes_the_wrong_pixels_of_the_bare_network() {
+    check_method("stereonet-raw");
 }
 
 #[test]
-fn left_right_check_removes_the_wrong_pixels_of_stereonet_refined() {
-    check_method("stereonet-refined");
+fn left_right_check_removes_the_wrong_pixels_of_the_refined_network() {
+    check_method("stereonet");
 }
 
 /// `--net-scale 2`: the networks (and the refinement) at 217x191, their map upsampled to
 /// the pair's 434x383 (the default, 1 up to 544x1024, keeps larger pairs within what the
 /// networks were trained and sized for). Against the ground truth, over every known pixel
-/// (all have a value): measured EPE 1.06 px for stereonet and 0.70 px refined (0.73 and
-/// 0.65 px at full size).
+/// (`--dense`: all have a value): measured EPE 1.06 px for the bare network and 0.70 px
+/// refined (0.73 and 0.65 px at full size).
 #[test]
 fn the_networks_at_half_size_still_follow_the_ground_truth() {
     let gt = venus_truth();
@@ -129,7 +148,7 @@ fn the_networks_at_half_size_still_follow_the_ground_truth() {
         let d = disparity(
             method,
             None,
-            &["--net-scale", "2"],
+            &["--net-scale", "2", "--dense"],
             &work.join(format!("{method}_half.pfm")),
         );
         let (mut sum, mut n) = (0.0, 0usize);
@@ -142,10 +161,20 @@ fn the_networks_at_half_size_still_follow_the_ground_truth() {
         }
         sum / n as f64
     };
-    let (net, refined) = (epe("stereonet"), epe("stereonet-refined"));
-    println!("venus at 1/2: EPE stereonet {net:.3} px, stereonet-refined {refined:.3} px");
-    assert!(net < 1.5, "stereonet at 1/2: EPE {net}");
+    let (net, refined) = (epe("stereonet-raw"), epe("stereonet"));
+    println!("venus at 1/2: EPE stereonet-raw {net:.3} px, stereonet {refined:.3} px");
+    assert!(net < 1.5, "stereonet-raw at 1/2: EPE {net}");
     assert!(refined < 0.9 * net, "the refinement at 1/2: EPE {refined} vs {net}");
+}
+
+/// EPE and bad-1 % of row `method` in `table`.
+fn row(table: &str, method: &str) -> (f64, f64) {
+    let line = table
+        .lines()
+        .find(|l| l.split('|').nth(2).map(str::trim) == Some(method))
+        .unwrap_or_else(|| panic!("no row {method} in:\n{table}"));
+    let cells: Vec<f64> = line.split('|').skip(3).filter_map(|c| c.trim().parse().ok()).collect();
+    (cells[0], cells[1])
 }
 
 /// One row of `eval disparity`'s same-pixel table: EPE and bad-1 % of `method`.
@@ -154,12 +183,20 @@ fn same_pixel_row(table: &str, method: &str) -> (f64, f64) {
         .split("On the same pixels")
         .nth(1)
         .unwrap_or_else(|| panic!("no same-pixel table in:\n{table}"));
-    let line = same
-        .lines()
-        .find(|l| l.split('|').nth(2).map(str::trim) == Some(method))
-        .unwrap_or_else(|| panic!("no row {method} in:\n{same}"));
-    let cells: Vec<f64> = line.split('|').skip(3).filter_map(|c| c.trim().parse().ok()).collect();
-    (cells[0], cells[1])
+    row(same, method)
+}
+
+/// Asserts that, as the disparity command writes them by default (the network checked at
+/// 1 px, the classic search as it comes), the network's map has a lower EPE where it has a
+/// value and a lower bad-1 rate over all known pixels (a missing value counting as bad)
+/// than the classic search's: `eval disparity`'s first table, rows `net` and `classic`.
+fn beats_as_written(table: &str, net: &str, classic: &str) {
+    let first = table.split("On the same pixels").next().unwrap_or(table);
+    let (a, b) = (row(first, net), row(first, classic));
+    assert!(
+        a.0 < b.0 && a.1 < b.1,
+        "{net} {a:?} vs {classic} {b:?} (EPE px where a value, bad-1 % of known)"
+    );
 }
 
 /// `hil-sim dataset --kind stereo` of `pairs` pairs with `dataset` (size, scale, seed) into a
@@ -205,18 +242,21 @@ fn more_accurate(table: &str, better: &str, than: &str) -> (f64, f64) {
 }
 
 /// Six held-out simulated pairs (seed 77 as the README's 24, but a set of 6 draws other
-/// scenes). Measured: on the pixels where all three have a value EPE 0.59 (classic), 0.79
-/// (stereonet) and 0.36 px (stereonet-refined), bad-1 17.3, 16.9 and 10.1 %.
+/// scenes). Measured: on the pixels where all six rows have a value EPE 0.22 (classic),
+/// 0.40 (stereonet-raw) and 0.19 px (stereonet), bad-1 4.4, 6.6 and 3.6 %; as the command
+/// writes them, `stereonet` 0.33 px at 80.7 % density, bad-1 26.5 %, against the classic
+/// search's 0.59 px at 78.6 %, 35.0 %.
 #[test]
 fn refined_network_beats_the_classic_search_on_held_out_simulated_pairs() {
     let table = held_out_table(
         "disparity-heldout",
         6,
         &["--size", "256x320", "--scale", "2", "--seed", "77"],
-        &["--methods", "classic,stereonet,stereonet-refined"],
+        &["--methods", "classic,stereonet-raw,stereonet", "--lr-check", "1"],
     );
-    let net = same_pixel_row(&table, "stereonet");
-    let refined = more_accurate(&table, "stereonet-refined", "classic");
+    let net = same_pixel_row(&table, "stereonet-raw");
+    let refined = more_accurate(&table, "stereonet", "classic");
+    beats_as_written(&table, "stereonet + left-right check 1 px", "classic");
     assert!(
         refined.0 < net.0,
         "the refinement did not improve the network: {refined:?} vs {net:?}"
@@ -224,28 +264,33 @@ fn refined_network_beats_the_classic_search_on_held_out_simulated_pairs() {
 }
 
 /// The fast setting at the target's size: four held-out 544x1024 pairs at full scale (seed
-/// 78, as the README's 8), `stereonet-refined` at `--net-scale 2` (network and refinement
+/// 78, as the README's 8), `stereonet` at `--net-scale 2` (network and refinement
 /// at 272x512) against the classic search to full size (the disparity command's default)
-/// and to 1/2, on the pixels where all have a value.
+/// and to 1/2, on the pixels where all have a value; and as the command writes them (the
+/// network at 1/1, checked). Measured: same pixels 0.38 px (1/2) against 0.57 (classic
+/// 1/1) and 0.44 (classic 1/2), bad-1 6.8 against 21.2 and 9.4 %; as written 0.55 px at
+/// 83.8 %, bad-1 32.3 %, against 0.75 px at 74.8 %, 46.4 %.
 #[test]
 fn fast_refined_network_beats_the_classic_search_at_544x1024() {
     let table = held_out_table(
         "disparity-heldout-544",
         4,
         &["--size", "544x1024", "--scale", "1", "--seed", "78"],
-        &["--methods", "classic,stereonet-refined", "--scales", "1,2"],
+        &["--methods", "classic,stereonet", "--scales", "1,2", "--lr-check", "1"],
     );
-    let fast = more_accurate(&table, "stereonet-refined 1/2", "classic 1/1");
+    beats_as_written(&table, "stereonet 1/1 + left-right check 1 px", "classic 1/1");
+    let fast = more_accurate(&table, "stereonet 1/2", "classic 1/1");
     let classic_half = same_pixel_row(&table, "classic 1/2");
     assert!(
         fast.0 < classic_half.0,
-        "stereonet-refined 1/2 {fast:?} vs classic 1/2 {classic_half:?} (EPE px, bad-1 %)"
+        "stereonet 1/2 {fast:?} vs classic 1/2 {classic_half:?} (EPE px, bad-1 %)"
     );
 }
 
 /// Bad input is an error that names the file, the option or the folder, and no map is
 /// written: a pair of two sizes (venus and tsukuba), a missing output folder (caught before
-/// the work), a non-positive `--max-disp`. A pair too small for the classic search is not an
+/// the work), a non-positive `--max-disp`, `--dense` for the classic search. A pair too
+/// small for the classic search is not an
 /// error: its map has no valid pixel, and a warning says why.
 #[test]
 fn bad_input_is_a_clear_error_and_writes_nothing() {
@@ -265,7 +310,7 @@ fn bad_input_is_a_clear_error_and_writes_nothing() {
             &["--max-disp", "0"],
         ),
     ];
-    for method in ["classic", "stereonet-refined"] {
+    for method in ["classic", "stereonet"] {
         for (expected, right, out, extra) in &cases {
             let o = Command::new(bin("specfuse-edge"))
                 .args(["disparity", "--method", method, "--left"])
@@ -288,6 +333,22 @@ fn bad_input_is_a_clear_error_and_writes_nothing() {
             );
         }
     }
+    // `--dense` asks a network for a value everywhere; the classic search has no such map.
+    let o = Command::new(bin("specfuse-edge"))
+        .args(["disparity", "--method", "classic", "--dense", "--left"])
+        .arg(venus().join("im2.png"))
+        .arg("--right")
+        .arg(venus().join("im6.png"))
+        .arg("--out")
+        .arg(&out)
+        .env("RUST_BACKTRACE", "0")
+        .output()
+        .expect("run specfuse-edge disparity");
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("--dense applies to the network methods") && !out.exists(),
+        "classic --dense:\n{err}"
+    );
     // A pair too small for the classic search: a map with no valid pixel, and a warning
     // that says why and what to try.
     let (w, h) = (24, 20);

@@ -1,12 +1,12 @@
 //! The pipeline with its networks (`specfuse-edge process --demosaic cnn --disparity
-//! stereonet|stereonet-refined`, ONNX Runtime from the setup cache) on `hil-sim render`
+//! stereonet-raw|stereonet`, ONNX Runtime from the setup cache) on `hil-sim render`
 //! frames, scored against the simulator's ground truth with the same tolerances as the
 //! classic path. Frame 0 starts the disparity network from the classic coarse levels,
 //! frame 1 from frame 0's field (warm start, re-anchored to the coarse levels). (The
 //! ColorChecker scene, whose large flat patches the network was not trained to bridge, is
-//! not within these tolerances with `stereonet` alone, valid 0.59 against 0.60 on its
-//! first frame: README, Networks; its frames must not drift from the first one, though.
-//! Refined by the classic search's finest level it is.)
+//! not within these tolerances with the bare network (`stereonet-raw`), valid 0.59 against
+//! 0.60 on its first frame: README, Networks; its frames must not drift from the first one,
+//! though. Refined by the classic search's finest level (`stereonet`) it is.)
 
 use std::path::Path;
 use std::process::Command;
@@ -91,8 +91,8 @@ fn run_scene(scene: &str, methods: &[&str]) {
 /// (valid 0.59 -> 0.50 -> 0.46, EPE 0.71 -> 1.00 -> 1.18 px); with it the later frames
 /// stay within a few hundredths of the first (a cold start).
 #[test]
-fn stereonet_warm_start_does_not_drift_on_flat_patches() {
-    let s = process_scene("colorchecker", &["--disparity", "stereonet"], 3);
+fn network_warm_start_does_not_drift_on_flat_patches() {
+    let s = process_scene("colorchecker", &["--disparity", "stereonet-raw"], 3);
     for (k, f) in s.iter().enumerate().skip(1) {
         assert!(
             f.valid >= s[0].valid - 0.02 && f.epe_px <= s[0].epe_px + 0.15,
@@ -106,8 +106,8 @@ fn stereonet_warm_start_does_not_drift_on_flat_patches() {
 }
 
 #[test]
-fn tissue_with_cnn_demosaicing_and_stereonet_matches_ground_truth() {
-    run_scene("tissue", &["--demosaic", "cnn", "--disparity", "stereonet"]);
+fn tissue_with_cnn_demosaicing_and_the_bare_network_matches_ground_truth() {
+    run_scene("tissue", &["--demosaic", "cnn", "--disparity", "stereonet-raw"]);
 }
 
 /// The refined network holds the tolerances on the scene the network alone misses:
@@ -115,7 +115,7 @@ fn tissue_with_cnn_demosaicing_and_stereonet_matches_ground_truth() {
 /// patches' edges sub-pixel and the network fills the flat interiors.
 #[test]
 fn colorchecker_with_refined_stereonet_matches_ground_truth() {
-    run_scene("colorchecker", &["--disparity", "stereonet-refined"]);
+    run_scene("colorchecker", &["--disparity", "stereonet"]);
 }
 
 /// The network at 1/4 of the rectified size (512x272), its field refined at the classic
@@ -124,10 +124,10 @@ fn colorchecker_with_refined_stereonet_matches_ground_truth() {
 /// scene (measured 0.32-0.36 px against 0.33-0.36) over more of the image (0.94 against
 /// 0.88-0.90 valid).
 #[test]
-fn tissue_with_stereonet_refined_from_quarter_size_matches_ground_truth() {
+fn tissue_with_stereonet_from_quarter_size_matches_ground_truth() {
     let s = process_scene(
         "tissue",
-        &["--disparity", "stereonet-refined", "--disparity-scale", "4"],
+        &["--disparity", "stereonet", "--disparity-scale", "4"],
         FRAMES,
     );
     for (k, f) in s.iter().enumerate() {
@@ -158,10 +158,10 @@ fn refined_stereonet_beats_the_classic_search_on_the_same_tissue_pixels() {
     render("tissue", FRAMES, &truth);
     let (classic, refined) = (work.join("classic"), work.join("refined"));
     process(&truth, &classic, &[]);
-    process(&truth, &refined, &["--disparity", "stereonet-refined"]);
+    process(&truth, &refined, &["--disparity", "stereonet"]);
     for k in 0..FRAMES {
         let p = paired_flow(&truth, [&classic, &refined], k).expect("read results and ground truth");
-        println!("same pixels, tissue frame {k}: classic vs stereonet-refined {p:?}");
+        println!("same pixels, tissue frame {k}: classic vs stereonet {p:?}");
         assert!(p.common > 0.8, "frame {k}: only {:.2} of the frame in common", p.common);
         assert!(
             p.epe[1] < p.epe[0] && p.bad1[1] < p.bad1[0],

@@ -384,7 +384,7 @@ fn bench_nn() -> Result<()> {
             "eval",
             "disparity",
             "--methods",
-            "classic,stereonet,stereonet-refined,raft",
+            "classic,stereonet-raw,stereonet,raft",
             "--lr-check",
             "1",
         ])
@@ -402,7 +402,7 @@ fn bench_nn() -> Result<()> {
         "--dataset-pairs",
         "8",
         "--methods",
-        "classic,stereonet-refined",
+        "classic,stereonet",
         "--scales",
         "1,2",
         "--lr-check",
@@ -411,9 +411,9 @@ fn bench_nn() -> Result<()> {
     run(c, "eval disparity (544x1024, scales 1 and 1/2)")?;
     for (method, scale) in [
         ("classic", "2"),
+        ("stereonet-raw", "2"),
         ("stereonet", "2"),
-        ("stereonet-refined", "2"),
-        ("stereonet-refined", "4"),
+        ("stereonet", "4"),
     ] {
         let mut c = Command::new(&edge);
         c.args([
@@ -470,14 +470,14 @@ fn pipeline_accuracy(sim: &Path, edge: &Path, w: &Path) -> Result<()> {
     const FRAMES: u64 = 3;
     let settings: [(&str, &[&str]); 4] = [
         ("classic", &[]),
+        (
+            "stereonet-raw",
+            &["--disparity", "stereonet-raw", "--disparity-scale", "2"],
+        ),
         ("stereonet", &["--disparity", "stereonet", "--disparity-scale", "2"]),
         (
-            "stereonet-refined",
-            &["--disparity", "stereonet-refined", "--disparity-scale", "2"],
-        ),
-        (
-            "stereonet-refined, network at 512x272",
-            &["--disparity", "stereonet-refined", "--disparity-scale", "4"],
+            "stereonet, network at 512x272",
+            &["--disparity", "stereonet", "--disparity-scale", "4"],
         ),
     ];
     let mut rows = Vec::new();

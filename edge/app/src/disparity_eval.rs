@@ -16,7 +16,9 @@
 //! median time per pair. `--save DIR` writes each pair's grey inputs (8-bit PNG, as the
 //! methods saw them) so external references (OpenCV SGBM, `models/tools/sgbm.py`) run on
 //! the same images; `--score NAME=DIR` adds the PFMs `DIR/<pair>.pfm` of such a reference
-//! to the table. `--lr-check PX` adds each method with a left-right consistency check.
+//! to the table. `--lr-check PX` adds each method with a left-right consistency check; a
+//! network's row with the 1 px check is what `specfuse-edge disparity --method M` writes by
+//! default, its row without one what it writes with `--dense`.
 //! A second table scores every row on the same pixels (the known pixels where every row
 //! has a value), so sparse and dense methods' accuracy compare directly.
 
@@ -33,7 +35,7 @@ use crate::nn_cmd::{classic_middlebury, classic_middlebury_checked, DisparityCho
 
 #[derive(clap::Args, Debug)]
 pub struct EvalDisparityArgs {
-    /// Comma-separated methods: classic, stereonet, stereonet-refined, raft.
+    /// Comma-separated methods: classic, stereonet (the network, refined), stereonet-raw, raft.
     #[arg(long, default_value = "classic,stereonet,raft")]
     pub methods: String,
     /// Folder with the Middlebury pairs (tsukuba, venus, teddy, cones).

@@ -136,11 +136,13 @@ impl DemosaicRunner {
 pub enum DisparityChoice {
     /// Coarse-to-fine |ZNCC| search (specfuse-core).
     Classic,
-    /// The compact rectified stereo network (models/stereonet).
+    /// The compact rectified stereo network (models/stereonet), its map refined by the
+    /// classic search's finest level: sub-pixel matches where the views have texture, the
+    /// network's value elsewhere (`stereonet-refined` is the same method).
+    #[value(alias = "stereonet-refined")]
     Stereonet,
-    /// `stereonet` refined by the classic search's finest level (sub-pixel matches where
-    /// the views have texture, the network's value elsewhere).
-    StereonetRefined,
+    /// The compact rectified stereo network's map as it comes, without the refinement.
+    StereonetRaw,
     /// RAFT-small on grey images, 2 iterations (models/raft_gray).
     Raft,
 }
@@ -151,7 +153,7 @@ impl DisparityChoice {
         match self {
             DisparityChoice::Classic => "classic",
             DisparityChoice::Stereonet => "stereonet",
-            DisparityChoice::StereonetRefined => "stereonet-refined",
+            DisparityChoice::StereonetRaw => "stereonet-raw",
             DisparityChoice::Raft => "raft",
         }
     }
@@ -159,7 +161,7 @@ impl DisparityChoice {
     fn net(self) -> Option<NetKind> {
         match self {
             DisparityChoice::Classic => None,
-            DisparityChoice::Stereonet | DisparityChoice::StereonetRefined => Some(NetKind::StereoNet),
+            DisparityChoice::Stereonet | DisparityChoice::StereonetRaw => Some(NetKind::StereoNet),
             DisparityChoice::Raft => Some(NetKind::Raft),
         }
     }
@@ -170,7 +172,7 @@ impl DisparityChoice {
         let Some(kind) = self.net() else {
             return Ok(None);
         };
-        let net = DisparityNet::new(rt, kind)?.with_refinement(self == DisparityChoice::StereonetRefined);
+        let net = DisparityNet::new(rt, kind)?.with_refinement(self == DisparityChoice::Stereonet);
         if kind == NetKind::Raft && rt.uses_repository_models() {
             eprintln!(
                 "specfuse-edge: note: the repository's raft_gray weights trained for 6 CPU-minutes and are worse than their \
@@ -188,11 +190,11 @@ pub struct PipelineArgs {
     /// Demosaicing of both views: bilinear, wb, ppid, ppi-ratio or cnn.
     #[arg(long, default_value = "ppid")]
     pub demosaic: DemosaicChoice,
-    /// Disparity method: classic, stereonet, stereonet-refined or raft.
+    /// Disparity method: classic, stereonet (the network, refined), stereonet-raw or raft.
     #[arg(long, value_enum, default_value = "classic")]
     pub disparity: DisparityChoice,
     /// The networks run at 1/N of the rectified size (a power of two; 2: 1024x544).
-    /// `stereonet-refined` refines at 1/2 where N is larger (4: the network at 512x272,
+    /// `stereonet` refines at 1/2 where N is larger (4: the network at 512x272,
     /// its field refined at 1024x544, about half the time).
     #[arg(long, default_value_t = 2)]
     pub disparity_scale: usize,
@@ -215,7 +217,7 @@ impl PipelineArgs {
             // is the left-right agreement to ask of it.
             let n = specfuse_nn::stereo::field_scale(
                 self.disparity_scale,
-                self.disparity == DisparityChoice::StereonetRefined,
+                self.disparity == DisparityChoice::Stereonet,
                 c.disparity.finest_level,
             );
             c.lr_tolerance_px = c.lr_tolerance_px.max(n as f32);
@@ -301,10 +303,18 @@ impl PipelineArgs {
     }
 }
 
+/// The left-right tolerance `specfuse-edge disparity` applies to a network's map unless
+/// `--dense` or `--lr-check` says otherwise. A network's map has a value at every pixel,
+/// including those with no match in the other view (occlusions, the strip whose match lies
+/// outside the right image), where it can only guess. On the README's held-out simulated
+/// pairs the refined network's EPE is 2.51 px over all of them; with a 1 px check it is
+/// 0.35 px over 79.9 % (the classic search: 0.41 px over 72.0 %).
+pub const NET_LR_CHECK_PX: f32 = 1.0;
+
 /// `specfuse-edge disparity` arguments.
 #[derive(clap::Args, Debug)]
 pub struct DisparityCmd {
-    /// classic, stereonet, stereonet-refined or raft.
+    /// classic, stereonet (the network, refined), stereonet-raw or raft.
     #[arg(long, value_enum, default_value = "classic")]
     pub method: DisparityChoice,
     /// Left (reference) image of a rectified pair: PNG, PGM or JPEG, grey or RGB.
@@ -321,9 +331,14 @@ pub struct DisparityCmd {
     pub out: PathBuf,
     /// Left-right consistency check: also estimate the right view's disparity and mark
     /// left pixels whose match disagrees by more than PX pixels invalid (occlusions,
-    /// mismatches).
-    #[arg(long, value_name = "PX")]
+    /// mismatches, pixels whose match lies outside the right image). Default for the
+    /// networks: 1 px (their maps have a value everywhere and no validity of their own);
+    /// none for `classic`, whose search marks what it cannot match itself.
+    #[arg(long, value_name = "PX", conflicts_with = "dense")]
     pub lr_check: Option<f32>,
+    /// Networks: write their value at every pixel, without the default left-right check.
+    #[arg(long)]
+    pub dense: bool,
     /// The networks (and the refinement) run at 1/N of the pair's size (a power of two)
     /// and their map is upsampled to it. Default: the smallest N that leaves at most
     /// 544x1024 pixels (1 up to that size).
@@ -377,9 +392,20 @@ impl DisparityCmd {
                 bail!("--lr-check {px} must be a non-negative number of pixels");
             }
         }
+        let is_net = self.method.net().is_some();
+        if self.dense && !is_net {
+            bail!(
+                "--dense applies to the network methods: the classic search leaves the pixels it cannot match invalid (use --method stereonet for a value everywhere)"
+            );
+        }
+        let lr_check = match (self.lr_check, is_net && !self.dense) {
+            (Some(px), _) => Some(px),
+            (None, true) => Some(NET_LR_CHECK_PX),
+            (None, false) => None,
+        };
         let t = Instant::now();
         let d = match self.method.net() {
-            None => match self.lr_check {
+            None => match lr_check {
                 None => classic_middlebury(&left, &right, max_disp, 1),
                 Some(px) => classic_middlebury_checked(&left, &right, max_disp, px, 1),
             },
@@ -390,7 +416,7 @@ impl DisparityCmd {
                 let rt = self.nn.start()?;
                 let mut net = self.method.load_net(&rt)?.expect("a network method");
                 let t = Instant::now();
-                let d = match self.lr_check {
+                let d = match lr_check {
                     None => net.disparity_middlebury(&left, &right, max_disp, scale),
                     Some(px) => net.disparity_middlebury_checked(&left, &right, max_disp, px, scale),
                 }
@@ -422,8 +448,12 @@ impl DisparityCmd {
                 left.width, left.height
             );
         }
+        let check = match lr_check {
+            Some(px) => format!(", left-right check {px} px"),
+            None => String::new(),
+        };
         println!(
-            "specfuse-edge: {} ({}x{}, {}, {:.1} % valid, {ms:.0} ms)",
+            "specfuse-edge: {} ({}x{}, {}{check}, {:.1} % valid, {ms:.0} ms)",
             self.out.display(),
             d.width,
             d.height,

@@ -1,7 +1,7 @@
 //! The disparity search at the pipeline's working size (1024x544, the level the pipeline's
 //! search ends at and the networks run at), one thread: the whole classic coarse-to-fine
 //! search over a working range, and the refinement of a dense estimate
-//! (`refine_disparity` with `DisparityParams::refinement`, as `stereonet-refined` runs it
+//! (`refine_disparity` with `DisparityParams::refinement`, as the `stereonet` method runs it
 //! after the network), side by side in one run; the refinement also on two threads
 //! (`DisparityParams::threads`, as a network with two intra-op threads runs it).
 //!

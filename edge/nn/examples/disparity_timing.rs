@@ -5,8 +5,8 @@
 //! folder (Middlebury convention: flipped back here to the rig's rectified grid). Each view
 //! is doubled by pixel replication to 1088x2048, the size of the pipeline's rectified
 //! images, and every method runs exactly as the pipeline's forward direction does: the
-//! networks at 1/2 of that size (544x1024), warm-started from the previous frame and
-//! re-anchored to the coarse classic search at 1/8, `stereonet-refined` refined at
+//! networks (`stereonet-raw` and `stereonet`) at 1/2 of that size (544x1024), warm-started from the previous frame and
+//! re-anchored to the coarse classic search at 1/8, `stereonet` refined at
 //! 544x1024 (also from the network at 1/4, 272x512, as `--disparity-scale 4` runs it);
 //! `classic` searches down to 544x1024. The same pair is fed every frame (a
 //! static scene): the networks' and the refinement's cost does not depend on the values.

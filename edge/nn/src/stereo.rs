@@ -73,14 +73,6 @@ impl NetKind {
         }
     }
 
-    /// The method's command-line name.
-    pub fn method_name(self) -> &'static str {
-        match self {
-            NetKind::StereoNet => "stereonet",
-            NetKind::Raft => "raft",
-        }
-    }
-
     /// Grid reduction of the initial/low-resolution field.
     fn low_factor(self) -> usize {
         match self {
@@ -171,12 +163,14 @@ impl DisparityNet {
         self
     }
 
-    /// The method's command-line name: the network's, `-refined` with refinement on.
+    /// The method's command-line name: `stereonet` is the compact network refined
+    /// (`stereonet-raw` without), `raft` RAFT as it comes (`raft-refined` with).
     pub fn method_name(&self) -> &'static str {
         match (self.kind, self.refine) {
-            (NetKind::StereoNet, true) => "stereonet-refined",
+            (NetKind::StereoNet, true) => "stereonet",
+            (NetKind::StereoNet, false) => "stereonet-raw",
             (NetKind::Raft, true) => "raft-refined",
-            (k, false) => k.method_name(),
+            (NetKind::Raft, false) => "raft",
         }
     }
 

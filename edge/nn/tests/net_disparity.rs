@@ -1,5 +1,5 @@
 //! The pipeline's network disparity method (`NetDisparity`, as `process --disparity
-//! stereonet-refined` builds it) on a pair with a known, constant disparity: a textured
+//! stereonet` builds it) on a pair with a known, constant disparity: a textured
 //! plane whose other view is the reference shifted by a fractional number of pixels,
 //! rendered analytically (no resampling), on views of odd size.
 //!
