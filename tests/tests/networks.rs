@@ -149,7 +149,7 @@ fn tissue_with_stereonet_from_quarter_size_matches_ground_truth() {
 /// rank them; on the pixels both trust, the refined network (at 1024x544, warm-started) is
 /// more accurate than the classic default on the tissue scene. Measured on frames 0-2:
 /// EPE 0.273-0.305 against 0.296-0.335 px, bad-1 4.0-4.5 against 5.5-6.5 %, on 0.87-0.89
-/// of the frame. (On the ColorChecker it is not: 0.067-0.090 against 0.048-0.081 px;
+/// of the frame. (On the ColorChecker it is not: 0.066-0.089 against 0.048-0.081 px;
 /// README, What is not met yet.)
 #[test]
 fn refined_stereonet_beats_the_classic_search_on_the_same_tissue_pixels() {

@@ -976,7 +976,9 @@ fn scaled_field(level: usize, mut est: Plane, support: Plane, mut matches: Plane
 /// pixels of the estimate and fit the matches locally (`p.fit_radii`). Where matches
 /// surround a pixel their fit replaces the estimate (sub-pixel exact on smooth surfaces,
 /// as the classic search is); elsewhere (no texture, occlusions, an estimate further off
-/// than the search radius, matches on one side only) the estimate stays. A pixel has a
+/// than the search radius, matches on one side only) the estimate stays. The support says
+/// which: positive where the matches' fit replaced it, negative where matches lie on one
+/// side only (the estimate kept, unconfirmed), 0 where there were none. A pixel has a
 /// value exactly where `prior`, sampled on the level grid, has one. `prior` is in the convention of
 /// [`disparity_coarse_to_fine`] (`x_other = x_reference + d`, full-resolution pixels),
 /// `p.min_disparity..p.max_disparity` bounds the result.
@@ -1023,13 +1025,16 @@ pub fn refine_disparity_reduced(
     let range = ((p.min_disparity / s) as f32, (p.max_disparity / s) as f32);
     let (mut est, mut support, d, c) = search_residual(&n, &v, start.clone(), p.finest_passes, range, p);
     // Extrapolation from matches on one side (negative support) carries the slope's error
-    // over up to the largest fit radius: there the dense estimate is the better one. Where
-    // the estimate is unknown (no data in the reference view) it stays unknown. Either way
-    // the value is the estimate's, inherited: support 0.
+    // over up to the largest fit radius: there the dense estimate is the better one, but
+    // its matches did not confirm it, so the support stays negative (a caller that trusts
+    // only interpolated values, as the pipeline does, drops it). Where the estimate is
+    // unknown (no data in the reference view) it stays unknown, support 0.
     for ((e, s0), sup) in est.data.iter_mut().zip(&start.data).zip(support.data.iter_mut()) {
-        if !s0.is_finite() || *sup < 0.0 || !e.is_finite() {
+        if !s0.is_finite() || !e.is_finite() {
             *e = *s0;
             *sup = 0.0;
+        } else if *sup < 0.0 {
+            *e = *s0;
         }
     }
     scaled_field(p.finest_level, est, support, d, c)
@@ -1221,13 +1226,20 @@ mod tests {
             mb > 1.0 && ma < 0.15,
             "median error {mb:.3} px before, {ma:.3} px after"
         );
-        // Far inside the flat band the estimate is the prior's (nothing to refine with),
-        // inherited (support 0).
+        // Inside the flat band the estimate is the prior's (nothing to refine with): beside
+        // the texture, within the largest fit radius, with its matches on one side only
+        // (negative support); far inside, with none (support 0).
+        let largest = *p.fit_radii.iter().max().unwrap();
         for y in (16..h - 16).step_by(9) {
-            for x in (460..w).step_by(3) {
+            for x in (390..w).step_by(3) {
                 let (a, b) = (f.at(x as f64, y as f64), prior.at(x as f64, y as f64));
                 assert!((a - b).abs() < 1e-4, "({x}, {y}): {a} vs prior {b}");
-                assert_eq!(f.support_at(x as f64, y as f64), 0.0, "({x}, {y})");
+                let s = f.support_at(x as f64, y as f64);
+                if x + 8 < 330 + largest {
+                    assert!(s < 0.0, "({x}, {y}): support {s} beside the texture");
+                } else if x > 330 + largest + 8 {
+                    assert_eq!(s, 0.0, "({x}, {y})");
+                }
             }
         }
         // A value exactly where the prior has one: none in the unknown corner, even with

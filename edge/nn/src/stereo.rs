@@ -665,7 +665,18 @@ impl DisparityMethod for NetDisparity {
         }
         .refinement();
         let refined = refine_disparity_reduced(reference, other, &field, &params);
-        Ok(DisparityField::dense(refined.level, refined.disparity))
+        // The network's value counts where the refinement confirmed it, replaced it or had
+        // nothing to match; where its matches lie on one side only it stays unconfirmed
+        // (negative support), as the classic search's extrapolations are: at a view's
+        // borders and beside untextured surrounds the network only extrapolates too (on the
+        // ColorChecker scene 5-6 % of the frame, off by 1.5-1.9 px).
+        let mut out = DisparityField::dense(refined.level, refined.disparity);
+        for (o, s) in out.support.data.iter_mut().zip(&refined.support.data) {
+            if *s < 0.0 && *o > 0.0 {
+                *o = -1.0;
+            }
+        }
+        Ok(out)
     }
 
     fn reset(&mut self) {
