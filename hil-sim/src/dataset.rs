@@ -257,6 +257,10 @@ pub struct DemosaicOptions {
     pub window: usize,
     pub step_nm: usize,
     pub patches_per_render: usize,
+    /// Share of the renders whose reference cube is re-textured ([`retexture`]): fine,
+    /// sharp-edged mixtures of its own spectra. 0 (the default) leaves every render as
+    /// the simulator's scene.
+    pub retexture: f64,
 }
 
 impl DemosaicOptions {
@@ -269,6 +273,78 @@ impl DemosaicOptions {
             window: DEMOSAIC_WINDOW,
             step_nm: DEMOSAIC_STEP_NM,
             patches_per_render: PATCHES_PER_RENDER,
+            retexture: 0.0,
+        }
+    }
+}
+
+/// Re-textures a reference cube (BSQ, `bands x h x w`) in place: `2..=5` endmember spectra
+/// taken from random pixels of the cube itself, mixed per pixel by a softmax of
+/// multi-octave value noise (cells 1.5 to 24 pixels, a random sharpness from soft blends to
+/// hard edges), times a shading common to all bands with detail down to the pixel scale.
+/// The simulator's scenes are smooth at the sensor's pixel scale; natural and airborne
+/// scenes are not, and a demosaicing network trained only on the former learns to smooth
+/// the latter's real detail away. Deterministic in `rng`.
+pub fn retexture(data: &mut [f32], bands: usize, w: usize, h: usize, rng: &mut Rng) {
+    let n = w * h;
+    let k = 2 + below(rng, 4);
+    let ends: Vec<Vec<f32>> = (0..k)
+        .map(|_| {
+            // A pixel with signal (the scene's background can be black).
+            let mut best = (0usize, -1.0f32);
+            for _ in 0..16 {
+                let i = below(rng, n);
+                let e: f32 = (0..bands).map(|b| data[b * n + i]).sum();
+                if e > best.1 {
+                    best = (i, e);
+                }
+            }
+            (0..bands).map(|b| data[b * n + best.0]).collect()
+        })
+        .collect();
+    const CELLS: [f64; 5] = [1.5, 3.0, 6.0, 12.0, 24.0];
+    // Per endmember: a seed and a weight per octave.
+    let octaves: Vec<(u64, [f64; 5])> = (0..k)
+        .map(|_| {
+            let seed = rng.next_u64();
+            let mut wts = [0.0; 5];
+            for v in &mut wts {
+                *v = rng.uniform();
+            }
+            (seed, wts)
+        })
+        .collect();
+    let sharpness = 2.0 * 15f64.powf(rng.uniform()); // 2 .. 30
+    let shade_seed = rng.next_u64();
+    let shade_amp = 0.6 * rng.uniform();
+    let shade_cell = CELLS[below(rng, 3)];
+    let mut a = vec![0f64; k];
+    for y in 0..h {
+        for x in 0..w {
+            let (xf, yf) = (x as f64, y as f64);
+            for (j, (seed, wts)) in octaves.iter().enumerate() {
+                let mut l = 0.0;
+                let mut total = 0.0;
+                for (o, &c) in CELLS.iter().enumerate() {
+                    l += wts[o] * specfuse_core::image::value_noise(xf, yf, c, seed.wrapping_add(o as u64));
+                    total += wts[o];
+                }
+                a[j] = sharpness * l / total.max(1e-9);
+            }
+            let m = a.iter().copied().fold(f64::MIN, f64::max);
+            let z: f64 = a
+                .iter_mut()
+                .map(|v| {
+                    *v = (*v - m).exp();
+                    *v
+                })
+                .sum();
+            let shade = 1.0 - shade_amp * specfuse_core::image::value_noise(xf, yf, shade_cell, shade_seed);
+            let i = y * w + x;
+            for b in 0..bands {
+                let v: f64 = ends.iter().zip(&a).map(|(e, &wt)| e[b] as f64 * wt).sum();
+                data[b * n + i] = (shade * v / z) as f32;
+            }
         }
     }
 }
@@ -287,6 +363,8 @@ pub struct PatchRecord {
 pub struct DemosaicRender {
     #[serde(flatten)]
     pub draw: SceneDraw,
+    /// Whether its reference cube was re-textured ([`retexture`]).
+    pub retextured: bool,
     pub patches: Vec<PatchRecord>,
 }
 
@@ -304,6 +382,7 @@ pub struct DemosaicSet {
     pub count: usize,
     pub seed: u64,
     pub noise_scale: f64,
+    pub retexture: f64,
     pub window: usize,
     pub step_nm: usize,
     /// `[count, 1, patch, patch]`.
@@ -364,8 +443,14 @@ pub fn demosaic_set(
         let mut rng = Rng::new(&[opts.seed, 0xDE05_A1C0, j as u64]);
         let draw = SceneDraw::random(&mut rng);
         let sim = Simulator::new(&draw.scene(), data)?;
-        let rc = crate::refcube::reference_cube(&sim, draw.frame, step, window, window);
+        let mut rc = crate::refcube::reference_cube(&sim, draw.frame, step, window, window);
         let (w, h) = (rc.width, rc.height);
+        // Its own stream, so that sets without re-texturing keep their bytes.
+        let mut tex_rng = Rng::new(&[opts.seed, 0x7E57_0E5E, j as u64]);
+        let retextured = opts.retexture > 0.0 && tex_rng.uniform() < opts.retexture;
+        if retextured {
+            retexture(&mut rc.data, rc.wavelengths.len(), w, h, &mut tex_rng);
+        }
         let mut full = vec![0f32; bands * w * h];
         bi.reference(&rc.data, w, h, &mut full);
         let n = per.min(opts.count - j * per);
@@ -403,7 +488,16 @@ pub fn demosaic_set(
             "render {d}/{jobs}: {} seed {} at {:.3} m, {} patches",
             draw.scene, draw.seed, draw.distance_m, n
         ));
-        Ok((DemosaicRender { draw, patches }, mosaic, ppi, cube))
+        Ok((
+            DemosaicRender {
+                draw,
+                retextured,
+                patches,
+            },
+            mosaic,
+            ppi,
+            cube,
+        ))
     });
     let mut mosaic = Vec::with_capacity(opts.count * np);
     let mut ppi = Vec::with_capacity(opts.count * np);
@@ -426,6 +520,7 @@ pub fn demosaic_set(
         count: opts.count,
         seed: opts.seed,
         noise_scale: opts.noise_scale,
+        retexture: opts.retexture,
         window,
         step_nm: step,
         mosaic,
@@ -480,6 +575,7 @@ pub fn write_demosaic(set: &DemosaicSet, out: &Path) -> Result<Vec<String>> {
             "b": NOISE_READ_B,
             "scale": set.noise_scale,
         },
+        "retexture": set.retexture,
         "gain_range": [GAIN_RANGE.0, GAIN_RANGE.1],
         "window": set.window,
         "step_nm": set.step_nm,
@@ -1051,6 +1147,58 @@ mod tests {
 
     /// Small demosaicing sets: deterministic, shaped as documented, and the mosaic is the
     /// truth sampled at the convention's positions plus noise of the documented size.
+    #[test]
+    fn retexturing_mixes_the_cubes_own_spectra_with_pixel_scale_detail() {
+        // A smooth cube: two spectra blended by a slow ramp, no pixel-scale detail.
+        let (w, h, bands) = (64, 48, 6);
+        let (n, a, b) = (
+            w * h,
+            [0.2f32, 0.3, 0.5, 0.6, 0.4, 0.3],
+            [0.7f32, 0.6, 0.2, 0.1, 0.3, 0.5],
+        );
+        let mut cube = vec![0f32; bands * n];
+        for y in 0..h {
+            for x in 0..w {
+                let t = x as f32 / (w - 1) as f32;
+                for k in 0..bands {
+                    cube[k * n + y * w + x] = (1.0 - t) * a[k] + t * b[k];
+                }
+            }
+        }
+        // Pixel-scale detail, free of the image's contrast: the mean |difference| of
+        // neighbours over that of pixels 8 apart (1/8 on a ramp, about 1 on noise).
+        let detail = |c: &[f32]| {
+            let mean_diff = |k: usize| {
+                let d: f64 = (0..h)
+                    .flat_map(|y| (k..w).map(move |x| (y, x)))
+                    .map(|(y, x)| (c[y * w + x] - c[y * w + x - k]).abs() as f64)
+                    .sum();
+                d / (h * (w - k)) as f64
+            };
+            mean_diff(1) / mean_diff(8)
+        };
+        let before = detail(&cube[..n]);
+        assert!((before - 0.125).abs() < 1e-3, "{before}");
+        let (mut one, mut two) = (cube.clone(), cube.clone());
+        for seed in 0..8 {
+            retexture(&mut one, bands, w, h, &mut Rng::new(&[seed, 1]));
+            retexture(&mut two, bands, w, h, &mut Rng::new(&[seed, 1]));
+            assert_eq!(one, two, "seed {seed}: not deterministic");
+            // Pixel-scale detail where there was none.
+            // (0.22-0.68 over these eight draws: the soft blends carry the least.)
+            let after = detail(&one[..n]);
+            assert!(after > 0.2, "seed {seed}: detail {after}, {before} before");
+            // Every spectrum is a shaded mixture of the cube's own: within its range.
+            let hi = a.iter().chain(&b).fold(0f32, |m, &v| m.max(v));
+            assert!(
+                one.iter().all(|&v| (0.0..=hi + 1e-6).contains(&v)),
+                "seed {seed}: out of range"
+            );
+            one.clone_from(&cube);
+            two.clone_from(&cube);
+        }
+    }
+
     #[test]
     fn demosaic_patches_follow_the_mosaic_convention() {
         let data = data();

@@ -131,6 +131,10 @@ enum Cmd {
         /// Demosaic: multiplies the mosaic noise's standard deviation.
         #[arg(long, default_value_t = 1.0)]
         noise_scale: f64,
+        /// Demosaic: share of the renders whose cube is re-textured: fine, sharp-edged
+        /// mixtures of its own spectra, with detail down to the pixel scale (0: none).
+        #[arg(long, default_value_t = 0.0)]
+        retexture: f64,
         /// Stereo: crop size HxW at the output scale, e.g. 256x320.
         #[arg(long, value_parser = parse_size)]
         size: Option<(usize, usize)>,
@@ -319,6 +323,7 @@ fn main() -> Result<()> {
             sensor,
             patch,
             noise_scale,
+            retexture,
             size,
             scale,
             tone_curves,
@@ -339,6 +344,10 @@ fn main() -> Result<()> {
                     };
                     let mut opts = dataset::DemosaicOptions::new(count, patch, seed);
                     opts.noise_scale = noise_scale;
+                    if !(0.0..=1.0).contains(&retexture) {
+                        anyhow::bail!("--retexture {retexture} must be a share between 0 and 1");
+                    }
+                    opts.retexture = retexture;
                     let set = dataset::demosaic_set(&dataset::SensorChoice::parse(&sensor), &data, &opts, &progress)?;
                     if set.patch != patch {
                         eprintln!(

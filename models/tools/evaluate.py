@@ -530,6 +530,7 @@ def dataset_command(meta: dict, out: str) -> str | None:
             f"hil-sim dataset --kind demosaic --sensor {meta['sensor']} --count {meta['count']} "
             f"--patch {meta['patch']} --seed {meta['seed']}"
             + (f" --noise-scale {meta['noise']['scale']}" if meta.get("noise", {}).get("scale", 1.0) != 1.0 else "")
+            + (f" --retexture {meta['retexture']:g}" if meta.get("retexture", 0) else "")
             + f" --out D/{out}"
         )
     c = (
@@ -568,6 +569,13 @@ def data_text(name: str, tr: dict | None) -> str:
             "pattern phase). Loss: Charbonnier (L1-like, eps 1e-3) on the cube. Validation: the last 10 % of the "
             "folder."
         )
+        if any((d.get("meta") or {}).get("retexture") for d in (tr or {}).get("data", [])):
+            s += (
+                " The `--retexture` sets replace each render's scene by sharp-edged mixtures of its own spectra "
+                "with detail down to the pixel scale (hil_sim::dataset::retexture): the built-in scenes are smooth "
+                "at the sensor's pixel scale, and a network trained on them alone smoothed away the detail of real "
+                "airborne scenes (README, Networks)."
+            )
     else:
         crop = ((tr or {}).get("data_info") or {}).get("crop", "128x256")
         s += (
@@ -589,6 +597,11 @@ def data_text(name: str, tr: dict | None) -> str:
     if tr:
         cpu = tr.get("cpu_s")
         clock = tr.get("clock", "wall")
+        if tr.get("init"):
+            s += (
+                f"\n\nFine-tuned from {tr['init']}, the model trained before on the sets without `--retexture` "
+                "(`cargo xtask train` runs both stages: from scratch on those, then this fine-tuning)."
+            )
         s += (
             f"\n\nSeed {tr['seed']}; {tr['steps']} steps of batch {tr['batch']} in {tr['wall_s'] / 60:.1f} min "
             f"wall time" + (f" ({cpu / 60:.1f} CPU-minutes)" if cpu else "") + f" on a {tr['machine']} (AdamW, lr "

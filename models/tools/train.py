@@ -240,9 +240,10 @@ def load_init(model: torch.nn.Module, path: str) -> None:
         import onnx
         from onnx import numpy_helper
 
-        src = {i.name: torch.from_numpy(numpy_helper.to_array(i).copy()) for i in onnx.load(path).graph.initializer}
+        init = {i.name: torch.from_numpy(numpy_helper.to_array(i).copy()) for i in onnx.load(path).graph.initializer}
         # An ONNX file also holds constants that are not weights: only the model's names count.
-        src = {k: v for k, v in src.items() if k in model.state_dict()}
+        src = {k: v for k, v in init.items() if k in model.state_dict()}
+        unfold_demosaic_export(model, init, src)
     else:
         src = torch.load(path, map_location="cpu", weights_only=False)["model"]
     own = model.state_dict()
@@ -256,6 +257,45 @@ def load_init(model: torch.nn.Module, path: str) -> None:
         )
     model.load_state_dict(src)
     print(f"train: initialised {len(src)} tensors from {path}")
+    if path.endswith(".onnx"):
+        check_against_golden(model, path)
+
+
+def unfold_demosaic_export(model: torch.nn.Module, init: dict, src: dict) -> None:
+    """The demosaicing CNNs' export folds weights into constants (nets.deconv_as_conv_shuffle):
+    ``up1`` (ConvTranspose2d(C, B, k=n, stride=n)) became a 1x1 Conv weight [B*n*n, C, 1, 1]
+    (``W.permute(1, 2, 3, 0).reshape``) and a bias tiled from [B, 1]; the fixed weighted
+    bilinear kernel is a buffer the model rebuilds itself. Recovers them into ``src``."""
+    own = model.state_dict()
+    if "up1.weight" not in own or "up1.weight" in src:
+        return
+    cin, cout, r, _ = own["up1.weight"].shape
+    convs = [v for k, v in init.items() if k.startswith("onnx::Conv") and tuple(v.shape) == (cout * r * r, cin, 1, 1)]
+    tiles = [v for k, v in init.items() if k.startswith("onnx::Tile") and tuple(v.shape) == (cout, 1)]
+    if len(convs) == 1 and len(tiles) == 1:
+        src["up1.weight"] = convs[0].reshape(cout, r, r, cin).permute(3, 0, 1, 2).contiguous()
+        src["up1.bias"] = tiles[0][:, 0].contiguous()
+    for k, _ in model.named_buffers():
+        src.setdefault(k, own[k])
+
+
+def check_against_golden(model: torch.nn.Module, path: str) -> None:
+    """The weights read back from an export must reproduce its golden tensors (golden/ beside
+    the .onnx, written by export.py), else the reading is wrong."""
+    import glob
+
+    gold = os.path.join(os.path.dirname(path), "golden")
+    ins = sorted(glob.glob(os.path.join(gold, "input_*.npy")))
+    outs = sorted(glob.glob(os.path.join(gold, "output_*.npy")))
+    if not ins or not outs:
+        return
+    with torch.no_grad():
+        y = model(*[torch.from_numpy(np.load(f)) for f in ins])
+    y = y[0] if isinstance(y, (tuple, list)) else y
+    err = float((y - torch.from_numpy(np.load(outs[0]))).abs().max())
+    if err > 1e-4:
+        raise SystemExit(f"train: the weights read from {path} miss its golden output by {err:.2e}")
+    print(f"train: the weights read from {path} reproduce its golden output (max |diff| {err:.1e})")
 
 
 def main() -> None:
@@ -370,6 +410,7 @@ def main() -> None:
         "model": a.model,
         "parameters": nets.n_params(model),
         "seed": a.seed,
+        "init": a.init_ckpt,
         "data": [{"dir": d, "meta": small_meta(D.load_meta(d))} for d in a.data],
         "data_info": info,
         "minutes_budget": a.minutes,

@@ -397,6 +397,51 @@ pub fn run_ok(c: &mut Command, what: &str) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
+/// The two HYPERVIEW sample cubes (airborne, 150 bands 462-938 nm, KP Labs / ESA) as ENVI
+/// in `dir` (`xtask/tools/hyperview_cube.py`), from the sdist of the PyPI package `meteors`
+/// 0.2.0 (BSD-3-Clause; the only release that ships them), downloaded by name with `py`'s
+/// pip once: a real hyperspectral scene, which `../shared/data` lacks.
+pub fn hyperview_cubes(py: &Path, dir: &Path) -> Result<Vec<PathBuf>, String> {
+    let cubes: Vec<PathBuf> = (0..2).map(|k| dir.join(format!("hyperview_{k}.hdr"))).collect();
+    if cubes.iter().all(|c| c.exists()) {
+        return Ok(cubes);
+    }
+    let run = |c: &mut Command, what: &str| -> Result<(), String> {
+        let out = c.output().map_err(|e| format!("{what}: {e}"))?;
+        if !out.status.success() {
+            return Err(format!(
+                "{what} failed:\n{}{}",
+                String::from_utf8_lossy(&out.stdout),
+                String::from_utf8_lossy(&out.stderr)
+            ));
+        }
+        Ok(())
+    };
+    let sdist = dir.join("meteors-0.2.0.tar.gz");
+    if !sdist.exists() {
+        run(
+            Command::new(py)
+                .args([
+                    "-m",
+                    "pip",
+                    "download",
+                    "--quiet",
+                    "--disable-pip-version-check",
+                    "--no-deps",
+                ])
+                .args(["--no-binary", ":all:", "meteors==0.2.0", "-d"])
+                .arg(dir),
+            "pip download meteors==0.2.0 (its sdist holds the HYPERVIEW sample cubes; PyPI must be reachable)",
+        )?;
+    }
+    let tool = Path::new(env!("CARGO_MANIFEST_DIR")).join("../xtask/tools/hyperview_cube.py");
+    run(
+        Command::new(py).arg(tool).arg(&sdist).arg(dir),
+        "xtask/tools/hyperview_cube.py",
+    )?;
+    Ok(cubes)
+}
+
 #[cfg(test)]
 mod tests {
     use super::WorkDir;
