@@ -1145,8 +1145,6 @@ mod tests {
         assert_eq!((v[0], v[50], v[100]), (0.0, 0.5, 1.0));
     }
 
-    /// Small demosaicing sets: deterministic, shaped as documented, and the mosaic is the
-    /// truth sampled at the convention's positions plus noise of the documented size.
     #[test]
     fn retexturing_mixes_the_cubes_own_spectra_with_pixel_scale_detail() {
         // A smooth cube: two spectra blended by a slow ramp, no pixel-scale detail.
@@ -1199,6 +1197,8 @@ mod tests {
         }
     }
 
+    /// Small demosaicing sets: deterministic, shaped as documented, and the mosaic is the
+    /// truth sampled at the convention's positions plus noise of the documented size.
     #[test]
     fn demosaic_patches_follow_the_mosaic_convention() {
         let data = data();
