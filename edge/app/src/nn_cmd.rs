@@ -398,11 +398,7 @@ impl DisparityCmd {
                 "--dense applies to the network methods: the classic search leaves the pixels it cannot match invalid (use --method stereonet for a value everywhere)"
             );
         }
-        let lr_check = match (self.lr_check, is_net && !self.dense) {
-            (Some(px), _) => Some(px),
-            (None, true) => Some(NET_LR_CHECK_PX),
-            (None, false) => None,
-        };
+        let lr_check = self.lr_check.or((is_net && !self.dense).then_some(NET_LR_CHECK_PX));
         let t = Instant::now();
         let d = match self.method.net() {
             None => match lr_check {
@@ -440,7 +436,7 @@ impl DisparityCmd {
         specfuse_proto::files::write_pfm(&self.out, d.width, d.height, 1, &data)
             .with_context(|| format!("writing {}", self.out.display()))?;
         let valid = data.iter().filter(|v| v.is_finite()).count();
-        if valid == 0 && self.method.net().is_none() {
+        if valid == 0 && !is_net {
             // The coarsest level scores a pixel only if its whole range lies in the image.
             let side = 2 * DisparityParams::default().window_radius + 1;
             eprintln!(
