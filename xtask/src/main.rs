@@ -718,18 +718,19 @@ fn train(args: &[String]) -> Result<()> {
     let tools = root().join("models/tools");
     let out = root().join("models").join(model);
     let ckpt_dir = std::env::temp_dir().join("specfuse-ckpt");
-    let mut ckpt = ckpt_dir.join(format!("{model}.pt"));
-    if !from_committed {
+    // One train.py stage on `data` for `minutes` into checkpoint `ckpt`, with `extra` options.
+    let stage = |data: &[PathBuf], minutes: f64, ckpt: &Path, extra: &[&std::ffi::OsStr], what: &str| {
         let mut c = Command::new(&py);
-        c.arg(tools.join("train.py"))
-            .arg(model)
-            .arg("--data")
-            .args(&data[..sets.len()]);
+        c.arg(tools.join("train.py")).arg(model).arg("--data").args(data);
         c.arg("--out")
             .arg(&out)
             .args(["--minutes", &minutes.to_string(), "--seed", &seed.to_string()]);
-        c.arg("--ckpt").arg(&ckpt);
-        run(c, &format!("train.py {model} ({minutes} min)"))?;
+        c.arg("--ckpt").arg(ckpt).args(extra);
+        run(c, &format!("train.py {model}{what} ({minutes} min)"))
+    };
+    let mut ckpt = ckpt_dir.join(format!("{model}.pt"));
+    if !from_committed {
+        stage(&data[..sets.len()], minutes, &ckpt, &[], "")?;
     }
     if !fine_tune.is_empty() {
         let init = if from_committed {
@@ -739,21 +740,13 @@ fn train(args: &[String]) -> Result<()> {
         };
         ckpt = ckpt_dir.join(format!("{model}_fine.pt"));
         let (ft_minutes, lr) = FINE_TUNE;
-        let mut c = Command::new(&py);
-        c.arg(tools.join("train.py"))
-            .arg(model)
-            .arg("--data")
-            .args(&data[..sets.len() + fine_tune.len()]);
-        c.arg("--out").arg(&out).args([
-            "--minutes",
-            &ft_minutes.to_string(),
-            "--seed",
-            &seed.to_string(),
-            "--lr",
-            lr,
-        ]);
-        c.arg("--init-ckpt").arg(&init).arg("--ckpt").arg(&ckpt);
-        run(c, &format!("train.py {model}: fine-tuning ({ft_minutes} min)"))?;
+        stage(
+            &data[..sets.len() + fine_tune.len()],
+            ft_minutes,
+            &ckpt,
+            &["--lr".as_ref(), lr.as_ref(), "--init-ckpt".as_ref(), init.as_os_str()],
+            ": fine-tuning",
+        )?;
     }
     let mut c = Command::new(&py);
     c.arg(tools.join("export.py"))
