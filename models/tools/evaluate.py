@@ -598,9 +598,12 @@ def data_text(name: str, tr: dict | None) -> str:
         cpu = tr.get("cpu_s")
         clock = tr.get("clock", "wall")
         if tr.get("init"):
+            s += f"\n\nFine-tuned from {tr['init']}"
             s += (
-                f"\n\nFine-tuned from {tr['init']}, the model trained before on the sets without `--retexture` "
-                "(`cargo xtask train` runs both stages: from scratch on those, then this fine-tuning)."
+                ", the model trained before on the sets without `--retexture` (`cargo xtask train` runs both "
+                "stages: from scratch on those, then this fine-tuning)."
+                if name.startswith("demosaic")
+                else "."
             )
         s += (
             f"\n\nSeed {tr['seed']}; {tr['steps']} steps of batch {tr['batch']} in {tr['wall_s'] / 60:.1f} min "
