@@ -261,6 +261,13 @@ pub struct DemosaicOptions {
     /// sharp-edged mixtures of its own spectra. 0 (the default) leaves every render as
     /// the simulator's scene.
     pub retexture: f64,
+    /// In re-textured renders, the chance of each endmember spectrum to be re-shaped
+    /// ([`reshape_spectrum`]) instead of taken as it is: spectral variety beyond the
+    /// simulator's tissue and chart spectra. 0 (the default) keeps them as they are.
+    pub random_spectra: f64,
+    /// In re-textured renders, the chance of one endmember under a stronger shading
+    /// ([`retexture`]). 0 (the default): always 2-5.
+    pub single_spectrum: f64,
 }
 
 impl DemosaicOptions {
@@ -274,6 +281,8 @@ impl DemosaicOptions {
             step_nm: DEMOSAIC_STEP_NM,
             patches_per_render: PATCHES_PER_RENDER,
             retexture: 0.0,
+            random_spectra: 0.0,
+            single_spectrum: 0.0,
         }
     }
 }
@@ -284,10 +293,19 @@ impl DemosaicOptions {
 /// hard edges), times a shading common to all bands with detail down to the pixel scale.
 /// The simulator's scenes are smooth at the sensor's pixel scale; natural and airborne
 /// scenes are not, and a demosaicing network trained only on the former learns to smooth
-/// the latter's real detail away. Deterministic in `rng`.
-pub fn retexture(data: &mut [f32], bands: usize, w: usize, h: usize, rng: &mut Rng) {
+/// the latter's real detail away. With `random_spectra > 0` each endmember is, with that
+/// chance, re-shaped by [`reshape_spectrum`]; with `single_spectrum > 0` the render is, with
+/// that chance, one endmember under a stronger two-octave shading (amplitude 0.3..0.9,
+/// one octave at 1.5 pixels): spectrally uniform texture, as in fields seen from the air or
+/// tissue under one spectrum. Deterministic in `rng`.
+pub fn retexture(data: &mut [f32], bands: usize, w: usize, h: usize, opts: RetextureOptions, rng: &mut Rng) {
     let n = w * h;
+    let hi = data.iter().copied().fold(0f32, f32::max);
+    // No draws for the options at 0, so that sets written before them keep their bytes.
+    let single = opts.single_spectrum > 0.0 && rng.uniform() < opts.single_spectrum;
     let k = 2 + below(rng, 4);
+    let k = if single { 1 } else { k };
+    let random_spectra = opts.random_spectra;
     let ends: Vec<Vec<f32>> = (0..k)
         .map(|_| {
             // A pixel with signal (the scene's background can be black).
@@ -299,7 +317,11 @@ pub fn retexture(data: &mut [f32], bands: usize, w: usize, h: usize, rng: &mut R
                     best = (i, e);
                 }
             }
-            (0..bands).map(|b| data[b * n + best.0]).collect()
+            let mut e: Vec<f32> = (0..bands).map(|b| data[b * n + best.0]).collect();
+            if random_spectra > 0.0 && rng.uniform() < random_spectra {
+                reshape_spectrum(&mut e, hi, rng);
+            }
+            e
         })
         .collect();
     const CELLS: [f64; 5] = [1.5, 3.0, 6.0, 12.0, 24.0];
@@ -316,7 +338,11 @@ pub fn retexture(data: &mut [f32], bands: usize, w: usize, h: usize, rng: &mut R
         .collect();
     let sharpness = 2.0 * 15f64.powf(rng.uniform()); // 2 .. 30
     let shade_seed = rng.next_u64();
-    let shade_amp = 0.6 * rng.uniform();
+    let shade_amp = if single {
+        0.3 + 0.6 * rng.uniform()
+    } else {
+        0.6 * rng.uniform()
+    };
     let shade_cell = CELLS[below(rng, 3)];
     let mut a = vec![0f64; k];
     for y in 0..h {
@@ -339,13 +365,57 @@ pub fn retexture(data: &mut [f32], bands: usize, w: usize, h: usize, rng: &mut R
                     *v
                 })
                 .sum();
-            let shade = 1.0 - shade_amp * specfuse_core::image::value_noise(xf, yf, shade_cell, shade_seed);
+            let noise = if single {
+                0.5 * specfuse_core::image::value_noise(xf, yf, CELLS[0], shade_seed ^ 0x1E55)
+                    + 0.5 * specfuse_core::image::value_noise(xf, yf, shade_cell, shade_seed)
+            } else {
+                specfuse_core::image::value_noise(xf, yf, shade_cell, shade_seed)
+            };
+            let shade = 1.0 - shade_amp * noise;
             let i = y * w + x;
             for b in 0..bands {
                 let v: f64 = ends.iter().zip(&a).map(|(e, &wt)| e[b] as f64 * wt).sum();
                 data[b * n + i] = (shade * v / z) as f32;
             }
         }
+    }
+}
+
+/// The variations of [`retexture`] beyond its default (both 0: the behaviour before them).
+#[derive(Clone, Copy, Debug, Default, PartialEq)]
+pub struct RetextureOptions {
+    /// The chance of each endmember to be re-shaped ([`reshape_spectrum`]).
+    pub random_spectra: f64,
+    /// The chance of a render to be one shaded endmember.
+    pub single_spectrum: f64,
+}
+
+/// Re-shapes one spectrum (samples on a uniform wavelength grid) in place: times a smooth
+/// positive modulation `exp(s * (2 * noise - 1))` (1-D value noise of two octaves, cells of
+/// 1/2 to 1/8 of the range, `s` 0.3..1.2) and, with even odds, an edge `exp(a *
+/// sigmoid((i - centre) / width))` (`a` -1.5..1.5, width 1-6 % of the range, like the red
+/// edge of vegetation), clipped to `0..=hi`. Multiplying keeps the illuminant and the units
+/// of the spectrum; what changes is its shape, so a network trained with them cannot rely
+/// on the simulator's few reflectance spectra.
+pub fn reshape_spectrum(e: &mut [f32], hi: f32, rng: &mut Rng) {
+    let len = e.len().max(2) as f64;
+    let (seed, s) = (rng.next_u64(), 0.3 + 0.9 * rng.uniform());
+    let cells = [len / (2.0 + 2.0 * rng.uniform()), len / (4.0 + 4.0 * rng.uniform())];
+    let edge = (rng.uniform() < 0.5).then(|| {
+        let a = 3.0 * rng.uniform() - 1.5;
+        let centre = len * rng.uniform();
+        let width = len * (0.01 + 0.05 * rng.uniform());
+        (a, centre, width)
+    });
+    for (i, v) in e.iter_mut().enumerate() {
+        let x = i as f64;
+        let noise = 0.65 * specfuse_core::image::value_noise(x, 0.0, cells[0], seed)
+            + 0.35 * specfuse_core::image::value_noise(x, 0.0, cells[1], seed ^ 0x5EED);
+        let mut m = (s * (2.0 * noise - 1.0)).exp();
+        if let Some((a, c, wd)) = edge {
+            m *= (a / (1.0 + (-(x - c) / wd).exp())).exp();
+        }
+        *v = ((*v as f64 * m) as f32).clamp(0.0, hi);
     }
 }
 
@@ -383,6 +453,8 @@ pub struct DemosaicSet {
     pub seed: u64,
     pub noise_scale: f64,
     pub retexture: f64,
+    pub random_spectra: f64,
+    pub single_spectrum: f64,
     pub window: usize,
     pub step_nm: usize,
     /// `[count, 1, patch, patch]`.
@@ -449,7 +521,11 @@ pub fn demosaic_set(
         let mut tex_rng = Rng::new(&[opts.seed, 0x7E57_0E5E, j as u64]);
         let retextured = opts.retexture > 0.0 && tex_rng.uniform() < opts.retexture;
         if retextured {
-            retexture(&mut rc.data, rc.wavelengths.len(), w, h, &mut tex_rng);
+            let ro = RetextureOptions {
+                random_spectra: opts.random_spectra,
+                single_spectrum: opts.single_spectrum,
+            };
+            retexture(&mut rc.data, rc.wavelengths.len(), w, h, ro, &mut tex_rng);
         }
         let mut full = vec![0f32; bands * w * h];
         bi.reference(&rc.data, w, h, &mut full);
@@ -521,6 +597,8 @@ pub fn demosaic_set(
         seed: opts.seed,
         noise_scale: opts.noise_scale,
         retexture: opts.retexture,
+        random_spectra: opts.random_spectra,
+        single_spectrum: opts.single_spectrum,
         window,
         step_nm: step,
         mosaic,
@@ -576,6 +654,8 @@ pub fn write_demosaic(set: &DemosaicSet, out: &Path) -> Result<Vec<String>> {
             "scale": set.noise_scale,
         },
         "retexture": set.retexture,
+        "random_spectra": set.random_spectra,
+        "single_spectrum": set.single_spectrum,
         "gain_range": [GAIN_RANGE.0, GAIN_RANGE.1],
         "window": set.window,
         "step_nm": set.step_nm,
@@ -1179,8 +1259,8 @@ mod tests {
         assert!((before - 0.125).abs() < 1e-3, "{before}");
         let (mut one, mut two) = (cube.clone(), cube.clone());
         for seed in 0..8 {
-            retexture(&mut one, bands, w, h, &mut Rng::new(&[seed, 1]));
-            retexture(&mut two, bands, w, h, &mut Rng::new(&[seed, 1]));
+            retexture(&mut one, bands, w, h, Default::default(), &mut Rng::new(&[seed, 1]));
+            retexture(&mut two, bands, w, h, Default::default(), &mut Rng::new(&[seed, 1]));
             assert_eq!(one, two, "seed {seed}: not deterministic");
             // Pixel-scale detail where there was none.
             // (0.22-0.68 over these eight draws: the soft blends carry the least.)
@@ -1195,6 +1275,69 @@ mod tests {
             one.clone_from(&cube);
             two.clone_from(&cube);
         }
+    }
+
+    #[test]
+    fn retexture_options_reshape_spectra_and_make_uniform_renders() {
+        // Two flat spectra on a 40-sample grid, blended by a ramp.
+        let (w, h, bands) = (32, 32, 40);
+        let n = w * h;
+        let mut cube = vec![0f32; bands * n];
+        for i in 0..n {
+            let t = (i % w) as f32 / (w - 1) as f32;
+            for k in 0..bands {
+                cube[k * n + i] = 0.3 + 0.4 * t;
+            }
+        }
+        let hi = 0.7f32;
+        let spectrum = |c: &[f32], i: usize| -> Vec<f32> { (0..bands).map(|k| c[k * n + i]).collect() };
+        // Shape: the ratio of the largest to the smallest sample, 1 for a flat spectrum.
+        let contrast = |s: &[f32]| {
+            let (lo, top) = s.iter().fold((f32::MAX, 0f32), |(a, b), &v| (a.min(v), b.max(v)));
+            top / lo.max(1e-6)
+        };
+        let (mut reshaped, mut uniform) = (0, 0);
+        for seed in 0..16 {
+            let mut one = cube.clone();
+            let opts = RetextureOptions {
+                random_spectra: 1.0,
+                single_spectrum: 0.5,
+            };
+            retexture(&mut one, bands, w, h, opts, &mut Rng::new(&[seed, 2]));
+            assert!(
+                one.iter().all(|&v| (0.0..=hi).contains(&v)),
+                "seed {seed}: out of 0..={hi}"
+            );
+            let spectra: Vec<Vec<f32>> = (0..n).step_by(37).map(|i| spectrum(&one, i)).collect();
+            // The endmembers re-shaped: the flat spectra are flat no more.
+            if spectra.iter().any(|s| contrast(s) > 1.1) {
+                reshaped += 1;
+            }
+            // One endmember: every pixel is the same spectrum up to its shading.
+            let r0 = spectra[0].iter().map(|v| v / spectra[0][0]).collect::<Vec<_>>();
+            if spectra
+                .iter()
+                .all(|s| s.iter().zip(&r0).all(|(v, r)| (v / s[0] - r).abs() < 1e-4))
+            {
+                uniform += 1;
+            }
+        }
+        assert_eq!(reshaped, 16, "every render's spectra re-shaped");
+        // One spectrum alone: a flat one comes out with its shape changed (max / min over
+        // the samples), within 0..=hi.
+        for seed in 0..16 {
+            let mut e = vec![0.4f32; bands];
+            reshape_spectrum(&mut e, hi, &mut Rng::new(&[seed, 3]));
+            assert!(
+                e.iter().all(|&v| (0.0..=hi).contains(&v)),
+                "seed {seed}: out of 0..={hi}"
+            );
+            assert!(contrast(&e) > 1.2, "seed {seed}: {e:?} hardly re-shaped");
+        }
+        assert!(
+            (4..=12).contains(&uniform),
+            "{uniform} of 16 renders spectrally uniform (chance 0.5)"
+        );
     }
 
     /// Small demosaicing sets: deterministic, shaped as documented, and the mosaic is the

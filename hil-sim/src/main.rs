@@ -135,6 +135,14 @@ enum Cmd {
         /// mixtures of its own spectra, with detail down to the pixel scale (0: none).
         #[arg(long, default_value_t = 0.0)]
         retexture: f64,
+        /// Demosaic: in re-textured renders, the chance of each endmember spectrum to be
+        /// re-shaped by a random smooth modulation (spectral variety; 0: none).
+        #[arg(long, default_value_t = 0.0)]
+        random_spectra: f64,
+        /// Demosaic: the chance of a re-textured render to be one spectrum under a strong
+        /// pixel-scale shading (spectrally uniform texture; 0: none).
+        #[arg(long, default_value_t = 0.0)]
+        single_spectrum: f64,
         /// Stereo: crop size HxW at the output scale, e.g. 256x320.
         #[arg(long, value_parser = parse_size)]
         size: Option<(usize, usize)>,
@@ -324,6 +332,8 @@ fn main() -> Result<()> {
             patch,
             noise_scale,
             retexture,
+            random_spectra,
+            single_spectrum,
             size,
             scale,
             tone_curves,
@@ -348,6 +358,19 @@ fn main() -> Result<()> {
                         anyhow::bail!("--retexture {retexture} must be a share between 0 and 1");
                     }
                     opts.retexture = retexture;
+                    for (name, v) in [
+                        ("--random-spectra", random_spectra),
+                        ("--single-spectrum", single_spectrum),
+                    ] {
+                        if !(0.0..=1.0).contains(&v) {
+                            anyhow::bail!("{name} {v} must be a chance between 0 and 1");
+                        }
+                        if v > 0.0 && retexture == 0.0 {
+                            anyhow::bail!("{name} changes re-textured renders: give --retexture too");
+                        }
+                    }
+                    opts.random_spectra = random_spectra;
+                    opts.single_spectrum = single_spectrum;
                     let set = dataset::demosaic_set(&dataset::SensorChoice::parse(&sensor), &data, &opts, &progress)?;
                     if set.patch != patch {
                         eprintln!(
