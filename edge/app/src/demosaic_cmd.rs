@@ -13,7 +13,7 @@ use specfuse_core::image::Cube;
 use specfuse_core::metrics;
 use specfuse_core::reference::{reflectance_scaled, scaling_exposures, sidecar_path, DarkModel, WHITE_SATURATED};
 use specfuse_core::sensor::SensorCalibration;
-use specfuse_proto::files::{read_pgm, Pgm};
+use specfuse_proto::files::{read_pgm, write_envi, EnviHeader, Pgm};
 
 use crate::recording::{self, read_sidecar};
 
@@ -278,6 +278,7 @@ pub fn eval_demosaic(
     allow_partial: bool,
     noise_scale: f64,
     nn: &NnArgs,
+    save: Option<&Path>,
 ) -> Result<()> {
     if !(noise_scale >= 0.0 && noise_scale.is_finite()) {
         bail!("--noise-scale {noise_scale} must be a non-negative number");
@@ -317,6 +318,31 @@ pub fn eval_demosaic(
     let mut reference = Cube::new(w, h, bi.bands);
     bi.reference(&cube.data, w, h, &mut reference.data);
     let peak = metrics::peak(&reference);
+    if let Some(dir) = save {
+        std::fs::create_dir_all(dir).with_context(|| format!("--save {}: creating the folder", dir.display()))?;
+        let what = format!("{} on sensor {}", cube_path.display(), cal.sensor_id);
+        write_sorted_cube(
+            &dir.join("reference.hdr"),
+            &cal,
+            w,
+            h,
+            &reference.data,
+            format!("eval demosaic reference: band-integrated {what}"),
+        )?;
+        let header = EnviHeader {
+            samples: w,
+            lines: h,
+            bands: 1,
+            wavelength: Vec::new(),
+            fwhm: Vec::new(),
+            description: format!(
+                "eval demosaic mosaic of {what} (white-referenced, noise x{noise_scale}); band row*{pw}+col at (y%{ph}, x%{pw})"
+            ),
+            band_names: vec!["mosaic".into()],
+        };
+        let path = dir.join("mosaic.hdr");
+        write_envi(&path, &header, &mosaic).with_context(|| format!("writing {}", path.display()))?;
+    }
     // A full-sensor mosaic for timing: the evaluation mosaic tiled.
     let (fw, fh) = (cal.filter_area.width, cal.filter_area.height);
     let full: Vec<f32> = (0..fw * fh)
@@ -341,6 +367,16 @@ pub fn eval_demosaic(
         });
         if let Some(e) = failed {
             return Err(e.context(format!("demosaicing with {m}")));
+        }
+        if let Some(dir) = save {
+            write_sorted_cube(
+                &dir.join(format!("{m}.hdr")),
+                &cal,
+                w,
+                h,
+                &out.data,
+                format!("eval demosaic: {m} on {}", cube_path.display()),
+            )?;
         }
         rows.push(Row {
             method: m,
@@ -434,6 +470,10 @@ pub enum EvalCmd {
         /// (0: the noise-free protocol of the MSFA literature).
         #[arg(long, default_value_t = 0.0)]
         noise_scale: f64,
+        /// Also write the reference (`reference.hdr`), the mosaic (`mosaic.hdr`) and each
+        /// method's cube (`METHOD.hdr`, ascending wavelength) into this folder, as ENVI float32.
+        #[arg(long)]
+        save: Option<std::path::PathBuf>,
         #[command(flatten)]
         nn: NnArgs,
     },
@@ -470,6 +510,7 @@ impl EvalCmd {
                 methods,
                 allow_partial_coverage,
                 noise_scale,
+                save,
                 nn,
             } => eval_demosaic(
                 &cube,
@@ -478,6 +519,7 @@ impl EvalCmd {
                 allow_partial_coverage,
                 noise_scale,
                 &nn,
+                save.as_deref(),
             ),
             EvalCmd::Disparity(a) => crate::disparity_eval::run(&a),
             EvalCmd::Correction {
