@@ -447,6 +447,32 @@ def arch_text(name: str, params: int) -> str:
         n = nets.MODELS[name]["n"]
         m = nets.make(name)
         c, blocks = m.m2c.out_channels, len(m.res)
+    if name.startswith("demosaic") and isinstance(m, nets.GuidedDetailDemosaic):
+        return f"""After Wisotzky et al. (the demosaicking network the paper cites), sized for full sensor
+frames on a small CPU (`GuidedDetailDemosaic` in tools/nets.py): two parallel feature branches
+at H/{n} x W/{n}, a mosaic-to-cube converter (Conv2d(1, {c}, k={n}, stride {n})) and a ResNet
+branch (pixel_unshuffle({n}) of the mosaic and of the PPI -> Conv 3x3 -> {blocks} residual blocks
+of {c} channels), feature add, then two transposed convolutions up to full resolution:
+ConvTranspose2d({c}, {n*n}, k={n}, stride {n}) straight to the bands, and a per-band (depthwise)
+ConvTranspose2d({n*n}, {n*n}, 3, padding 1), so no dense convolution runs at full resolution.
+In the exported graph they appear as their exact equivalents (1x1 Conv + DepthToSpace, and a
+depthwise Conv with the flipped kernel), which onnxruntime runs several times faster than
+ConvTranspose. The paper's 3D spectral refinement CNN is not reproduced.
+
+**Output: `WB(mosaic) + g * alpha * h + residual`.** WB is a fixed, in-graph weighted
+bilinear interpolation (Brauers & Aach: per band, normalised convolution of its samples with
+the separable kernel tri(d/{n}), support {2*n-1}, computed polyphase at H/{n} x W/{n} as a fixed
+grouped 3x3 Conv, then DepthToSpace; equal to the Rust `wb` method). The second input `ppi`
+is the mosaic's pseudo-panchromatic image, Mihoubi et al. 2017's edge-sensitive estimate,
+which the edge computes on the CPU beside the network (`specfuse_core::demosaic::Demosaicer::ppi`,
+the classic PPID's own code). `h = ppi - WB(ppi)` is the PPI's detail that each band's
+sampling misses: `WB(mosaic) + h` is PPID exactly. `alpha` in (0, 1) per band and pattern
+cell comes from the features (1x1 Conv, sigmoid, repeated over the cell), `g` is a learned
+per-band gain: the network takes the PPI's detail where the mosaic is clean and textured and
+leaves it where the raw samples' noise, which the PPI hands to every band, dominates. The
+residual is the transposed convolutions' output. With `g` and the PPI's head channels at
+zero the network is a `DemosaicLight` (the architecture before), which is how it was seeded.
+{params:,} trainable parameters."""
     if name.startswith("demosaic") and "ppi" in nets.MODELS[name]["inputs"]:
         if m.alpha is not None:
             base = """The base is `WB(mosaic) + alpha * h`, `alpha` in (0, 1) per band and pattern cell from the
@@ -531,6 +557,8 @@ def dataset_command(meta: dict, out: str) -> str | None:
             f"--patch {meta['patch']} --seed {meta['seed']}"
             + (f" --noise-scale {meta['noise']['scale']}" if meta.get("noise", {}).get("scale", 1.0) != 1.0 else "")
             + (f" --retexture {meta['retexture']:g}" if meta.get("retexture", 0) else "")
+            + (f" --random-spectra {meta['random_spectra']:g}" if meta.get("random_spectra", 0) else "")
+            + (f" --single-spectrum {meta['single_spectrum']:g}" if meta.get("single_spectrum", 0) else "")
             + f" --out D/{out}"
         )
     c = (
@@ -576,6 +604,14 @@ def data_text(name: str, tr: dict | None) -> str:
                 "at the sensor's pixel scale, and a network trained on them alone smoothed away the detail of real "
                 "airborne scenes (README, Networks)."
             )
+        if any((d.get("meta") or {}).get("random_spectra") for d in (tr or {}).get("data", [])):
+            s += (
+                " In the `--random-spectra` sets each endmember is, with that chance, re-shaped by a random smooth "
+                "modulation and, at even odds, an edge like vegetation's red edge (hil_sim::dataset::reshape_spectrum), "
+                "so that the network cannot lean on the simulator's few reflectance spectra; in the "
+                "`--single-spectrum` sets that share of the renders is one such spectrum under a strong pixel-scale "
+                "shading (spectrally uniform texture)."
+            )
     else:
         crop = ((tr or {}).get("data_info") or {}).get("crop", "128x256")
         s += (
@@ -600,8 +636,8 @@ def data_text(name: str, tr: dict | None) -> str:
         if tr.get("init"):
             s += f"\n\nFine-tuned from {tr['init']}"
             s += (
-                ", the model trained before on the sets without `--retexture` (`cargo xtask train` runs both "
-                "stages: from scratch on those, then this fine-tuning)."
+                " (`cargo xtask train` runs two stages: from scratch on the sets without `--retexture`, then this "
+                "fine-tuning; `--from-committed` only the second)."
                 if name.startswith("demosaic")
                 else "."
             )

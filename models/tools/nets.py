@@ -288,6 +288,73 @@ class GuidedDemosaic(DemosaicLight):
         return wb + h + F.conv2d(u, w, self.up2.bias, padding=1, groups=n * n)
 
 
+class GuidedDetailDemosaic(DemosaicLight):
+    """:class:`DemosaicLight` plus the PPI's detail, gated: inputs ``mosaic`` and ``ppi``
+    [B,1,H,W], the mosaic's pseudo-panchromatic image (Mihoubi et al. 2017's edge-sensitive
+    estimate, the Rust ``Demosaicer::ppi`` with refinement, which the edge computes beside
+    the network).
+
+    ``h = ppi - WB(ppi)`` is what separates PPID from weighted bilinear (``ppi + WB(mosaic -
+    ppi) = WB(mosaic) + h``): the PPI's pixel-scale detail that each band's sparse sampling
+    misses. The output is ``WB(mosaic) + g * alpha * h + residual``: ``alpha`` in (0, 1) per
+    band and pattern cell from the shared features (a 1x1 Conv and a sigmoid at H/n x W/n,
+    repeated over the cell), ``g`` a learned per-band gain, so the network takes the PPI's
+    detail where the mosaic is clean and textured and leaves it where the raw samples'
+    noise, which the PPI passes to every band, dominates. The ResNet branch sees the PPI's
+    polyphase components beside the mosaic's. ``g``, ``alpha`` and the PPI's input
+    channels of the head start at zero, so the untrained extension is exactly
+    :class:`DemosaicLight` and a trained ``DemosaicLight`` seeds it unchanged
+    (``--init-ckpt``: :attr:`fresh`, :meth:`adapt_init`)."""
+
+    fresh = ("alpha.weight", "alpha.bias", "gain")
+
+    def __init__(self, n: int, c: int = 32, blocks: int = 4):
+        super().__init__(n, c=c, blocks=blocks)
+        b = n * n
+        self.head = nn.Conv2d(2 * b, c, 3, padding=1)
+        self.alpha = nn.Conv2d(c, b, 1)
+        nn.init.zeros_(self.alpha.weight)
+        nn.init.zeros_(self.alpha.bias)
+        self.gain = nn.Parameter(torch.zeros(1, b, 1, 1))
+
+    def adapt_init(self, src: dict) -> None:
+        """A :class:`DemosaicLight` head (mosaic channels only) gets zero PPI channels."""
+        w = src.get("head.weight")
+        if w is not None and w.shape[1] == self.n * self.n:
+            src["head.weight"] = torch.cat([w, torch.zeros_like(w)], dim=1)
+
+    def forward(self, mosaic: torch.Tensor, ppi: torch.Tensor) -> torch.Tensor:
+        # Everything but the residual's last (per-band 3x3) layer is computed polyphase, as
+        # [B, bands, n*n offsets, H/n, W/n] (the layout pixel_shuffle reads), so that the
+        # gate broadcasts over a cell's offsets and the PPI over the bands without
+        # full-resolution copies; one pixel_shuffle at the end.
+        n, b = self.n, self.n * self.n
+        um, up = F.pixel_unshuffle(mosaic, n), F.pixel_unshuffle(ppi, n)
+        hh, ww = um.shape[-2], um.shape[-1]
+        den = F.conv2d(torch.ones_like(um), self.base.kernel, padding=1, groups=b)
+        wb = F.conv2d(um, self.base.kernel, padding=1, groups=b) / den
+        wb_ppi = F.conv2d(up, self.base.kernel, padding=1, groups=b) / den
+        f = F.relu(self.m2c(mosaic) + self.res(F.relu(self.head(torch.cat([um, up], dim=1)))))
+        gate = (self.gain * torch.sigmoid(self.alpha(f))).reshape(-1, b, 1, hh, ww)
+        detail = up.reshape(-1, 1, b, hh, ww) - wb_ppi.reshape(-1, b, b, hh, ww)
+        base = (wb.reshape(-1, b, b, hh, ww) + gate * detail).reshape(-1, b * b, hh, ww)
+        u = deconv_as_conv_shuffle(f, self.up1, n)
+        w = self.up2.weight.flip(2, 3)
+        return F.pixel_shuffle(base, n) + F.conv2d(u, w, self.up2.bias, padding=1, groups=b)
+
+    def forward_reference(self, mosaic: torch.Tensor, ppi: torch.Tensor) -> torch.Tensor:
+        """:meth:`forward` written at full resolution (its test)."""
+        n = self.n
+        wb = self.base(mosaic)
+        h = ppi - self.base(ppi)
+        x = torch.cat([F.pixel_unshuffle(mosaic, n), F.pixel_unshuffle(ppi, n)], dim=1)
+        f = F.relu(self.m2c(mosaic) + self.res(F.relu(self.head(x))))
+        a = F.interpolate(torch.sigmoid(self.alpha(f)), scale_factor=float(n), mode="nearest")
+        u = deconv_as_conv_shuffle(f, self.up1, n)
+        w = self.up2.weight.flip(2, 3)
+        return wb + self.gain * a * h + F.conv2d(u, w, self.up2.bias, padding=1, groups=n * n)
+
+
 # --------------------------------------------------------------------------------------
 # Rectified stereo with warm start
 
@@ -599,14 +666,14 @@ class RaftSmallGray(nn.Module):
 
 MODELS = {
     "demosaic_vis16": dict(
-        make=lambda: DemosaicLight(4, c=32, blocks=4),
-        inputs=["mosaic"],
+        make=lambda: GuidedDetailDemosaic(4, c=32, blocks=4),
+        inputs=["mosaic", "ppi"],
         outputs=["cube"],
         n=4,
     ),
     "demosaic_nir25": dict(
-        make=lambda: DemosaicLight(5, c=32, blocks=4),
-        inputs=["mosaic"],
+        make=lambda: GuidedDetailDemosaic(5, c=32, blocks=4),
+        inputs=["mosaic", "ppi"],
         outputs=["cube"],
         n=5,
     ),

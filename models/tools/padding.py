@@ -51,6 +51,11 @@ def patches(model: str, n: int, dirs: list[str]) -> None:
     so = ort.SessionOptions()
     so.intra_op_num_threads = 1
     s = ort.InferenceSession(model, so, providers=["CPUExecutionProvider"])
+    if [i.name for i in s.get_inputs()] != ["mosaic"]:
+        raise SystemExit(
+            f"padding.py: {model} takes the edge's PPI (input ppi) beside the mosaic, which this tool does not "
+            "compute; use a mosaic-only model (e.g. `git show 48924f9:models/demosaic_nir25/model.onnx`)"
+        )
     modes = ["phase", "edge", "symmetric", "reflect", "constant"]
     print("| folder | padding | last rows/columns PSNR dB | crop PSNR dB |")
     print("|---|---|---:|---:|")

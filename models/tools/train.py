@@ -247,6 +247,12 @@ def load_init(model: torch.nn.Module, path: str) -> None:
     else:
         src = torch.load(path, map_location="cpu", weights_only=False)["model"]
     own = model.state_dict()
+    # Parameters that an extension adds to a seeding architecture start from their init
+    # (chosen so that the extension is the seeding model, e.g. nets.PpiDetailDemosaic).
+    for k in getattr(model, "fresh", ()):
+        src.setdefault(k, own[k])
+    if hasattr(model, "adapt_init"):
+        model.adapt_init(src)
     missing = [k for k in own if k not in src]
     extra = [k for k in src if k not in own]
     bad = [k for k in src if k in own and tuple(src[k].shape) != tuple(own[k].shape)]
@@ -289,8 +295,21 @@ def check_against_golden(model: torch.nn.Module, path: str) -> None:
     outs = sorted(glob.glob(os.path.join(gold, "output_*.npy")))
     if not ins or not outs:
         return
+    import inspect
+
+    args = {}
+    for name in inspect.signature(model.forward).parameters:
+        f = os.path.join(gold, f"input_{name}.npy")
+        if os.path.exists(f):
+            args[name] = torch.from_numpy(np.load(f))
+        elif name == "ppi" and "mosaic" in args:
+            # A model extended by a guide input, seeded from one without it: the guide's
+            # weights start at zero, so any plane reproduces the golden output.
+            args[name] = nets.linear_ppi(args["mosaic"], model.n)
+        else:
+            raise SystemExit(f"train: {gold} has no input_{name}.npy for this model")
     with torch.no_grad():
-        y = model(*[torch.from_numpy(np.load(f)) for f in ins])
+        y = model(*args.values())
     y = y[0] if isinstance(y, (tuple, list)) else y
     err = float((y - torch.from_numpy(np.load(outs[0]))).abs().max())
     if err > 1e-4:

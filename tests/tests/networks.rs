@@ -257,9 +257,12 @@ fn cnn_demosaicing_beats_ppid_by_2_db_on_held_out_scenes() {
 /// On a real scene the CNNs keep the detail: the HYPERVIEW samples (airborne, 462-938 nm;
 /// `specfuse_e2e::hyperview_cubes`, fetched from PyPI once), noise-free mosaics. Trained on
 /// the simulator's scenes alone they smoothed it away (hyperview_1: +1.3 dB over bilinear
-/// VIS, +2.7 NIR; PPID +8.4 / +8.5); fine-tuned with re-textured scenes they are +4.8 / +4.1
-/// dB (hyperview_0: +4.7 / +4.8), and must stay 3 dB above. They are still below PPID there
-/// (issue 6's real-scene target is not met: README, Networks).
+/// VIS, +2.7 NIR; PPID +8.4 / +8.5) and were 3.3-7.1 dB below PPID; with the gated PPI
+/// detail and the re-shaped spectra (README, Networks) they are +7.6 / +8.2 dB over
+/// bilinear, -0.8 / -0.3 dB from PPID on hyperview_1 and +0.8 / +1.2 dB above it on
+/// hyperview_0. They must stay 6 dB above bilinear, within 1.5 dB of PPID, and above PPID
+/// on hyperview_0. (These cubes chose the training recipe: a guard, not an independent
+/// test.)
 #[test]
 fn cnn_demosaicing_keeps_the_detail_of_real_scenes() {
     let work = WorkDir::new(bin_dir().join("e2e-nn").join("demosaic-real"));
@@ -282,10 +285,22 @@ fn cnn_demosaicing_keeps_the_detail_of_real_scenes() {
                 cube.display()
             );
             assert!(
-                cnn > bilinear + 3.0,
+                cnn > bilinear + 6.0,
                 "{} {sensor}: CNN {cnn:.2} dB, bilinear {bilinear:.2}: the CNN smooths the scene's detail",
                 cube.display()
             );
+            assert!(
+                cnn > ppid - 1.5,
+                "{} {sensor}: CNN {cnn:.2} dB, PPID {ppid:.2}: more than 1.5 dB behind",
+                cube.display()
+            );
+            if cube.ends_with("hyperview_0.hdr") {
+                assert!(
+                    cnn > ppid,
+                    "{} {sensor}: CNN {cnn:.2} dB, PPID {ppid:.2}",
+                    cube.display()
+                );
+            }
         }
     }
 }
@@ -295,9 +310,9 @@ fn cnn_demosaicing_keeps_the_detail_of_real_scenes() {
 /// scaled into that range. The tissue cube is written again as a camera or ENVI would
 /// store it: unsigned 16-bit counts (x 12000), band-interleaved by line, wavelengths in
 /// micrometres. Unscaled, the CNN fell 2.2 dB below its reflectance score and under PPID.
-/// Scaled, it scores within 1 dB of it and stays above PPID: measured 42.27 against 42.96
-/// dB (PPID 40.25); the CNN before its fine-tuning with re-textured scenes was closer
-/// (42.13 against 42.28): it depends more on the input's level now (the scaling puts the
+/// Scaled, it scores within 1 dB of it and stays above PPID: measured 43.03 against 43.15
+/// dB (PPID 40.25) with the gated PPI detail; 42.27 against 42.96 before it, and 42.13
+/// against 42.28 before the fine-tuning with re-textured scenes (the scaling puts the
 /// mosaic's 99.9th percentile at 1, the reflectance cube's is lower).
 #[test]
 fn a_cube_in_camera_counts_scores_the_cnn_as_in_reflectance() {

@@ -634,6 +634,38 @@ const DATASETS: &[(&str, &str)] = &[
         "--kind demosaic --sensor nir --count 1500 --patch 65 --seed 34 --noise-scale 0 --retexture 1",
     ),
     (
+        "demosaic_vis_rs_n03",
+        "--kind demosaic --sensor vis --count 1500 --patch 64 --seed 42 --noise-scale 0.3 --retexture 1 --random-spectra 0.6",
+    ),
+    (
+        "demosaic_vis_rs_n0",
+        "--kind demosaic --sensor vis --count 1500 --patch 64 --seed 41 --noise-scale 0 --retexture 1 --random-spectra 0.6",
+    ),
+    (
+        "demosaic_vis_ss_n03",
+        "--kind demosaic --sensor vis --count 1500 --patch 64 --seed 44 --noise-scale 0.3 --retexture 1 --random-spectra 0.6 --single-spectrum 0.5",
+    ),
+    (
+        "demosaic_vis_ss_n0",
+        "--kind demosaic --sensor vis --count 1500 --patch 64 --seed 43 --noise-scale 0 --retexture 1 --random-spectra 0.6 --single-spectrum 0.5",
+    ),
+    (
+        "demosaic_nir_rs_n03",
+        "--kind demosaic --sensor nir --count 1500 --patch 65 --seed 46 --noise-scale 0.3 --retexture 1 --random-spectra 0.6",
+    ),
+    (
+        "demosaic_nir_rs_n0",
+        "--kind demosaic --sensor nir --count 1500 --patch 65 --seed 45 --noise-scale 0 --retexture 1 --random-spectra 0.6",
+    ),
+    (
+        "demosaic_nir_ss_n03",
+        "--kind demosaic --sensor nir --count 1500 --patch 65 --seed 48 --noise-scale 0.3 --retexture 1 --random-spectra 0.6 --single-spectrum 0.5",
+    ),
+    (
+        "demosaic_nir_ss_n0",
+        "--kind demosaic --sensor nir --count 1500 --patch 65 --seed 47 --noise-scale 0 --retexture 1 --random-spectra 0.6 --single-spectrum 0.5",
+    ),
+    (
         "stereo_s2",
         "--kind stereo --count 400 --size 256x320 --scale 2 --seed 1 --tone-curves",
     ),
@@ -647,10 +679,10 @@ const DATASETS: &[(&str, &str)] = &[
     ),
 ];
 
-/// Second stage of the demosaicing CNNs: fine-tuning on their sets plus these re-textured
-/// ones (`hil-sim dataset --retexture`), from the first stage's weights, for these minutes
-/// at this learning rate.
-const FINE_TUNE: (f64, &str) = (10.0, "3e-4");
+/// Second stage of the demosaicing CNNs: fine-tuning on their sets plus the re-textured
+/// ones (`hil-sim dataset --retexture`, with re-shaped spectra and spectrally uniform
+/// renders), from the first stage's weights, for these minutes at this learning rate.
+const FINE_TUNE: (f64, &str) = (12.0, "3e-4");
 
 /// `cargo xtask train <model> [--minutes M] [--from-committed]`: the training venv, the
 /// model's datasets (`hil-sim dataset` into `.cache/datasets/`, when missing), then
@@ -684,8 +716,22 @@ fn train(args: &[String]) -> Result<()> {
         _ => bail!(usage),
     };
     let fine_tune: &[&str] = match model.as_str() {
-        "demosaic_vis16" => &["demosaic_vis_rt_n03", "demosaic_vis_rt_n0"],
-        "demosaic_nir25" => &["demosaic_nir_rt_n03", "demosaic_nir_rt_n0"],
+        "demosaic_vis16" => &[
+            "demosaic_vis_rt_n03",
+            "demosaic_vis_rt_n0",
+            "demosaic_vis_rs_n03",
+            "demosaic_vis_rs_n0",
+            "demosaic_vis_ss_n03",
+            "demosaic_vis_ss_n0",
+        ],
+        "demosaic_nir25" => &[
+            "demosaic_nir_rt_n03",
+            "demosaic_nir_rt_n0",
+            "demosaic_nir_rs_n03",
+            "demosaic_nir_rs_n0",
+            "demosaic_nir_ss_n03",
+            "demosaic_nir_ss_n0",
+        ],
         _ => &[],
     };
     let (mut minutes, mut from_committed) = (minutes, false);
