@@ -152,6 +152,12 @@ def main() -> None:
     outs = sess.run(spec["outputs"], ex)
     with torch.no_grad():
         ref = model(*[torch.from_numpy(ex[k]) for k in spec["inputs"]])
+        if hasattr(model, "forward_reference"):
+            # A graph written for speed must equal its plain form.
+            plain = model.forward_reference(*[torch.from_numpy(ex[k]) for k in spec["inputs"]])
+            gap = float((plain - ref).abs().max())
+            print(f"{name}: max |forward - forward_reference| = {gap:.3g}")
+            assert gap < 1e-5, gap
     if isinstance(ref, torch.Tensor):
         ref = (ref,)
     diff = 0.0

@@ -343,7 +343,7 @@ class GuidedDetailDemosaic(DemosaicLight):
         return F.pixel_shuffle(base, n) + F.conv2d(u, w, self.up2.bias, padding=1, groups=b)
 
     def forward_reference(self, mosaic: torch.Tensor, ppi: torch.Tensor) -> torch.Tensor:
-        """:meth:`forward` written at full resolution (its test)."""
+        """:meth:`forward` written at full resolution; export.py checks that they agree."""
         n = self.n
         wb = self.base(mosaic)
         h = ppi - self.base(ppi)
