@@ -389,6 +389,7 @@ CONTRACT = {
     "demosaic_vis16": """| tensor | name | dtype | shape | range / unit |
 |---|---|---|---|---|
 | input | `mosaic` | float32 | [N, 1, H, W], H and W multiples of 4 | white-referenced reflectance, about 0..1.3 (dark-subtracted, divided by the white reference); no NaN (replace missing samples before) |
+| input | `ppi` | float32 | [N, 1, H, W], as `mosaic` | the mosaic's pseudo-panchromatic image, same units: Mihoubi et al. 2017's edge-sensitive estimate (eq. 23-28; `specfuse_core::demosaic::Demosaicer::ppi` with refinement), computed on the same image; the edge computes it beside the network |
 | output | `cube` | float32 | [N, 16, H, W] | reflectance, same scale as the input |
 
 Mosaic convention: pixel (0, 0) is band 0; band `row*4 + col` sits at `(y % 4, x % 4) == (row, col)`.
@@ -397,6 +398,7 @@ wavelength. N, H and W are dynamic axes.""",
     "demosaic_nir25": """| tensor | name | dtype | shape | range / unit |
 |---|---|---|---|---|
 | input | `mosaic` | float32 | [N, 1, H, W], H and W multiples of 5 | white-referenced reflectance, about 0..1.3 (dark-subtracted, divided by the white reference); no NaN (replace missing samples before) |
+| input | `ppi` | float32 | [N, 1, H, W], as `mosaic` | the mosaic's pseudo-panchromatic image, same units: Mihoubi et al. 2017's edge-sensitive estimate (eq. 23-28; `specfuse_core::demosaic::Demosaicer::ppi` with refinement), computed on the same image; the edge computes it beside the network |
 | output | `cube` | float32 | [N, 25, H, W] | reflectance, same scale as the input |
 
 Mosaic convention: pixel (0, 0) is band 0; band `row*5 + col` sits at `(y % 5, x % 5) == (row, col)`.
