@@ -248,7 +248,7 @@ def load_init(model: torch.nn.Module, path: str) -> None:
         src = torch.load(path, map_location="cpu", weights_only=False)["model"]
     own = model.state_dict()
     # Parameters that an extension adds to a seeding architecture start from their init
-    # (chosen so that the extension is the seeding model, e.g. nets.PpiDetailDemosaic).
+    # (chosen so that the extension is the seeding model, e.g. nets.GuidedDetailDemosaic).
     for k in getattr(model, "fresh", ()):
         src.setdefault(k, own[k])
     if hasattr(model, "adapt_init"):

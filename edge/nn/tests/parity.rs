@@ -59,24 +59,14 @@ fn check(model: &str, inputs: &[&'static str], outputs: &[&'static str]) {
     }
 }
 
-/// A demosaicing model's inputs: `mosaic`, and `ppi` for a guided model (its export
-/// writes that golden input too).
-fn demosaic_inputs(model: &str) -> &'static [&'static str] {
-    if models().join(model).join("golden").join("input_ppi.npy").exists() {
-        &["mosaic", "ppi"]
-    } else {
-        &["mosaic"]
-    }
-}
-
 #[test]
 fn demosaic_vis16_matches_its_golden_tensors() {
-    check("demosaic_vis16", demosaic_inputs("demosaic_vis16"), &["cube"]);
+    check("demosaic_vis16", &["mosaic", "ppi"], &["cube"]);
 }
 
 #[test]
 fn demosaic_nir25_matches_its_golden_tensors() {
-    check("demosaic_nir25", demosaic_inputs("demosaic_nir25"), &["cube"]);
+    check("demosaic_nir25", &["mosaic", "ppi"], &["cube"]);
 }
 
 #[test]
