@@ -465,7 +465,42 @@ pub struct DemosaicSet {
     pub ppi: Vec<f32>,
     /// `[count, bands, patch, patch]`, pattern order.
     pub cube: Vec<f32>,
+    /// Simulator renders the patches were cut from (empty for a set of real cubes).
     pub renders: Vec<DemosaicRender>,
+    /// Real cubes the patches were cut from ([`demosaic_set_from_cubes`]; else empty).
+    pub sources: Vec<CubeSource>,
+    /// One record per patch of a set of real cubes.
+    pub cube_patches: Vec<CubePatch>,
+}
+
+/// A real hyperspectral cube a demosaicing set was cut from.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct CubeSource {
+    /// The ENVI header's file name.
+    pub file: String,
+    pub samples: usize,
+    pub lines: usize,
+    pub bands: usize,
+    /// First and last band centre, nm.
+    pub wavelength_nm: (f64, f64),
+    /// Whether the sensor's responses reach beyond the cube's bands (spectrum held at its ends).
+    pub partial_coverage: bool,
+    /// Factor that brought the band-integrated cube's 99.9th percentile to 1.
+    pub scale: f64,
+}
+
+/// Where a patch of a real cube came from.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct CubePatch {
+    /// Index into the set's sources.
+    pub cube: usize,
+    /// Origin of the source window (any pixel).
+    pub x: usize,
+    pub y: usize,
+    /// Dihedral transform of the window before mosaicking: bit 0 mirrors x, bit 1
+    /// mirrors y, bit 2 transposes (applied in that order to the patch coordinates).
+    pub transform: u8,
+    pub gain: f64,
 }
 
 /// Noise standard deviation of a white-referenced value `x`.
@@ -605,6 +640,267 @@ pub fn demosaic_set(
         ppi,
         cube,
         renders,
+        sources: Vec::new(),
+        cube_patches: Vec::new(),
+    })
+}
+
+/// A real cube band-integrated for a sensor: `bands x height x width`, pattern order,
+/// scaled so that its 99.9th percentile is 1 and clamped at 0 (calibrated reflectance can
+/// dip below it); non-finite pixels stay non-finite, and no patch covers them.
+pub struct SensorCube {
+    pub width: usize,
+    pub height: usize,
+    pub data: Vec<f32>,
+    pub scale: f64,
+}
+
+/// Band-integrates a real cube (`bands x height x width`, `wavelengths` nm) with `bi`
+/// into a [`SensorCube`]; `None` when it holds no positive finite value.
+pub fn sensor_cube(bi: &BandIntegrator, cube: &[f32], width: usize, height: usize) -> Option<SensorCube> {
+    let mut data = vec![0f32; bi.bands * width * height];
+    bi.reference(cube, width, height, &mut data);
+    let q = quantile(&data, 0.999);
+    if !(q.is_finite() && q > 0.0) {
+        return None;
+    }
+    let scale = 1.0 / q as f64;
+    for v in data.iter_mut() {
+        if v.is_finite() {
+            *v = (*v * scale as f32).max(0.0);
+        }
+    }
+    Some(SensorCube {
+        width,
+        height,
+        data,
+        scale,
+    })
+}
+
+/// The window coordinates of patch pixel `(x, y)` (patch side `p`) under dihedral
+/// `transform` ([`CubePatch::transform`]).
+fn transformed(x: usize, y: usize, p: usize, transform: u8) -> (usize, usize) {
+    let (mut u, mut v) = (x, y);
+    if transform & 1 != 0 {
+        u = p - 1 - u;
+    }
+    if transform & 2 != 0 {
+        v = p - 1 - v;
+    }
+    if transform & 4 != 0 {
+        std::mem::swap(&mut u, &mut v);
+    }
+    (u, v)
+}
+
+/// Draws trying a patch before giving up on a cube's valid area.
+const MAX_PATCH_DRAWS: usize = 1000;
+
+/// Cuts a demosaicing set from real hyperspectral cubes instead of simulator renders:
+/// each cube is band-integrated for the sensor ([`sensor_cube`]), then every patch picks
+/// a cube with odds by its area, a window anywhere inside it with only finite values, one
+/// of the 8 dihedral transforms (real scenes have no preferred orientation; the mosaic is
+/// sampled after the transform, so the pattern phase is the sensor's), a gain
+/// ([`GAIN_RANGE`]) and the mosaic's noise as [`demosaic_set`]. `opts.retexture`,
+/// `random_spectra`, `single_spectrum`, `window` and `step_nm` are not used.
+pub fn demosaic_set_from_cubes(
+    sensor: &SensorChoice,
+    data: &Path,
+    cubes: &[PathBuf],
+    allow_partial: bool,
+    opts: &DemosaicOptions,
+    progress: &(dyn Fn(&str) + Sync),
+) -> Result<DemosaicSet> {
+    let cal = sensor.load(data)?;
+    let (pw, ph) = (cal.pattern_width, cal.pattern_height);
+    let bands = cal.pattern_len();
+    let period = (1..=pw * ph).find(|q| q % pw == 0 && q % ph == 0).unwrap_or(pw * ph);
+    let p = opts.patch / period * period;
+    if p == 0 {
+        bail!("--patch {} is smaller than the {ph}x{pw} pattern", opts.patch);
+    }
+    if opts.count == 0 {
+        bail!("--count must be at least 1");
+    }
+    if cubes.is_empty() {
+        bail!("no --from-cube given");
+    }
+    if !(opts.noise_scale >= 0.0 && opts.noise_scale.is_finite()) {
+        bail!("--noise-scale {} must be a non-negative number", opts.noise_scale);
+    }
+    let mut sources = Vec::new();
+    let mut integrated = Vec::new();
+    for path in cubes {
+        let hs = crate::mosaic_io::read_cube(path)?;
+        let bi = crate::mosaic_io::integrator(&cal, Path::new(&sensor.name()), &hs, path, allow_partial)?;
+        let strict = BandIntegrator::new(&cal, &hs.wavelengths, false).is_ok();
+        if hs.width < p || hs.height < p {
+            bail!(
+                "cube {}: {}x{} pixels, smaller than one {p}x{p} patch",
+                path.display(),
+                hs.width,
+                hs.height
+            );
+        }
+        let sc = sensor_cube(&bi, &hs.data, hs.width, hs.height).with_context(|| {
+            format!(
+                "cube {}: no positive finite value after band integration",
+                path.display()
+            )
+        })?;
+        progress(&format!(
+            "{}: {}x{}, {} bands {:.0}-{:.0} nm{}, scaled by {:.4e}",
+            path.display(),
+            hs.width,
+            hs.height,
+            hs.wavelengths.len(),
+            hs.wavelengths[0],
+            hs.wavelengths[hs.wavelengths.len() - 1],
+            if strict { "" } else { " (partial coverage)" },
+            sc.scale
+        ));
+        sources.push(CubeSource {
+            file: path
+                .file_name()
+                .map(|f| f.to_string_lossy().into_owned())
+                .unwrap_or_default(),
+            samples: hs.width,
+            lines: hs.height,
+            bands: hs.wavelengths.len(),
+            wavelength_nm: (hs.wavelengths[0], hs.wavelengths[hs.wavelengths.len() - 1]),
+            partial_coverage: !strict,
+            scale: sc.scale,
+        });
+        integrated.push(sc);
+    }
+    // Each pixel's window validity: a window is usable when all its pixels are finite in
+    // every band, checked from a summed-area table of the non-finite pixels.
+    let bad_tables: Vec<Vec<u32>> = integrated
+        .iter()
+        .map(|c| {
+            let (w, h) = (c.width, c.height);
+            let mut t = vec![0u32; (w + 1) * (h + 1)];
+            for y in 0..h {
+                for x in 0..w {
+                    let bad = (0..bands).any(|b| !c.data[b * w * h + y * w + x].is_finite()) as u32;
+                    t[(y + 1) * (w + 1) + x + 1] =
+                        bad + t[y * (w + 1) + x + 1] + t[(y + 1) * (w + 1) + x] - t[y * (w + 1) + x];
+                }
+            }
+            t
+        })
+        .collect();
+    let areas: Vec<f64> = integrated
+        .iter()
+        .map(|c| ((c.width - p + 1) * (c.height - p + 1)) as f64)
+        .collect();
+    let total: f64 = areas.iter().sum();
+    let per = opts.patches_per_render.max(1);
+    let jobs = opts.count.div_ceil(per);
+    let np = p * p;
+    let results = par_jobs(
+        jobs,
+        threads(),
+        |j| -> Result<(Vec<CubePatch>, Vec<f32>, Vec<f32>, Vec<f32>)> {
+            let n = per.min(opts.count - j * per);
+            let mut mosaic = vec![0f32; n * np];
+            let mut ppi = vec![0f32; n * np];
+            let mut cube = vec![0f32; n * bands * np];
+            let mut records = Vec::with_capacity(n);
+            let mut demosaicer = Demosaicer::default();
+            for k in 0..n {
+                let mut rng = Rng::new(&[opts.seed, 0x2EA1_C0BE, (j * per + k) as u64]);
+                let mut pick = rng.uniform() * total;
+                let mut ci = 0;
+                while ci + 1 < areas.len() && pick >= areas[ci] {
+                    pick -= areas[ci];
+                    ci += 1;
+                }
+                let c = &integrated[ci];
+                let (w, h) = (c.width, c.height);
+                let t = &bad_tables[ci];
+                let mut origin = None;
+                for _ in 0..MAX_PATCH_DRAWS {
+                    let (x0, y0) = (below(&mut rng, w - p + 1), below(&mut rng, h - p + 1));
+                    let (x1, y1) = (x0 + p, y0 + p);
+                    let bad = t[y1 * (w + 1) + x1] + t[y0 * (w + 1) + x0] - t[y0 * (w + 1) + x1] - t[y1 * (w + 1) + x0];
+                    if bad == 0 {
+                        origin = Some((x0, y0));
+                        break;
+                    }
+                }
+                let Some((x0, y0)) = origin else {
+                    bail!(
+                        "cube {}: no {p}x{p} window without non-finite values found in {MAX_PATCH_DRAWS} draws",
+                        cubes[ci].display()
+                    );
+                };
+                let transform = below(&mut rng, 8) as u8;
+                let gain = uniform(&mut rng, GAIN_RANGE);
+                let g = gain as f32;
+                let dst = &mut cube[k * bands * np..(k + 1) * bands * np];
+                for b in 0..bands {
+                    let src = &c.data[b * w * h..(b + 1) * w * h];
+                    for y in 0..p {
+                        for x in 0..p {
+                            let (u, v) = transformed(x, y, p, transform);
+                            dst[b * np + y * p + x] = g * src[(y0 + v) * w + x0 + u];
+                        }
+                    }
+                }
+                let m = &mut mosaic[k * np..(k + 1) * np];
+                for y in 0..p {
+                    for x in 0..p {
+                        let v = dst[cal.band_at(x, y) * np + y * p + x];
+                        m[y * p + x] = (v as f64 + noise_sigma(v, opts.noise_scale) * rng.normal()) as f32;
+                    }
+                }
+                demosaicer.ppi(m, p, p, pw, ph, true, &mut ppi[k * np..(k + 1) * np]);
+                records.push(CubePatch {
+                    cube: ci,
+                    x: x0,
+                    y: y0,
+                    transform,
+                    gain,
+                });
+            }
+            Ok((records, mosaic, ppi, cube))
+        },
+    );
+    let mut mosaic = Vec::with_capacity(opts.count * np);
+    let mut ppi = Vec::with_capacity(opts.count * np);
+    let mut cube = Vec::with_capacity(opts.count * bands * np);
+    let mut cube_patches = Vec::with_capacity(opts.count);
+    for r in results {
+        let (rec, m, g, c) = r?;
+        mosaic.extend_from_slice(&m);
+        ppi.extend_from_slice(&g);
+        cube.extend_from_slice(&c);
+        cube_patches.extend(rec);
+    }
+    progress(&format!("{} patches from {} cube(s)", opts.count, sources.len()));
+    Ok(DemosaicSet {
+        sensor: sensor.name(),
+        sensor_id: cal.sensor_id.clone(),
+        pattern: (ph, pw),
+        bands,
+        wavelengths_nm: cal.band_centres().iter().map(|c| c.0).collect(),
+        patch: p,
+        count: opts.count,
+        seed: opts.seed,
+        noise_scale: opts.noise_scale,
+        retexture: 0.0,
+        random_spectra: 0.0,
+        single_spectrum: 0.0,
+        window: 0,
+        step_nm: 0,
+        mosaic,
+        ppi,
+        cube,
+        renders: Vec::new(),
+        sources,
+        cube_patches,
     })
 }
 
@@ -646,7 +942,11 @@ pub fn write_demosaic(set: &DemosaicSet, out: &Path) -> Result<Vec<String>> {
         "seed": set.seed,
         "ppi": "edge-sensitive pseudo-panchromatic image of each (noisy) mosaic patch, computed on the patch alone (Mihoubi et al. 2017 eq. 23-28; specfuse_core::demosaic::Demosaicer::ppi with refinement), the demosaicing CNNs' guide input",
         "mosaic_convention": "band row*m+col at (y % n, x % m) == (row, col) from the patch origin; cube bands in that (pattern) order",
-        "truth": "band-integrated white-referenced reflectance x shading (v_b = integral(R S_b) / integral(S_b)) of the NIR camera's centre window, times the patch's gain",
+        "truth": if set.sources.is_empty() {
+            "band-integrated white-referenced reflectance x shading (v_b = integral(R S_b) / integral(S_b)) of the NIR camera's centre window, times the patch's gain"
+        } else {
+            "band-integrated real cube (v_b = integral(R S_b) / integral(S_b)), scaled so that the cube's 99.9th percentile is 1 (`sources[].scale`), clamped at 0, the window under the patch's dihedral transform, times the patch's gain"
+        },
         "noise": {
             "model": "mosaic only: x + sigma * N(0,1), sigma = scale * sqrt(a * max(x, 0) + b^2)",
             "a": NOISE_SHOT_A,
@@ -661,6 +961,21 @@ pub fn write_demosaic(set: &DemosaicSet, out: &Path) -> Result<Vec<String>> {
         "step_nm": set.step_nm,
         "scenes": set.renders,
     });
+    let mut meta = meta;
+    if !set.sources.is_empty() {
+        meta["sources"] = json!(set.sources);
+        meta["patches"] = json!(set.cube_patches);
+        for k in [
+            "scenes",
+            "window",
+            "step_nm",
+            "retexture",
+            "random_spectra",
+            "single_spectrum",
+        ] {
+            meta.as_object_mut().expect("object").remove(k);
+        }
+    }
     lines.push(write_json(&out.join("meta.json"), &meta)?);
     Ok(lines)
 }
@@ -1212,6 +1527,89 @@ mod tests {
     }
 
     fn quiet(_: &str) {}
+
+    #[test]
+    fn patches_of_a_real_cube_follow_their_records_and_avoid_invalid_pixels() {
+        // A flat spectrum times a spatial pattern: every band integrates to the pattern.
+        let (w, h) = (40usize, 36usize);
+        let wl: Vec<f64> = (0..121).map(|k| 400.0 + 5.0 * k as f64).collect();
+        let f = |x: usize, y: usize| 1.0 + ((x * 7 + y * 3) % 11) as f32;
+        let nan = (25usize, 20usize);
+        let mut values = vec![0f32; wl.len() * w * h];
+        for b in 0..wl.len() {
+            for y in 0..h {
+                for x in 0..w {
+                    values[b * w * h + y * w + x] = if (x, y) == nan && b == 60 {
+                        f32::NAN
+                    } else {
+                        250.0 * f(x, y)
+                    };
+                }
+            }
+        }
+        let dir = std::env::temp_dir().join(format!("specfuse-realcube-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let hdr = dir.join("pattern.hdr");
+        let header = specfuse_proto::files::EnviHeader {
+            samples: w,
+            lines: h,
+            bands: wl.len(),
+            wavelength: wl,
+            fwhm: vec![],
+            description: "test".into(),
+            band_names: vec![],
+        };
+        specfuse_proto::files::write_envi(&hdr, &header, &values).unwrap();
+        let mut opts = DemosaicOptions::new(40, 8, 3);
+        opts.noise_scale = 0.0;
+        let set = demosaic_set_from_cubes(&SensorChoice::Vis, &data(), &[hdr.clone()], false, &opts, &quiet).unwrap();
+        std::fs::remove_dir_all(&dir).ok();
+        let (p, b, np) = (set.patch, set.bands, 64);
+        assert_eq!((p, b, set.cube_patches.len()), (8, 16, 40));
+        let scale = set.sources[0].scale as f32;
+        assert!(
+            (scale * 250.0 * 11.0 - 1.0).abs() < 0.01,
+            "99.9th percentile to 1: {scale}"
+        );
+        let cal = SensorChoice::Vis.load(&data()).unwrap();
+        let mut transforms = std::collections::BTreeSet::new();
+        for (k, r) in set.cube_patches.iter().enumerate() {
+            transforms.insert(r.transform);
+            let covers = |(u, v): (usize, usize)| (r.x..r.x + p).contains(&u) && (r.y..r.y + p).contains(&v);
+            assert!(!covers(nan), "patch {k} covers the NaN pixel: {r:?}");
+            for y in 0..p {
+                for x in 0..p {
+                    let (u, v) = transformed(x, y, p, r.transform);
+                    let want = r.gain as f32 * scale * 250.0 * f(r.x + u, r.y + v);
+                    for band in 0..b {
+                        let got = set.cube[k * b * np + band * np + y * p + x];
+                        assert!(
+                            (got - want).abs() < 1e-4 * want,
+                            "patch {k} band {band} ({x},{y}): {got} vs {want}"
+                        );
+                    }
+                    let m = set.mosaic[k * np + y * p + x];
+                    assert_eq!(
+                        m,
+                        set.cube[k * b * np + cal.band_at(x, y) * np + y * p + x],
+                        "noise-free mosaic"
+                    );
+                }
+            }
+        }
+        assert!(transforms.len() >= 6, "dihedral transforms drawn: {transforms:?}");
+        // A cube smaller than a patch is refused by name.
+        let mut big = DemosaicOptions::new(4, 64, 3);
+        big.noise_scale = 0.0;
+        std::fs::create_dir_all(&dir).unwrap();
+        specfuse_proto::files::write_envi(&hdr, &header, &values).unwrap();
+        let e = demosaic_set_from_cubes(&SensorChoice::Vis, &data(), &[hdr.clone()], false, &big, &quiet).unwrap_err();
+        std::fs::remove_dir_all(&dir).ok();
+        assert!(
+            format!("{e:#}").contains("pattern.hdr") && format!("{e:#}").contains("smaller than one 64x64 patch"),
+            "{e:#}"
+        );
+    }
 
     #[test]
     fn downsampling_and_normalisation_hand_computed() {

@@ -143,6 +143,14 @@ enum Cmd {
         /// pixel-scale shading (spectrally uniform texture; 0: none).
         #[arg(long, default_value_t = 0.0)]
         single_spectrum: f64,
+        /// Demosaic: cut the patches from this real hyperspectral ENVI cube (with
+        /// `wavelength`) instead of simulator renders; repeatable (odds by area).
+        #[arg(long)]
+        from_cube: Vec<PathBuf>,
+        /// Demosaic with --from-cube: accept cubes that do not cover the sensor's
+        /// responses (spectrum held at its ends).
+        #[arg(long)]
+        allow_partial_coverage: bool,
         /// Stereo: crop size HxW at the output scale, e.g. 256x320.
         #[arg(long, value_parser = parse_size)]
         size: Option<(usize, usize)>,
@@ -334,6 +342,8 @@ fn main() -> Result<()> {
             retexture,
             random_spectra,
             single_spectrum,
+            from_cube,
+            allow_partial_coverage,
             size,
             scale,
             tone_curves,
@@ -371,7 +381,27 @@ fn main() -> Result<()> {
                     }
                     opts.random_spectra = random_spectra;
                     opts.single_spectrum = single_spectrum;
-                    let set = dataset::demosaic_set(&dataset::SensorChoice::parse(&sensor), &data, &opts, &progress)?;
+                    let choice = dataset::SensorChoice::parse(&sensor);
+                    let set = if from_cube.is_empty() {
+                        if allow_partial_coverage {
+                            anyhow::bail!("--allow-partial-coverage applies to --from-cube cubes");
+                        }
+                        dataset::demosaic_set(&choice, &data, &opts, &progress)?
+                    } else {
+                        if retexture > 0.0 {
+                            anyhow::bail!(
+                                "--retexture changes simulator renders; --from-cube cuts real cubes as they are"
+                            );
+                        }
+                        dataset::demosaic_set_from_cubes(
+                            &choice,
+                            &data,
+                            &from_cube,
+                            allow_partial_coverage,
+                            &opts,
+                            &progress,
+                        )?
+                    };
                     if set.patch != patch {
                         eprintln!(
                             "hil-sim dataset: --patch {patch} rounded down to {} (multiple of the {}x{} pattern)",

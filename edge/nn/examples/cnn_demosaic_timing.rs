@@ -25,6 +25,11 @@ fn main() {
         let mut d = CnnDemosaicer::load(&rt, name, &dir.join(name).join("model.onnx"), n).unwrap();
         d.warm_up(w, h).unwrap();
         let src: Vec<f32> = (0..w * h).map(|i| ((i * 7919) % 1000) as f32 / 1000.0).collect();
+        // The guide's share of a call: the edge-sensitive PPI on one core.
+        let mut ppi = vec![0f32; w * h];
+        let t = Instant::now();
+        specfuse_core::demosaic::Demosaicer::default().ppi(&src, w, h, n, n, true, &mut ppi);
+        println!("{name}: edge-sensitive PPI {:.0} ms", t.elapsed().as_secs_f64() * 1e3);
         jobs.push((name, d, src, Cube::new(w, h, n * n), w, h));
     }
     for _ in 0..4 {
