@@ -694,6 +694,9 @@ fn transformed(x: usize, y: usize, p: usize, transform: u8) -> (usize, usize) {
     (u, v)
 }
 
+/// One job's patch records and their mosaics, PPIs, truth cubes.
+type CubePatches = (Vec<CubePatch>, Vec<f32>, Vec<f32>, Vec<f32>);
+
 /// Draws trying a patch before giving up on a cube's valid area.
 const MAX_PATCH_DRAWS: usize = 1000;
 
@@ -799,75 +802,71 @@ pub fn demosaic_set_from_cubes(
     let per = opts.patches_per_render.max(1);
     let jobs = opts.count.div_ceil(per);
     let np = p * p;
-    let results = par_jobs(
-        jobs,
-        threads(),
-        |j| -> Result<(Vec<CubePatch>, Vec<f32>, Vec<f32>, Vec<f32>)> {
-            let n = per.min(opts.count - j * per);
-            let mut mosaic = vec![0f32; n * np];
-            let mut ppi = vec![0f32; n * np];
-            let mut cube = vec![0f32; n * bands * np];
-            let mut records = Vec::with_capacity(n);
-            let mut demosaicer = Demosaicer::default();
-            for k in 0..n {
-                let mut rng = Rng::new(&[opts.seed, 0x2EA1_C0BE, (j * per + k) as u64]);
-                let mut pick = rng.uniform() * total;
-                let mut ci = 0;
-                while ci + 1 < areas.len() && pick >= areas[ci] {
-                    pick -= areas[ci];
-                    ci += 1;
+    let results = par_jobs(jobs, threads(), |j| -> Result<CubePatches> {
+        let n = per.min(opts.count - j * per);
+        let mut mosaic = vec![0f32; n * np];
+        let mut ppi = vec![0f32; n * np];
+        let mut cube = vec![0f32; n * bands * np];
+        let mut records = Vec::with_capacity(n);
+        let mut demosaicer = Demosaicer::default();
+        for k in 0..n {
+            let mut rng = Rng::new(&[opts.seed, 0x2EA1_C0BE, (j * per + k) as u64]);
+            let mut pick = rng.uniform() * total;
+            let mut ci = 0;
+            while ci + 1 < areas.len() && pick >= areas[ci] {
+                pick -= areas[ci];
+                ci += 1;
+            }
+            let c = &integrated[ci];
+            let (w, h) = (c.width, c.height);
+            let t = &bad_tables[ci];
+            let mut origin = None;
+            for _ in 0..MAX_PATCH_DRAWS {
+                let (x0, y0) = (below(&mut rng, w - p + 1), below(&mut rng, h - p + 1));
+                let (x1, y1) = (x0 + p, y0 + p);
+                let bad = t[y1 * (w + 1) + x1] + t[y0 * (w + 1) + x0] - t[y0 * (w + 1) + x1] - t[y1 * (w + 1) + x0];
+                if bad == 0 {
+                    origin = Some((x0, y0));
+                    break;
                 }
-                let c = &integrated[ci];
-                let (w, h) = (c.width, c.height);
-                let t = &bad_tables[ci];
-                let mut origin = None;
-                for _ in 0..MAX_PATCH_DRAWS {
-                    let (x0, y0) = (below(&mut rng, w - p + 1), below(&mut rng, h - p + 1));
-                    let (x1, y1) = (x0 + p, y0 + p);
-                    let bad = t[y1 * (w + 1) + x1] + t[y0 * (w + 1) + x0] - t[y0 * (w + 1) + x1] - t[y1 * (w + 1) + x0];
-                    if bad == 0 {
-                        origin = Some((x0, y0));
-                        break;
-                    }
-                }
-                let Some((x0, y0)) = origin else {
-                    bail!(
-                        "cube {}: no {p}x{p} window without non-finite values found in {MAX_PATCH_DRAWS} draws",
-                        cubes[ci].display()
-                    );
-                };
-                let transform = below(&mut rng, 8) as u8;
-                let gain = uniform(&mut rng, GAIN_RANGE);
-                let g = gain as f32;
-                let dst = &mut cube[k * bands * np..(k + 1) * bands * np];
-                for b in 0..bands {
-                    let src = &c.data[b * w * h..(b + 1) * w * h];
-                    for y in 0..p {
-                        for x in 0..p {
-                            let (u, v) = transformed(x, y, p, transform);
-                            dst[b * np + y * p + x] = g * src[(y0 + v) * w + x0 + u];
-                        }
-                    }
-                }
-                let m = &mut mosaic[k * np..(k + 1) * np];
+            }
+            let Some((x0, y0)) = origin else {
+                bail!(
+                    "cube {}: no {p}x{p} window without non-finite values found in {MAX_PATCH_DRAWS} draws",
+                    cubes[ci].display()
+                );
+            };
+            let transform = below(&mut rng, 8) as u8;
+            let gain = uniform(&mut rng, GAIN_RANGE);
+            let g = gain as f32;
+            let dst = &mut cube[k * bands * np..(k + 1) * bands * np];
+            for b in 0..bands {
+                let src = &c.data[b * w * h..(b + 1) * w * h];
                 for y in 0..p {
                     for x in 0..p {
-                        let v = dst[cal.band_at(x, y) * np + y * p + x];
-                        m[y * p + x] = (v as f64 + noise_sigma(v, opts.noise_scale) * rng.normal()) as f32;
+                        let (u, v) = transformed(x, y, p, transform);
+                        dst[b * np + y * p + x] = g * src[(y0 + v) * w + x0 + u];
                     }
                 }
-                demosaicer.ppi(m, p, p, pw, ph, true, &mut ppi[k * np..(k + 1) * np]);
-                records.push(CubePatch {
-                    cube: ci,
-                    x: x0,
-                    y: y0,
-                    transform,
-                    gain,
-                });
             }
-            Ok((records, mosaic, ppi, cube))
-        },
-    );
+            let m = &mut mosaic[k * np..(k + 1) * np];
+            for y in 0..p {
+                for x in 0..p {
+                    let v = dst[cal.band_at(x, y) * np + y * p + x];
+                    m[y * p + x] = (v as f64 + noise_sigma(v, opts.noise_scale) * rng.normal()) as f32;
+                }
+            }
+            demosaicer.ppi(m, p, p, pw, ph, true, &mut ppi[k * np..(k + 1) * np]);
+            records.push(CubePatch {
+                cube: ci,
+                x: x0,
+                y: y0,
+                transform,
+                gain,
+            });
+        }
+        Ok((records, mosaic, ppi, cube))
+    });
     let mut mosaic = Vec::with_capacity(opts.count * np);
     let mut ppi = Vec::with_capacity(opts.count * np);
     let mut cube = Vec::with_capacity(opts.count * bands * np);
@@ -1562,7 +1561,15 @@ mod tests {
         specfuse_proto::files::write_envi(&hdr, &header, &values).unwrap();
         let mut opts = DemosaicOptions::new(40, 8, 3);
         opts.noise_scale = 0.0;
-        let set = demosaic_set_from_cubes(&SensorChoice::Vis, &data(), &[hdr.clone()], false, &opts, &quiet).unwrap();
+        let set = demosaic_set_from_cubes(
+            &SensorChoice::Vis,
+            &data(),
+            std::slice::from_ref(&hdr),
+            false,
+            &opts,
+            &quiet,
+        )
+        .unwrap();
         std::fs::remove_dir_all(&dir).ok();
         let (p, b, np) = (set.patch, set.bands, 64);
         assert_eq!((p, b, set.cube_patches.len()), (8, 16, 40));
@@ -1603,7 +1610,15 @@ mod tests {
         big.noise_scale = 0.0;
         std::fs::create_dir_all(&dir).unwrap();
         specfuse_proto::files::write_envi(&hdr, &header, &values).unwrap();
-        let e = demosaic_set_from_cubes(&SensorChoice::Vis, &data(), &[hdr.clone()], false, &big, &quiet).unwrap_err();
+        let e = demosaic_set_from_cubes(
+            &SensorChoice::Vis,
+            &data(),
+            std::slice::from_ref(&hdr),
+            false,
+            &big,
+            &quiet,
+        )
+        .unwrap_err();
         std::fs::remove_dir_all(&dir).ok();
         assert!(
             format!("{e:#}").contains("pattern.hdr") && format!("{e:#}").contains("smaller than one 64x64 patch"),
