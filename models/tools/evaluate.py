@@ -561,6 +561,8 @@ def dataset_command(meta: dict, out: str) -> str | None:
             + (f" --retexture {meta['retexture']:g}" if meta.get("retexture", 0) else "")
             + (f" --random-spectra {meta['random_spectra']:g}" if meta.get("random_spectra", 0) else "")
             + (f" --single-spectrum {meta['single_spectrum']:g}" if meta.get("single_spectrum", 0) else "")
+            + "".join(f" --from-cube R/{src['file']}" for src in meta.get("sources", []))
+            + (" --allow-partial-coverage" if any(src.get("partial_coverage") for src in meta.get("sources", [])) else "")
             + f" --out D/{out}"
         )
     c = (
@@ -613,6 +615,13 @@ def data_text(name: str, tr: dict | None) -> str:
                 "so that the network cannot lean on the simulator's few reflectance spectra; in the "
                 "`--single-spectrum` sets that share of the renders is one such spectrum under a strong pixel-scale "
                 "shading (spectrally uniform texture)."
+            )
+        if any((d.get("meta") or {}).get("sources") for d in (tr or {}).get("data", [])):
+            s += (
+                " The `--from-cube` sets are cut from real hyperspectral cubes instead of renders "
+                "(hil_sim::dataset::demosaic_set_from_cubes: band-integrated for the sensor, the 99.9th percentile "
+                "scaled to 1, windows of finite pixels under one of the 8 dihedral transforms, the renders' gain and "
+                "noise): real spatial and spectral statistics, which the simulator's scenes lack."
             )
     else:
         crop = ((tr or {}).get("data_info") or {}).get("crop", "128x256")

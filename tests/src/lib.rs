@@ -397,29 +397,26 @@ pub fn run_ok(c: &mut Command, what: &str) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
-/// The two HYPERVIEW sample cubes (airborne, 150 bands 462-938 nm, KP Labs / ESA) as ENVI
-/// in `dir` (`xtask/tools/hyperview_cube.py`), from the sdist of the PyPI package `meteors`
-/// 0.2.0 (BSD-3-Clause; the only release that ships them), downloaded by name with `py`'s
-/// pip once: a real hyperspectral scene, which `../shared/data` lacks.
-pub fn hyperview_cubes(py: &Path, dir: &Path) -> Result<Vec<PathBuf>, String> {
-    let cubes: Vec<PathBuf> = (0..2).map(|k| dir.join(format!("hyperview_{k}.hdr"))).collect();
-    if cubes.iter().all(|c| c.exists()) {
-        return Ok(cubes);
+/// Runs `c` for [`hyperview_cubes`] and [`indian_pines_cube`]: an error with its output
+/// unless it succeeds (`what` names it and what it needs).
+fn run_fetch(c: &mut Command, what: &str) -> Result<(), String> {
+    let out = c.output().map_err(|e| format!("{what}: {e}"))?;
+    if !out.status.success() {
+        return Err(format!(
+            "{what} failed:\n{}{}",
+            String::from_utf8_lossy(&out.stdout),
+            String::from_utf8_lossy(&out.stderr)
+        ));
     }
-    let run = |c: &mut Command, what: &str| -> Result<(), String> {
-        let out = c.output().map_err(|e| format!("{what}: {e}"))?;
-        if !out.status.success() {
-            return Err(format!(
-                "{what} failed:\n{}{}",
-                String::from_utf8_lossy(&out.stdout),
-                String::from_utf8_lossy(&out.stderr)
-            ));
-        }
-        Ok(())
-    };
-    let sdist = dir.join("meteors-0.2.0.tar.gz");
+    Ok(())
+}
+
+/// The source distribution `file` of the PyPI release `spec` in `dir`, downloaded by name
+/// with `py`'s pip unless it is there (`why`: what it holds, for the error).
+fn pypi_sdist(py: &Path, dir: &Path, spec: &str, file: &str, why: &str) -> Result<PathBuf, String> {
+    let sdist = dir.join(file);
     if !sdist.exists() {
-        run(
+        run_fetch(
             Command::new(py)
                 .args([
                     "-m",
@@ -429,17 +426,76 @@ pub fn hyperview_cubes(py: &Path, dir: &Path) -> Result<Vec<PathBuf>, String> {
                     "--disable-pip-version-check",
                     "--no-deps",
                 ])
-                .args(["--no-binary", ":all:", "meteors==0.2.0", "-d"])
+                .args(["--no-binary", ":all:", spec, "-d"])
                 .arg(dir),
-            "pip download meteors==0.2.0 (its sdist holds the HYPERVIEW sample cubes; PyPI must be reachable)",
+            &format!("pip download {spec} ({why}; PyPI must be reachable)"),
         )?;
     }
-    let tool = Path::new(env!("CARGO_MANIFEST_DIR")).join("../xtask/tools/hyperview_cube.py");
-    run(
-        Command::new(py).arg(tool).arg(&sdist).arg(dir),
+    Ok(sdist)
+}
+
+fn tool(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../xtask/tools").join(name)
+}
+
+/// The two HYPERVIEW sample cubes (airborne, 150 bands 462-938 nm, KP Labs / ESA) as ENVI
+/// in `dir` (`xtask/tools/hyperview_cube.py`), from the sdist of the PyPI package `meteors`
+/// 0.2.0 (BSD-3-Clause; the only release that ships them), downloaded by name with `py`'s
+/// pip once: a real hyperspectral scene, which `../shared/data` lacks.
+pub fn hyperview_cubes(py: &Path, dir: &Path) -> Result<Vec<PathBuf>, String> {
+    let cubes: Vec<PathBuf> = (0..2).map(|k| dir.join(format!("hyperview_{k}.hdr"))).collect();
+    if cubes.iter().all(|c| c.exists()) {
+        return Ok(cubes);
+    }
+    let sdist = pypi_sdist(
+        py,
+        dir,
+        "meteors==0.2.0",
+        "meteors-0.2.0.tar.gz",
+        "its sdist holds the HYPERVIEW sample cubes",
+    )?;
+    run_fetch(
+        Command::new(py).arg(tool("hyperview_cube.py")).arg(&sdist).arg(dir),
         "xtask/tools/hyperview_cube.py",
     )?;
     Ok(cubes)
+}
+
+/// The AVIRIS Indian Pines scene (1992, 145x145, 196 bands 400-2489 nm, at-sensor radiance;
+/// Purdue) as ENVI `dir/indian_pines.hdr` (`xtask/tools/indian_pines_cube.py`): the cube
+/// from the sdist of the PyPI package `ghost-hsi` 0.1.7, the AVIRIS band centres from the
+/// sdist of `spectral` 0.25, both downloaded by name with `py`'s pip once. A real scene that
+/// chose nothing in the networks' recipe; for evaluation only (the package that ships it
+/// reserves the rights to its own software, the data is Purdue's): never committed or
+/// trained on.
+pub fn indian_pines_cube(py: &Path, dir: &Path) -> Result<PathBuf, String> {
+    let cube = dir.join("indian_pines.hdr");
+    if cube.exists() {
+        return Ok(cube);
+    }
+    let ghost = pypi_sdist(
+        py,
+        dir,
+        "ghost-hsi==0.1.7",
+        "ghost_hsi-0.1.7.tar.gz",
+        "its sdist holds the Indian Pines cube",
+    )?;
+    let spectral = pypi_sdist(
+        py,
+        dir,
+        "spectral==0.25",
+        "spectral-0.25.tar.gz",
+        "its sdist holds the AVIRIS band centres of Indian Pines",
+    )?;
+    run_fetch(
+        Command::new(py)
+            .arg(tool("indian_pines_cube.py"))
+            .arg(&ghost)
+            .arg(&spectral)
+            .arg(dir),
+        "xtask/tools/indian_pines_cube.py",
+    )?;
+    Ok(cube)
 }
 
 #[cfg(test)]

@@ -301,8 +301,9 @@ fn bench_venv() -> Result<PathBuf> {
 
 /// The networks against the classic methods, side by side in one run: demosaicing on
 /// held-out simulated scenes (the built-in scenes at their own seeds, which the training
-/// sets never draw) and on two real airborne scenes (HYPERVIEW,
-/// [`specfuse_e2e::hyperview_cubes`]),
+/// sets never draw), on two real airborne scenes (HYPERVIEW,
+/// [`specfuse_e2e::hyperview_cubes`]) and on a held-out one (AVIRIS Indian Pines,
+/// [`specfuse_e2e::indian_pines_cube`]),
 /// disparity on held-out simulated cross-spectral pairs (seed 77) and on
 /// the Middlebury pairs with tone curves, with OpenCV SGBM as the reference; then the
 /// pipeline with each disparity method.
@@ -353,6 +354,10 @@ fn bench_nn() -> Result<()> {
     for cube in specfuse_e2e::hyperview_cubes(&py, &w.join("real")).map_err(anyhow::Error::msg)? {
         eval_demosaic(&cube, &["--allow-partial-coverage"], &cube.display().to_string())?;
     }
+    // The held-out real scene: AVIRIS Indian Pines (400-2489 nm, at-sensor radiance), which
+    // chose nothing in the networks' recipe and is never trained on.
+    let cube = specfuse_e2e::indian_pines_cube(&py, &w.join("real")).map_err(anyhow::Error::msg)?;
+    eval_demosaic(&cube, &[], &cube.display().to_string())?;
     let heldout = w.join("stereo_heldout_min");
     stereo_set(&sim, &heldout, "24", "256x320", "2", "77", "held-out stereo pairs")?;
     let middlebury = root().join("../shared/data/stereo/middlebury");
@@ -665,6 +670,17 @@ const DATASETS: &[(&str, &str)] = &[
         "demosaic_nir_ss_n0",
         "--kind demosaic --sensor nir --count 1500 --patch 65 --seed 47 --noise-scale 0 --retexture 1 --random-spectra 0.6 --single-spectrum 0.5",
     ),
+    // Cut from the real HYPERVIEW cubes (`specfuse_e2e::hyperview_cubes`, fetched into
+    // `.cache/bench/real` first): real spatial and spectral statistics. Indian Pines stays
+    // out of training (evaluation only).
+    (
+        "demosaic_nir_hv_n0",
+        "--kind demosaic --sensor nir --count 1500 --patch 65 --seed 51 --noise-scale 0 --from-cube .cache/bench/real/hyperview_0.hdr --from-cube .cache/bench/real/hyperview_1.hdr --allow-partial-coverage",
+    ),
+    (
+        "demosaic_nir_hv_n03",
+        "--kind demosaic --sensor nir --count 1500 --patch 65 --seed 52 --noise-scale 0.3 --from-cube .cache/bench/real/hyperview_0.hdr --from-cube .cache/bench/real/hyperview_1.hdr --allow-partial-coverage",
+    ),
     (
         "stereo_s2",
         "--kind stereo --count 400 --size 256x320 --scale 2 --seed 1 --tone-curves",
@@ -731,6 +747,8 @@ fn train(args: &[String]) -> Result<()> {
             "demosaic_nir_rs_n0",
             "demosaic_nir_ss_n03",
             "demosaic_nir_ss_n0",
+            "demosaic_nir_hv_n03",
+            "demosaic_nir_hv_n0",
         ],
         _ => &[],
     };
@@ -751,6 +769,10 @@ fn train(args: &[String]) -> Result<()> {
         let dir = dsdir.join(set);
         if !dir.join("meta.json").exists() {
             let (_, a) = DATASETS.iter().find(|(n, _)| n == set).expect("dataset arguments");
+            if a.contains("--from-cube .cache/bench/real/") {
+                specfuse_e2e::hyperview_cubes(&setup()?, &root().join(".cache/bench/real"))
+                    .map_err(anyhow::Error::msg)?;
+            }
             let a: Vec<&str> = a.split_whitespace().collect();
             let mut c = cargo();
             c.args(["run", "--release", "-p", "hil-sim", "--", "dataset"])
