@@ -268,6 +268,11 @@ pub struct DemosaicOptions {
     /// In re-textured renders, the chance of one endmember under a stronger shading
     /// ([`retexture`]). 0 (the default): always 2-5.
     pub single_spectrum: f64,
+    /// The chance of a render to be seen under an illumination that the white reference
+    /// does not remove ([`uncorrected_illumination`]): the whole cube times one random
+    /// spectrum with the atmosphere's absorption bands, as in a cube of at-sensor radiance.
+    /// 0 (the default): every render white-referenced.
+    pub uncorrected_illumination: f64,
 }
 
 impl DemosaicOptions {
@@ -283,8 +288,48 @@ impl DemosaicOptions {
             retexture: 0.0,
             random_spectra: 0.0,
             single_spectrum: 0.0,
+            uncorrected_illumination: 0.0,
         }
     }
+}
+
+/// Absorption bands of the atmosphere that an uncorrected illumination may carry:
+/// (centre nm, Gaussian sigma nm, largest depth). O2-B, H2O, O2-A, H2O, H2O.
+const ABSORPTION_BANDS: [(f64, f64, f64); 5] = [
+    (687.0, 3.0, 0.5),
+    (725.0, 10.0, 0.3),
+    (762.0, 4.0, 0.7),
+    (820.0, 12.0, 0.4),
+    (940.0, 20.0, 0.6),
+];
+
+/// One illumination spectrum at `wavelengths` (nm) that a white reference did not remove:
+/// a smooth random modulation ([`reshape_spectrum`] of a flat spectrum: slopes, bumps, at
+/// even odds an edge) times, each with chance 0.7, the atmosphere's absorption bands
+/// ([`ABSORPTION_BANDS`], Gaussian dips of a random depth up to their largest), then
+/// normalised to a mean of 1 (the patches' gain sets the level). Real cubes in at-sensor
+/// radiance (airborne scenes, cameras without a white reference) carry the sun's spectrum
+/// and these dips; the simulator's white-referenced renders never do, and a network that
+/// learnt only those leans on their spectral shapes. Deterministic in `rng`.
+pub fn uncorrected_illumination(wavelengths: &[f64], rng: &mut Rng) -> Vec<f32> {
+    let mut e = vec![1f32; wavelengths.len()];
+    reshape_spectrum(&mut e, f32::MAX, rng);
+    for (centre, sigma, depth) in ABSORPTION_BANDS {
+        if rng.uniform() < 0.7 {
+            let d = depth * rng.uniform();
+            for (v, &nm) in e.iter_mut().zip(wavelengths) {
+                let z = (nm - centre) / sigma;
+                *v *= (1.0 - d * (-0.5 * z * z).exp()) as f32;
+            }
+        }
+    }
+    let mean = e.iter().map(|&v| v as f64).sum::<f64>() / e.len().max(1) as f64;
+    if mean > 0.0 {
+        for v in e.iter_mut() {
+            *v = (*v as f64 / mean) as f32;
+        }
+    }
+    e
 }
 
 /// Re-textures a reference cube (BSQ, `bands x h x w`) in place: `2..=5` endmember spectra
@@ -435,6 +480,9 @@ pub struct DemosaicRender {
     pub draw: SceneDraw,
     /// Whether its reference cube was re-textured ([`retexture`]).
     pub retextured: bool,
+    /// Whether its cube carries an illumination the white reference did not remove
+    /// ([`uncorrected_illumination`]).
+    pub uncorrected_illumination: bool,
     pub patches: Vec<PatchRecord>,
 }
 
@@ -455,6 +503,7 @@ pub struct DemosaicSet {
     pub retexture: f64,
     pub random_spectra: f64,
     pub single_spectrum: f64,
+    pub uncorrected_illumination: f64,
     pub window: usize,
     pub step_nm: usize,
     /// `[count, 1, patch, patch]`.
@@ -562,6 +611,15 @@ pub fn demosaic_set(
             };
             retexture(&mut rc.data, rc.wavelengths.len(), w, h, ro, &mut tex_rng);
         }
+        // Its own stream too.
+        let mut ill_rng = Rng::new(&[opts.seed, 0x111_0E5E, j as u64]);
+        let uncorrected = opts.uncorrected_illumination > 0.0 && ill_rng.uniform() < opts.uncorrected_illumination;
+        if uncorrected {
+            let e = uncorrected_illumination(&rc.wavelengths, &mut ill_rng);
+            for (band, &g) in rc.data.chunks_mut(w * h).zip(&e) {
+                band.iter_mut().for_each(|v| *v *= g);
+            }
+        }
         let mut full = vec![0f32; bands * w * h];
         bi.reference(&rc.data, w, h, &mut full);
         let n = per.min(opts.count - j * per);
@@ -603,6 +661,7 @@ pub fn demosaic_set(
             DemosaicRender {
                 draw,
                 retextured,
+                uncorrected_illumination: uncorrected,
                 patches,
             },
             mosaic,
@@ -634,6 +693,7 @@ pub fn demosaic_set(
         retexture: opts.retexture,
         random_spectra: opts.random_spectra,
         single_spectrum: opts.single_spectrum,
+        uncorrected_illumination: opts.uncorrected_illumination,
         window,
         step_nm: step,
         mosaic,
@@ -892,6 +952,7 @@ pub fn demosaic_set_from_cubes(
         retexture: 0.0,
         random_spectra: 0.0,
         single_spectrum: 0.0,
+        uncorrected_illumination: 0.0,
         window: 0,
         step_nm: 0,
         mosaic,
@@ -955,6 +1016,8 @@ pub fn write_demosaic(set: &DemosaicSet, out: &Path) -> Result<Vec<String>> {
         "retexture": set.retexture,
         "random_spectra": set.random_spectra,
         "single_spectrum": set.single_spectrum,
+        "uncorrected_illumination": set.uncorrected_illumination,
+        "absorption_bands_nm_sigma_depth": ABSORPTION_BANDS,
         "gain_range": [GAIN_RANGE.0, GAIN_RANGE.1],
         "window": set.window,
         "step_nm": set.step_nm,
@@ -971,6 +1034,8 @@ pub fn write_demosaic(set: &DemosaicSet, out: &Path) -> Result<Vec<String>> {
             "retexture",
             "random_spectra",
             "single_spectrum",
+            "uncorrected_illumination",
+            "absorption_bands_nm_sigma_depth",
         ] {
             meta.as_object_mut().expect("object").remove(k);
         }
@@ -1823,6 +1888,69 @@ mod tests {
         let other = demosaic_set(&SensorChoice::Vis, &data, &opts, &quiet).unwrap();
         assert_eq!((other.patch, other.bands), (16, 16));
         assert_ne!(other.renders[0].draw, set.renders[0].draw);
+        std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn an_uncorrected_illumination_scales_each_band_of_a_render_alike() {
+        // The spectrum: positive, mean 1, and a full-depth O2-A dip is deepest at 762 nm.
+        let wl: Vec<f64> = (0..121).map(|i| 400.0 + 5.0 * i as f64).collect();
+        for seed in 0..20 {
+            let e = uncorrected_illumination(&wl, &mut Rng::new(&[seed, 9]));
+            let mean = e.iter().map(|&v| v as f64).sum::<f64>() / e.len() as f64;
+            assert!(
+                (mean - 1.0).abs() < 1e-5 && e.iter().all(|&v| v > 0.0),
+                "seed {seed}: mean {mean}"
+            );
+            assert!(e.iter().all(|v| v.is_finite()));
+        }
+        // Same seed with and without: the same draws, patches and gains; the cube of a
+        // render under it is the white-referenced one times one factor per band, the same
+        // at every pixel (within the band integration's rounding).
+        let data = data();
+        let mut opts = DemosaicOptions::new(6, 15, 11);
+        opts.window = 64;
+        opts.patches_per_render = 3;
+        opts.noise_scale = 0.0;
+        let plain = demosaic_set(&SensorChoice::Nir, &data, &opts, &quiet).unwrap();
+        opts.uncorrected_illumination = 1.0;
+        let lit = demosaic_set(&SensorChoice::Nir, &data, &opts, &quiet).unwrap();
+        let np = plain.patch * plain.patch;
+        let mut spread = 0f64;
+        let mut factors = Vec::new();
+        for (r, (a, b)) in plain.renders.iter().zip(&lit.renders).enumerate() {
+            assert_eq!((&a.draw, &a.patches), (&b.draw, &b.patches));
+            assert!(!a.uncorrected_illumination && b.uncorrected_illumination);
+            for band in 0..25 {
+                let mut ratios = Vec::new();
+                for k in r * 3..r * 3 + 3 {
+                    let off = k * 25 * np + band * np;
+                    for (&x, &y) in plain.cube[off..][..np].iter().zip(&lit.cube[off..][..np]) {
+                        if x > 0.02 {
+                            ratios.push(y as f64 / x as f64);
+                        }
+                    }
+                }
+                let (lo, hi) = ratios.iter().fold((f64::MAX, 0f64), |(l, h), &q| (l.min(q), h.max(q)));
+                spread = spread.max(hi / lo - 1.0);
+                factors.push((lo + hi) / 2.0);
+            }
+        }
+        assert!(
+            spread < 0.02,
+            "a band's factor varies by {spread} over a render's pixels"
+        );
+        let (lo, hi) = factors.iter().fold((f64::MAX, 0f64), |(l, h), &q| (l.min(q), h.max(q)));
+        assert!(
+            hi / lo > 1.2,
+            "the illumination changes the spectrum's shape ({lo}..{hi})"
+        );
+        // The meta records it per render.
+        let dir = std::env::temp_dir().join(format!("hil-sim-dataset-ui-{}", std::process::id()));
+        write_demosaic(&lit, &dir).unwrap();
+        let meta: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("meta.json")).unwrap()).unwrap();
+        assert_eq!(meta["uncorrected_illumination"], json!(1.0));
+        assert_eq!(meta["scenes"][0]["uncorrected_illumination"], json!(true));
         std::fs::remove_dir_all(&dir).ok();
     }
 

@@ -143,6 +143,11 @@ enum Cmd {
         /// pixel-scale shading (spectrally uniform texture; 0: none).
         #[arg(long, default_value_t = 0.0)]
         single_spectrum: f64,
+        /// Demosaic: the chance of a render to carry an illumination that the white
+        /// reference did not remove: a random spectrum with the atmosphere's absorption
+        /// bands, as in at-sensor radiance (0: none).
+        #[arg(long, default_value_t = 0.0)]
+        uncorrected_illumination: f64,
         /// Demosaic: cut the patches from this real hyperspectral ENVI cube (with
         /// `wavelength`) instead of simulator renders; repeatable (odds by area).
         #[arg(long)]
@@ -342,6 +347,7 @@ fn main() -> Result<()> {
             retexture,
             random_spectra,
             single_spectrum,
+            uncorrected_illumination,
             from_cube,
             allow_partial_coverage,
             size,
@@ -381,6 +387,12 @@ fn main() -> Result<()> {
                     }
                     opts.random_spectra = random_spectra;
                     opts.single_spectrum = single_spectrum;
+                    if !(0.0..=1.0).contains(&uncorrected_illumination) {
+                        anyhow::bail!(
+                            "--uncorrected-illumination {uncorrected_illumination} must be a chance between 0 and 1"
+                        );
+                    }
+                    opts.uncorrected_illumination = uncorrected_illumination;
                     let choice = dataset::SensorChoice::parse(&sensor);
                     let set = if from_cube.is_empty() {
                         if allow_partial_coverage {
@@ -388,9 +400,9 @@ fn main() -> Result<()> {
                         }
                         dataset::demosaic_set(&choice, &data, &opts, &progress)?
                     } else {
-                        if retexture > 0.0 {
+                        if retexture > 0.0 || uncorrected_illumination > 0.0 {
                             anyhow::bail!(
-                                "--retexture changes simulator renders; --from-cube cuts real cubes as they are"
+                                "--retexture and --uncorrected-illumination change simulator renders; --from-cube cuts real cubes as they are"
                             );
                         }
                         dataset::demosaic_set_from_cubes(

@@ -561,6 +561,7 @@ def dataset_command(meta: dict, out: str) -> str | None:
             + (f" --retexture {meta['retexture']:g}" if meta.get("retexture", 0) else "")
             + (f" --random-spectra {meta['random_spectra']:g}" if meta.get("random_spectra", 0) else "")
             + (f" --single-spectrum {meta['single_spectrum']:g}" if meta.get("single_spectrum", 0) else "")
+            + (f" --uncorrected-illumination {meta['uncorrected_illumination']:g}" if meta.get("uncorrected_illumination", 0) else "")
             + "".join(f" --from-cube R/{src['file']}" for src in meta.get("sources", []))
             + (" --allow-partial-coverage" if any(src.get("partial_coverage") for src in meta.get("sources", [])) else "")
             + f" --out D/{out}"

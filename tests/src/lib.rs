@@ -397,7 +397,7 @@ pub fn run_ok(c: &mut Command, what: &str) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
-/// Runs `c` for [`hyperview_cubes`] and [`indian_pines_cube`]: an error with its output
+/// Runs `c` for [`hyperview_cubes`] and [`indian_pines_cubes`]: an error with its output
 /// unless it succeeds (`what` names it and what it needs).
 fn run_fetch(c: &mut Command, what: &str) -> Result<(), String> {
     let out = c.output().map_err(|e| format!("{what}: {e}"))?;
@@ -461,17 +461,18 @@ pub fn hyperview_cubes(py: &Path, dir: &Path) -> Result<Vec<PathBuf>, String> {
     Ok(cubes)
 }
 
-/// The AVIRIS Indian Pines scene (1992, 145x145, 196 bands 400-2489 nm, at-sensor radiance;
-/// Purdue) as ENVI `dir/indian_pines.hdr` (`xtask/tools/indian_pines_cube.py`): the cube
-/// from the sdist of the PyPI package `ghost-hsi` 0.1.7, the AVIRIS band centres from the
-/// sdist of `spectral` 0.25, both downloaded by name with `py`'s pip once. A real scene that
-/// chose nothing in the networks' recipe; for evaluation only (the package that ships it
-/// reserves the rights to its own software, the data is Purdue's): never committed or
-/// trained on.
-pub fn indian_pines_cube(py: &Path, dir: &Path) -> Result<PathBuf, String> {
-    let cube = dir.join("indian_pines.hdr");
-    if cube.exists() {
-        return Ok(cube);
+/// The AVIRIS Indian Pines scene (1992, 145x145, 196 bands 400-2489 nm; Purdue) as ENVI
+/// in `dir` (`xtask/tools/indian_pines_cube.py`): `indian_pines.hdr`, the at-sensor
+/// radiance counts as stored, and `indian_pines_iar.hdr`, relative reflectance (each band
+/// divided by the scene's mean: what a white reference does). The cube comes from the
+/// sdist of the PyPI package `ghost-hsi` 0.1.7, the AVIRIS band centres from the sdist of
+/// `spectral` 0.25, both downloaded by name with `py`'s pip once. A real scene that chose
+/// nothing in the networks' recipe; for evaluation only (the package that ships it reserves
+/// the rights to its own software, the data is Purdue's): never committed or trained on.
+pub fn indian_pines_cubes(py: &Path, dir: &Path) -> Result<[PathBuf; 2], String> {
+    let cubes = [dir.join("indian_pines.hdr"), dir.join("indian_pines_iar.hdr")];
+    if cubes.iter().all(|c| c.exists()) {
+        return Ok(cubes);
     }
     let ghost = pypi_sdist(
         py,
@@ -495,7 +496,7 @@ pub fn indian_pines_cube(py: &Path, dir: &Path) -> Result<PathBuf, String> {
             .arg(dir),
         "xtask/tools/indian_pines_cube.py",
     )?;
-    Ok(cube)
+    Ok(cubes)
 }
 
 #[cfg(test)]

@@ -303,7 +303,7 @@ fn bench_venv() -> Result<PathBuf> {
 /// held-out simulated scenes (the built-in scenes at their own seeds, which the training
 /// sets never draw), on two real airborne scenes (HYPERVIEW,
 /// [`specfuse_e2e::hyperview_cubes`]) and on a held-out one (AVIRIS Indian Pines,
-/// [`specfuse_e2e::indian_pines_cube`]),
+/// [`specfuse_e2e::indian_pines_cubes`]),
 /// disparity on held-out simulated cross-spectral pairs (seed 77) and on
 /// the Middlebury pairs with tone curves, with OpenCV SGBM as the reference; then the
 /// pipeline with each disparity method.
@@ -354,10 +354,12 @@ fn bench_nn() -> Result<()> {
     for cube in specfuse_e2e::hyperview_cubes(&py, &w.join("real")).map_err(anyhow::Error::msg)? {
         eval_demosaic(&cube, &["--allow-partial-coverage"], &cube.display().to_string())?;
     }
-    // The held-out real scene: AVIRIS Indian Pines (400-2489 nm, at-sensor radiance), which
-    // chose nothing in the networks' recipe and is never trained on.
-    let cube = specfuse_e2e::indian_pines_cube(&py, &w.join("real")).map_err(anyhow::Error::msg)?;
-    eval_demosaic(&cube, &[], &cube.display().to_string())?;
+    // The held-out real scene: AVIRIS Indian Pines (400-2489 nm), which chose nothing in
+    // the networks' recipe and is never trained on: at-sensor radiance as stored, and as
+    // relative reflectance (the networks' input is white-referenced).
+    for cube in specfuse_e2e::indian_pines_cubes(&py, &w.join("real")).map_err(anyhow::Error::msg)? {
+        eval_demosaic(&cube, &[], &cube.display().to_string())?;
+    }
     let heldout = w.join("stereo_heldout_min");
     stereo_set(&sim, &heldout, "24", "256x320", "2", "77", "held-out stereo pairs")?;
     let middlebury = root().join("../shared/data/stereo/middlebury");
@@ -670,9 +672,35 @@ const DATASETS: &[(&str, &str)] = &[
         "demosaic_nir_ss_n0",
         "--kind demosaic --sensor nir --count 1500 --patch 65 --seed 47 --noise-scale 0 --retexture 1 --random-spectra 0.6 --single-spectrum 0.5",
     ),
+    // Renders under an illumination the white reference did not remove (a random
+    // spectrum with the atmosphere's absorption bands, as in at-sensor radiance).
+    (
+        "demosaic_vis_il_n0",
+        "--kind demosaic --sensor vis --count 1500 --patch 64 --seed 55 --noise-scale 0 --retexture 1 --random-spectra 0.6 --uncorrected-illumination 0.8",
+    ),
+    (
+        "demosaic_vis_il_n03",
+        "--kind demosaic --sensor vis --count 1500 --patch 64 --seed 56 --noise-scale 0.3 --retexture 1 --random-spectra 0.6 --uncorrected-illumination 0.8",
+    ),
+    (
+        "demosaic_nir_il_n0",
+        "--kind demosaic --sensor nir --count 1500 --patch 65 --seed 53 --noise-scale 0 --retexture 1 --random-spectra 0.6 --uncorrected-illumination 0.8",
+    ),
+    (
+        "demosaic_nir_il_n03",
+        "--kind demosaic --sensor nir --count 1500 --patch 65 --seed 54 --noise-scale 0.3 --retexture 1 --random-spectra 0.6 --uncorrected-illumination 0.8",
+    ),
     // Cut from the real HYPERVIEW cubes (`specfuse_e2e::hyperview_cubes`, fetched into
     // `.cache/bench/real` first): real spatial and spectral statistics. Indian Pines stays
     // out of training (evaluation only).
+    (
+        "demosaic_vis_hv_n0",
+        "--kind demosaic --sensor vis --count 1500 --patch 64 --seed 57 --noise-scale 0 --from-cube .cache/bench/real/hyperview_0.hdr --from-cube .cache/bench/real/hyperview_1.hdr --allow-partial-coverage",
+    ),
+    (
+        "demosaic_vis_hv_n03",
+        "--kind demosaic --sensor vis --count 1500 --patch 64 --seed 58 --noise-scale 0.3 --from-cube .cache/bench/real/hyperview_0.hdr --from-cube .cache/bench/real/hyperview_1.hdr --allow-partial-coverage",
+    ),
     (
         "demosaic_nir_hv_n0",
         "--kind demosaic --sensor nir --count 1500 --patch 65 --seed 51 --noise-scale 0 --from-cube .cache/bench/real/hyperview_0.hdr --from-cube .cache/bench/real/hyperview_1.hdr --allow-partial-coverage",
@@ -697,7 +725,9 @@ const DATASETS: &[(&str, &str)] = &[
 
 /// Second stage of the demosaicing CNNs: fine-tuning on their sets plus the re-textured
 /// ones (`hil-sim dataset --retexture`, with re-shaped spectra and spectrally uniform
-/// renders), from the first stage's weights, for these minutes at this learning rate.
+/// renders), patches of the real HYPERVIEW cubes (`--from-cube`) and renders under an
+/// uncorrected illumination (`--uncorrected-illumination`), from the first stage's
+/// weights, for these minutes at this learning rate.
 const FINE_TUNE: (f64, &str) = (12.0, "3e-4");
 
 /// `cargo xtask train <model> [--minutes M] [--from-committed]`: the training venv, the
@@ -739,6 +769,10 @@ fn train(args: &[String]) -> Result<()> {
             "demosaic_vis_rs_n0",
             "demosaic_vis_ss_n03",
             "demosaic_vis_ss_n0",
+            "demosaic_vis_hv_n03",
+            "demosaic_vis_hv_n0",
+            "demosaic_vis_il_n03",
+            "demosaic_vis_il_n0",
         ],
         "demosaic_nir25" => &[
             "demosaic_nir_rt_n03",
@@ -749,6 +783,8 @@ fn train(args: &[String]) -> Result<()> {
             "demosaic_nir_ss_n0",
             "demosaic_nir_hv_n03",
             "demosaic_nir_hv_n0",
+            "demosaic_nir_il_n03",
+            "demosaic_nir_il_n0",
         ],
         _ => &[],
     };

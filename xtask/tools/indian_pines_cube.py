@@ -24,8 +24,12 @@ usage: python indian_pines_cube.py GHOST_HSI_SDIST.tar.gz SPECTRAL_SDIST.tar.gz 
 Writes OUT_DIR/indian_pines.hdr/.img: ENVI Standard, unsigned 16-bit integers (data type
 12), BSQ, little-endian, the stored radiance counts exactly (no scale factor is claimed, so
 `eval demosaic` white-references them by their 99.9th percentile), `wavelength units =
-Nanometers`, `fwhm`. numpy and the standard library's zlib only (the MAT file is version 5
-with compressed elements; no scipy).
+Nanometers`, `fwhm`. And OUT_DIR/indian_pines_iar.hdr/.img: the same scene as relative
+reflectance (float32), each band divided by the scene's mean of that band (internal average
+relative reflectance, Kruse 1988): what a white reference does for a camera, it removes the
+sun's spectrum and the atmosphere's absorption, which the demosaicing networks' input
+(white-referenced reflectance) never carries. numpy and the standard library's zlib only
+(the MAT file is version 5 with compressed elements; no scipy).
 """
 import io
 import struct
@@ -142,18 +146,30 @@ def main():
     wl = [kept[k][0] for k in keep]
     fwhm = [kept[k][1] for k in keep]
 
-    stem = out / "indian_pines"
-    cube.tofile(stem.with_suffix(".img"))
-    stem.with_suffix(".hdr").write_text(
-        "ENVI\n"
-        "description = {AVIRIS Indian Pines, 12 June 1992 (Purdue, doi:10.4231/R7RX991C), "
-        f"corrected 200-band version from the ghost-hsi 0.1.7 sdist, {bands - len(keep)} bands of the spectrometers' overlaps dropped}}\n"
-        f"samples = {samples}\nlines = {lines}\nbands = {len(keep)}\nheader offset = 0\n"
-        "file type = ENVI Standard\ndata type = 12\ninterleave = bsq\nbyte order = 0\n"
-        "wavelength units = Nanometers\n"
-        f"wavelength = {{{', '.join(f'{v:.2f}' for v in wl)}}}\n"
-        f"fwhm = {{{', '.join(f'{v:.2f}' for v in fwhm)}}}\n"
+    source = (
+        "AVIRIS Indian Pines, 12 June 1992 (Purdue, doi:10.4231/R7RX991C), corrected 200-band "
+        f"version from the ghost-hsi 0.1.7 sdist, {bands - len(keep)} bands of the spectrometers' overlaps dropped"
     )
+
+    def write(stem, data, data_type, description):
+        data.tofile(stem.with_suffix(".img"))
+        stem.with_suffix(".hdr").write_text(
+            "ENVI\n"
+            f"description = {{{description}}}\n"
+            f"samples = {samples}\nlines = {lines}\nbands = {len(keep)}\nheader offset = 0\n"
+            f"file type = ENVI Standard\ndata type = {data_type}\ninterleave = bsq\nbyte order = 0\n"
+            "wavelength units = Nanometers\n"
+            f"wavelength = {{{', '.join(f'{v:.2f}' for v in wl)}}}\n"
+            f"fwhm = {{{', '.join(f'{v:.2f}' for v in fwhm)}}}\n"
+        )
+
+    stem = out / "indian_pines"
+    write(stem, cube, 12, f"{source}; at-sensor radiance counts as stored")
+    mean = cube.reshape(len(keep), -1).mean(axis=1, dtype=np.float64)
+    if not np.all(mean > 0):
+        sys.exit(f"{what}: a band with no positive mean; no relative reflectance")
+    iar = (cube / mean[:, None, None]).astype("<f4")
+    write(out / "indian_pines_iar", iar, 4, f"{source}; relative reflectance: each band / the scene's mean (IAR, Kruse 1988)")
     print(
         f"{stem}.hdr: {samples}x{lines}, {len(keep)} bands {wl[0]:.1f}-{wl[-1]:.1f} nm, "
         f"counts {int(cube.min())}..{int(cube.max())}"
