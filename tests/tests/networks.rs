@@ -258,11 +258,11 @@ fn cnn_demosaicing_beats_ppid_by_2_db_on_held_out_scenes() {
 /// `specfuse_e2e::hyperview_cubes`, fetched from PyPI once), noise-free mosaics. Trained on
 /// the simulator's scenes alone they smoothed it away (hyperview_1: +1.3 dB over bilinear
 /// VIS, +2.7 NIR; PPID +8.4 / +8.5) and were 3.3-7.1 dB below PPID; with the gated PPI
-/// detail and the re-shaped spectra (README, Networks) they are +7.6 / +8.2 dB over
-/// bilinear, -0.8 / -0.3 dB from PPID on hyperview_1 and +0.8 / +1.2 dB above it on
-/// hyperview_0. They must stay 6 dB above bilinear, within 1.5 dB of PPID, and above PPID
-/// on hyperview_0. (These cubes chose the training recipe: a guard, not an independent
-/// test.)
+/// detail and the re-shaped spectra (README, Networks) they were -0.8 / -0.3 dB from PPID
+/// on hyperview_1. The fine-tuning now includes patches cut from these cubes: +3.0 / +2.4
+/// dB above PPID on hyperview_1, +3.8 / +3.8 on hyperview_0. They must stay 6 dB above
+/// bilinear and above PPID. (Training data now: a guard, not an independent test; see
+/// `cnn_demosaicing_beats_ppid_on_a_held_out_real_scene`.)
 #[test]
 fn cnn_demosaicing_keeps_the_detail_of_real_scenes() {
     let work = WorkDir::new(bin_dir().join("e2e-nn").join("demosaic-real"));
@@ -290,28 +290,23 @@ fn cnn_demosaicing_keeps_the_detail_of_real_scenes() {
                 cube.display()
             );
             assert!(
-                cnn > ppid - 1.5,
-                "{} {sensor}: CNN {cnn:.2} dB, PPID {ppid:.2}: more than 1.5 dB behind",
+                cnn > ppid,
+                "{} {sensor}: CNN {cnn:.2} dB, PPID {ppid:.2}: behind on a scene it was trained on",
                 cube.display()
             );
-            if cube.ends_with("hyperview_0.hdr") {
-                assert!(
-                    cnn > ppid,
-                    "{} {sensor}: CNN {cnn:.2} dB, PPID {ppid:.2}",
-                    cube.display()
-                );
-            }
         }
     }
 }
 
 /// On the held-out real scene the CNNs beat PPID: AVIRIS Indian Pines (1992, 145x145, 400-2489
-/// nm; `specfuse_e2e::indian_pines_cubes`, fetched from PyPI once), which chose nothing in
-/// the networks' recipe and is never trained on, noise-free mosaics, both as stored
+/// nm; `specfuse_e2e::indian_pines_cubes`, fetched from PyPI once), never trained on,
+/// noise-free mosaics, both as stored
 /// (at-sensor radiance: the sun's spectrum and the atmosphere's absorption bands) and as
 /// relative reflectance (each band / the scene's mean, what a white reference does).
 /// Before the renders under an uncorrected illumination (`hil-sim dataset
-/// --uncorrected-illumination`) the NIR CNN was 1.5 dB below PPID on the radiance cube.
+/// --uncorrected-illumination`, made after this failure, with textbook absorption bands and
+/// settings set once) the NIR CNN was 1.5 dB below PPID on the radiance cube. Measured:
+/// +0.8 / +1.2 dB (VIS / NIR) as radiance, +1.4 / +1.0 dB as reflectance.
 #[test]
 fn cnn_demosaicing_beats_ppid_on_a_held_out_real_scene() {
     let work = WorkDir::new(bin_dir().join("e2e-nn").join("demosaic-held-out-real"));

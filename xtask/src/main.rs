@@ -354,8 +354,8 @@ fn bench_nn() -> Result<()> {
     for cube in specfuse_e2e::hyperview_cubes(&py, &w.join("real")).map_err(anyhow::Error::msg)? {
         eval_demosaic(&cube, &["--allow-partial-coverage"], &cube.display().to_string())?;
     }
-    // The held-out real scene: AVIRIS Indian Pines (400-2489 nm), which chose nothing in
-    // the networks' recipe and is never trained on: at-sensor radiance as stored, and as
+    // The held-out real scene: AVIRIS Indian Pines (400-2489 nm), never trained on:
+    // at-sensor radiance as stored, and as
     // relative reflectance (the networks' input is white-referenced).
     for cube in specfuse_e2e::indian_pines_cubes(&py, &w.join("real")).map_err(anyhow::Error::msg)? {
         eval_demosaic(&cube, &[], &cube.display().to_string())?;
