@@ -557,6 +557,25 @@ pub fn noise_sigma(x: f32, scale: f64) -> f64 {
     scale * (NOISE_SHOT_A * (x.max(0.0) as f64) + NOISE_READ_B * NOISE_READ_B).sqrt()
 }
 
+/// The patch side of a demosaicing set: `opts.patch` rounded down to whole periods of the
+/// sensor's pattern (the least common multiple of its sides), after checking the options
+/// both kinds of set share (count, noise scale).
+fn patch_side(cal: &SensorCalibration, opts: &DemosaicOptions) -> Result<usize> {
+    let (pw, ph) = (cal.pattern_width, cal.pattern_height);
+    let period = (1..=pw * ph).find(|q| q % pw == 0 && q % ph == 0).unwrap_or(pw * ph);
+    let p = opts.patch / period * period;
+    if p == 0 {
+        bail!("--patch {} is smaller than the {ph}x{pw} pattern", opts.patch);
+    }
+    if opts.count == 0 {
+        bail!("--count must be at least 1");
+    }
+    if !(opts.noise_scale >= 0.0 && opts.noise_scale.is_finite()) {
+        bail!("--noise-scale {} must be a non-negative number", opts.noise_scale);
+    }
+    Ok(p)
+}
+
 /// One render's record and its patches: mosaics, their PPIs, truth cubes.
 type RenderPatches = (DemosaicRender, Vec<f32>, Vec<f32>, Vec<f32>);
 
@@ -571,21 +590,10 @@ pub fn demosaic_set(
     let cal = sensor.load(data)?;
     let (pw, ph) = (cal.pattern_width, cal.pattern_height);
     let bands = cal.pattern_len();
-    // The least common multiple of the pattern's sides (the side itself when square).
-    let period = (1..=pw * ph).find(|q| q % pw == 0 && q % ph == 0).unwrap_or(pw * ph);
-    let p = opts.patch / period * period;
-    if p == 0 {
-        bail!("--patch {} is smaller than the {ph}x{pw} pattern", opts.patch);
-    }
-    if opts.count == 0 {
-        bail!("--count must be at least 1");
-    }
+    let p = patch_side(&cal, opts)?;
     let window = opts.window;
     if p > window {
         bail!("--patch {p} is larger than the rendered window ({window} pixels)");
-    }
-    if !(opts.noise_scale >= 0.0 && opts.noise_scale.is_finite()) {
-        bail!("--noise-scale {} must be a non-negative number", opts.noise_scale);
     }
     let step = opts.step_nm.max(1);
     let wavelengths: Vec<f64> = (0..GRID_LEN).step_by(step).map(grid_nm).collect();
@@ -778,19 +786,9 @@ pub fn demosaic_set_from_cubes(
     let cal = sensor.load(data)?;
     let (pw, ph) = (cal.pattern_width, cal.pattern_height);
     let bands = cal.pattern_len();
-    let period = (1..=pw * ph).find(|q| q % pw == 0 && q % ph == 0).unwrap_or(pw * ph);
-    let p = opts.patch / period * period;
-    if p == 0 {
-        bail!("--patch {} is smaller than the {ph}x{pw} pattern", opts.patch);
-    }
-    if opts.count == 0 {
-        bail!("--count must be at least 1");
-    }
+    let p = patch_side(&cal, opts)?;
     if cubes.is_empty() {
         bail!("no --from-cube given");
-    }
-    if !(opts.noise_scale >= 0.0 && opts.noise_scale.is_finite()) {
-        bail!("--noise-scale {} must be a non-negative number", opts.noise_scale);
     }
     let mut sources = Vec::new();
     let mut integrated = Vec::new();
