@@ -121,7 +121,7 @@ def sam_deg(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(cos)).mean())
 
 
-def eval_demosaic(name: str, onnx_path: str, dirs: list[str]) -> dict:
+def eval_demosaic(name: str, onnx_path: str, dirs: list[str], val_every: int = 1) -> dict:
     n = nets.MODELS[name]["n"]
     sess = ort_session(onnx_path)
     inputs = [i.name for i in sess.get_inputs()]
@@ -130,7 +130,8 @@ def eval_demosaic(name: str, onnx_path: str, dirs: list[str]) -> dict:
     with_ppid = all(p is not None for p in ds.ppi)
     methods = {"cnn": [], "bilinear": [], "wb": []} | ({"ppid": []} if with_ppid else {})
     t0 = time.time()
-    for k, i in ds.val:
+    val = ds.val[:: max(1, val_every)]
+    for k, i in val:
         mos = np.nan_to_num(np.asarray(ds.mosaic[k][i, 0], np.float32))
         feeds = {"mosaic": mos[None, None]}
         truth = np.asarray(ds.cube[k][i], np.float32)
@@ -151,8 +152,9 @@ def eval_demosaic(name: str, onnx_path: str, dirs: list[str]) -> dict:
             "sam_deg": round(float(v[:, 2].mean()), 4),
         }
     return {
-        "split": "validation: last 10 % of each folder",
-        "samples": len(ds.val),
+        "split": "validation: last 10 % of each folder"
+        + (f", every {val_every}th patch of it" if val_every > 1 else ""),
+        "samples": len(val),
         "patch": list(ds.mosaic[0].shape[-2:]),
         "metrics": res,
         "notes": "PSNR peak 1.0 per image over all bands, averaged; SSIM Gaussian 11x11 sigma 1.5 per band on the "
@@ -679,7 +681,7 @@ def metrics_text(name: str, m: dict) -> str:
         for k in (k for k in ("cnn", "ppid", "wb", "bilinear") if k in m["metrics"]):
             v = m["metrics"][k]
             rows.append(f"| {label[k]} | {v['psnr_db']:.2f} | {v['ssim']:.4f} | {v['sam_deg']:.3f} |")
-        return f"{m['samples']} held-out patches of {m['patch'][0]}x{m['patch'][1]}.\n\n" + "\n".join(rows) + "\n\n" + m["notes"]
+        return f"{m['samples']} held-out patches of {m['patch'][0]}x{m['patch'][1]} ({m['split']}).\n\n" + "\n".join(rows) + "\n\n" + m["notes"]
     rows = ["| set | init | pairs | EPE net / init (px) | bad-1 net / init (%) | bad-2 net / init (%) | bad-3 net / init (%) |",
             "|---|---|---|---|---|---|---|"]
     for g, per in m["metrics"].items():
@@ -817,6 +819,7 @@ def main() -> None:
     ap.add_argument("--synth", type=int, default=24, help="synthetic stereo pairs")
     ap.add_argument("--mb", type=int, default=8, help="Middlebury-like synthetic pairs")
     ap.add_argument("--middlebury", default=None, help="Middlebury folder (default shared/data/stereo/middlebury)")
+    ap.add_argument("--val-every", type=int, default=1, help="demosaic: score every Nth validation patch (time)")
     ap.add_argument("--no-card", action="store_true")
     ap.add_argument("--card-only", action="store_true", help="rewrite card.md from the existing metrics.json")
     a = ap.parse_args()
@@ -828,7 +831,7 @@ def main() -> None:
         write_card(a.model, out, json.load(open(os.path.join(out, "metrics.json"))))
         return
     if a.model.startswith("demosaic"):
-        m = eval_demosaic(a.model, onnx_path, a.data)
+        m = eval_demosaic(a.model, onnx_path, a.data, a.val_every)
     else:
         m = eval_stereo(a.model, onnx_path, a.data, a.synth, a.mb)
         mb = a.middlebury or os.path.join(here, "..", "..", "..", "shared", "data", "stereo", "middlebury")
