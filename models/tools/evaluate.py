@@ -619,12 +619,20 @@ def data_text(name: str, tr: dict | None) -> str:
                 "`--single-spectrum` sets that share of the renders is one such spectrum under a strong pixel-scale "
                 "shading (spectrally uniform texture)."
             )
+        if any((d.get("meta") or {}).get("uncorrected_illumination") for d in (tr or {}).get("data", [])):
+            s += (
+                " In the `--uncorrected-illumination` sets that share of the renders is seen under an illumination "
+                "the white reference did not remove (hil_sim::dataset::uncorrected_illumination: a random smooth "
+                "spectrum with the atmosphere's O2 and H2O absorption bands, as in at-sensor radiance), so that the "
+                "network does not rely on white-referenced spectral shapes."
+            )
         if any((d.get("meta") or {}).get("sources") for d in (tr or {}).get("data", [])):
             s += (
                 " The `--from-cube` sets are cut from real hyperspectral cubes instead of renders "
                 "(hil_sim::dataset::demosaic_set_from_cubes: band-integrated for the sensor, the 99.9th percentile "
                 "scaled to 1, windows of finite pixels under one of the 8 dihedral transforms, the renders' gain and "
-                "noise): real spatial and spectral statistics, which the simulator's scenes lack."
+                "noise; R is the folder `specfuse_e2e::hyperview_cubes` writes them to, `.cache/bench/real`): real "
+                "spatial and spectral statistics, which the simulator's scenes lack."
             )
     else:
         crop = ((tr or {}).get("data_info") or {}).get("crop", "128x256")
@@ -708,9 +716,11 @@ def metrics_text(name: str, m: dict) -> str:
 
 LIMITS = {
     "demosaic": """- **Not the paper's weights**: trained here from scratch, briefly, on a 2-core CPU.
-- Trained and validated only on simulator data (hil-sim's spectral scenes and sensor
-  model); **not validated on real camera data**. Real mosaics have crosstalk, vignetting,
-  dead pixels and noise statistics the simulator may not match.
+- Trained on simulator data (hil-sim's spectral scenes and sensor model) and, in the
+  fine-tuning, patches of two real airborne cubes (HYPERVIEW) through the same sensor
+  model; scored on one held-out real airborne scene (AVIRIS Indian Pines, "Against PPID");
+  **not validated on real camera data**. Real mosaics have crosstalk, vignetting, dead
+  pixels and noise statistics the simulator may not match.
 - Input must be finite: saturated or dead samples (NaN from radiometry) must be filled
   before (e.g. by the `wb` method), or the output around them is undefined.
 - The network also denoises (its target is the noise-free cube); at other noise levels or
