@@ -580,6 +580,12 @@ def dataset_command(meta: dict, out: str) -> str | None:
 
 
 def data_text(name: str, tr: dict | None) -> str:
+    metas = [d.get("meta") or {} for d in (tr or {}).get("data", [])]
+
+    def uses(key: str) -> bool:
+        """Whether any training set's meta.json sets `key` (a dataset option)."""
+        return any(m.get(key) for m in metas)
+
     cmds = []
     for d in (tr or {}).get("data", []):
         c = dataset_command(d.get("meta", {}), os.path.basename(os.path.normpath(d["dir"])))
@@ -604,14 +610,14 @@ def data_text(name: str, tr: dict | None) -> str:
             "pattern phase). Loss: Charbonnier (L1-like, eps 1e-3) on the cube. Validation: the last 10 % of the "
             "folder."
         )
-        if any((d.get("meta") or {}).get("retexture") for d in (tr or {}).get("data", [])):
+        if uses("retexture"):
             s += (
                 " The `--retexture` sets replace each render's scene by sharp-edged mixtures of its own spectra "
                 "with detail down to the pixel scale (hil_sim::dataset::retexture): the built-in scenes are smooth "
                 "at the sensor's pixel scale, and a network trained on them alone smoothed away the detail of real "
                 "airborne scenes (README, Networks)."
             )
-        if any((d.get("meta") or {}).get("random_spectra") for d in (tr or {}).get("data", [])):
+        if uses("random_spectra"):
             s += (
                 " In the `--random-spectra` sets each endmember is, with that chance, re-shaped by a random smooth "
                 "modulation and, at even odds, an edge like vegetation's red edge (hil_sim::dataset::reshape_spectrum), "
@@ -619,14 +625,14 @@ def data_text(name: str, tr: dict | None) -> str:
                 "`--single-spectrum` sets that share of the renders is one such spectrum under a strong pixel-scale "
                 "shading (spectrally uniform texture)."
             )
-        if any((d.get("meta") or {}).get("uncorrected_illumination") for d in (tr or {}).get("data", [])):
+        if uses("uncorrected_illumination"):
             s += (
                 " In the `--uncorrected-illumination` sets that share of the renders is seen under an illumination "
                 "the white reference did not remove (hil_sim::dataset::uncorrected_illumination: a random smooth "
                 "spectrum with the atmosphere's O2 and H2O absorption bands, as in at-sensor radiance), so that the "
                 "network does not rely on white-referenced spectral shapes."
             )
-        if any((d.get("meta") or {}).get("sources") for d in (tr or {}).get("data", [])):
+        if uses("sources"):
             s += (
                 " The `--from-cube` sets are cut from real hyperspectral cubes instead of renders "
                 "(hil_sim::dataset::demosaic_set_from_cubes: band-integrated for the sensor, the 99.9th percentile "
