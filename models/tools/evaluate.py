@@ -121,6 +121,19 @@ def sam_deg(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(cos)).mean())
 
 
+def cnn_cube(sess, feeds: dict, n: int) -> np.ndarray:
+    """The cube of a demosaicing model [bands, H, W]: its ``cube`` output, or for the parts
+    contract (``residual``, ``detail_gate``) the cube made from them as the edge does."""
+    names = [o.name for o in sess.get_outputs()]
+    if names == ["cube"]:
+        return sess.run(["cube"], feeds)[0][0]
+    res, gate = sess.run(["residual", "detail_gate"], feeds)
+    t = {k: torch.from_numpy(v) for k, v in feeds.items()}
+    with torch.no_grad():
+        cube = nets.cube_from_parts(t["mosaic"], t["ppi"], torch.from_numpy(res), torch.from_numpy(gate), n)
+    return cube[0].numpy()
+
+
 def eval_demosaic(name: str, onnx_path: str, dirs: list[str], val_every: int = 1) -> dict:
     n = nets.MODELS[name]["n"]
     sess = ort_session(onnx_path)
@@ -140,7 +153,7 @@ def eval_demosaic(name: str, onnx_path: str, dirs: list[str], val_every: int = 1
             ppi = np.asarray(ds.ppi[k][i, 0], np.float32)
             feeds["ppi"] = ppi[None, None]
             outs["ppid"] = ppi[None] + weighted_bilinear(mos - ppi, n)
-        outs["cnn"] = sess.run(["cube"], {nm: v for nm, v in feeds.items() if nm in inputs})[0][0]
+        outs["cnn"] = cnn_cube(sess, {nm: v for nm, v in feeds.items() if nm in inputs}, n)
         for m, o in outs.items():
             methods[m].append((psnr(o, truth), ssim(o, truth), sam_deg(o, truth)))
     res = {}

@@ -5,8 +5,12 @@
 Writes OUT/model.onnx (TorchScript exporter, opset 17, dynamic batch/H/W, ir_version
 <= 10, checked with onnx.checker and loaded by onnxruntime) and OUT/golden/input_<name>.npy,
 output_<name>.npy (float32; a small fixed seeded input run through the exported model in
-onnxruntime, compared with torch: max abs diff < 1e-4). Without --ckpt the untrained
-(seeded) initialisation is exported, which is what the contract files need early.
+onnxruntime, compared with torch: max abs diff < 1e-4). A model with the parts contract
+(``parts`` in nets.MODELS: outputs ``residual`` and ``detail_gate``) also gets
+OUT/golden/cube.npy, nets.cube_from_parts of its outputs, which must equal the torch
+model's cube within 1e-4. --ckpt takes a train.py checkpoint or an exported .onnx (to
+re-export committed weights). Without --ckpt the untrained (seeded) initialisation is
+exported, which is what the contract files need early.
 Prints the onnxruntime time at --time-size (2 intra-op threads).
 """
 
@@ -72,8 +76,7 @@ def golden_inputs(name: str, h: int | None = None, w: int | None = None) -> dict
     return out
 
 
-def dynamic_axes(name: str) -> dict:
-    spec = nets.MODELS[name]
+def dynamic_axes(spec: dict) -> dict:
     ax = {}
     for io in spec["inputs"] + spec["outputs"]:
         ax[io] = {0: "batch", 2: f"h_{io}", 3: f"w_{io}"}
@@ -83,7 +86,11 @@ def dynamic_axes(name: str) -> dict:
 def load(name: str, ckpt: str | None) -> torch.nn.Module:
     torch.manual_seed(0)
     m = nets.make(name)
-    if ckpt:
+    if ckpt and ckpt.endswith(".onnx"):
+        import train
+
+        train.load_init(m, ckpt)
+    elif ckpt:
         sd = torch.load(ckpt, map_location="cpu", weights_only=False)
         m.load_state_dict(sd["model"] if "model" in sd else sd)
     return m.eval()
@@ -107,12 +114,12 @@ def export(name: str, model: torch.nn.Module, path: str, example: dict | None = 
     ex = example if example is not None else golden_inputs(name)
     args = tuple(torch.from_numpy(ex[k]) for k in spec["inputs"])
     torch.onnx.export(
-        model,
+        nets.parts_view(model) if spec.get("parts") else model,
         args,
         path,
         input_names=spec["inputs"],
         output_names=spec["outputs"],
-        dynamic_axes=dynamic_axes(name),
+        dynamic_axes=dynamic_axes(spec),
         opset_version=OPSET,
         dynamo=False,
         do_constant_folding=True,
@@ -150,14 +157,24 @@ def main() -> None:
     sess = ort_session(path)
     ex = golden_inputs(name)
     outs = sess.run(spec["outputs"], ex)
+    args = [torch.from_numpy(ex[k]) for k in spec["inputs"]]
     with torch.no_grad():
-        ref = model(*[torch.from_numpy(ex[k]) for k in spec["inputs"]])
+        ref = model(*args)
         if hasattr(model, "forward_reference"):
             # A graph written for speed must equal its plain form.
-            plain = model.forward_reference(*[torch.from_numpy(ex[k]) for k in spec["inputs"]])
+            plain = model.forward_reference(*args)
             gap = float((plain - ref).abs().max())
             print(f"{name}: max |forward - forward_reference| = {gap:.3g}")
             assert gap < 1e-5, gap
+        cube = None
+        if spec.get("parts"):
+            # The parts and the fixed rest, from onnxruntime's outputs, must give the cube.
+            cube = ref
+            res, gate = (torch.from_numpy(o) for o in outs)
+            gap = float((nets.cube_from_parts(*args, res, gate, spec["n"]) - cube).abs().max())
+            print(f"{name}: max |cube_from_parts(onnxruntime) - forward| = {gap:.3g}")
+            assert gap < 1e-4, gap
+            ref = model.forward_parts(*args)
     if isinstance(ref, torch.Tensor):
         ref = (ref,)
     diff = 0.0
@@ -170,6 +187,8 @@ def main() -> None:
         np.save(os.path.join(a.out, "golden", f"input_{k}.npy"), np.ascontiguousarray(v, dtype=np.float32))
     for k, v in zip(spec["outputs"], outs):
         np.save(os.path.join(a.out, "golden", f"output_{k}.npy"), np.ascontiguousarray(v, dtype=np.float32))
+    if cube is not None:
+        np.save(os.path.join(a.out, "golden", "cube.npy"), np.ascontiguousarray(cube.numpy(), dtype=np.float32))
 
     info = {"golden_max_abs_diff": diff, "opset": OPSET, "exporter": "torch.onnx.export (TorchScript, dynamo=False)"}
     info["torch"] = torch.__version__.split("+")[0]

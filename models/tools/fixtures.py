@@ -27,15 +27,14 @@ def main() -> None:
     out = sys.argv[1] if len(sys.argv) > 1 else "edge/nn/tests/fixtures"
     os.makedirs(out, exist_ok=True)
     torch.manual_seed(0)
-    for name, fname in [
-        ("demosaic_nir25", "demosaic25_mosaic_only.onnx"),
-        ("demosaic_nir25_guided_ppid", "demosaic25_guided.onnx"),
+    mosaic_only = dict(inputs=["mosaic"], outputs=["cube"], n=5)
+    for name, fname, m, spec in [
+        ("demosaic_nir25", "demosaic25_mosaic_only.onnx", nets.DemosaicLight(5, c=4, blocks=1), mosaic_only),
+        ("demosaic_nir25_guided_ppid", "demosaic25_guided.onnx", nets.GuidedDemosaic(5, c=4, blocks=1, steer=False), None),
     ]:
-        spec = nets.MODELS[name]
-        cls = type(nets.make(name))
-        kw = {"steer": False} if cls is nets.GuidedDemosaic else {}
-        m = cls(5, c=4, blocks=1, **kw).eval()  # up2 is zero-initialised: output = base
-        export.export(name, m, os.path.join(out, fname), example=export.golden_inputs(name), spec=spec)
+        spec = spec or nets.MODELS[name]
+        # up2 is zero-initialised: output = base.
+        export.export(name, m.eval(), os.path.join(out, fname), example=export.golden_inputs(name), spec=spec)
 
 if __name__ == "__main__":
     main()

@@ -18,6 +18,8 @@ Shapes and units are the I/O contracts of models/README.md; nothing here reads f
 
 from __future__ import annotations
 
+import copy
+
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -342,6 +344,21 @@ class GuidedDetailDemosaic(DemosaicLight):
         w = self.up2.weight.flip(2, 3)
         return F.pixel_shuffle(base, n) + F.conv2d(u, w, self.up2.bias, padding=1, groups=b)
 
+    def forward_parts(self, mosaic: torch.Tensor, ppi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The learned parts of :meth:`forward`, which is the exported graph (outputs
+        ``residual`` [B, bands, H, W] and ``detail_gate`` [B, bands, H/n, W/n], ``g *
+        alpha``): the fixed rest, ``WB(mosaic) + gate * (ppi - WB(ppi))``, is the classic
+        weighted bilinear and PPI detail, which the edge computes in one pass over the
+        frame (:func:`cube_from_parts`; Rust ``Demosaicer::gated_detail``) instead of a
+        dozen full-size tensors in ONNX Runtime."""
+        n, b = self.n, self.n * self.n
+        um, up = F.pixel_unshuffle(mosaic, n), F.pixel_unshuffle(ppi, n)
+        f = F.relu(self.m2c(mosaic) + self.res(F.relu(self.head(torch.cat([um, up], dim=1)))))
+        gate = self.gain * torch.sigmoid(self.alpha(f))
+        u = deconv_as_conv_shuffle(f, self.up1, n)
+        w = self.up2.weight.flip(2, 3)
+        return F.conv2d(u, w, self.up2.bias, padding=1, groups=b), gate
+
     def forward_reference(self, mosaic: torch.Tensor, ppi: torch.Tensor) -> torch.Tensor:
         """:meth:`forward` written at full resolution; export.py checks that they agree."""
         n = self.n
@@ -353,6 +370,23 @@ class GuidedDetailDemosaic(DemosaicLight):
         u = deconv_as_conv_shuffle(f, self.up1, n)
         w = self.up2.weight.flip(2, 3)
         return wb + self.gain * a * h + F.conv2d(u, w, self.up2.bias, padding=1, groups=n * n)
+
+
+def cube_from_parts(mosaic: torch.Tensor, ppi: torch.Tensor, residual: torch.Tensor, gate: torch.Tensor, n: int) -> torch.Tensor:
+    """The cube of a model exported with the parts contract (``residual``, ``detail_gate``;
+    :meth:`GuidedDetailDemosaic.forward_parts`): ``WB(mosaic) + gate * (ppi - WB(ppi)) +
+    residual``, the gate repeated over each n x n pattern cell."""
+    wb = WeightedBilinear(n).to(mosaic.dtype)
+    g = F.interpolate(gate, scale_factor=float(n), mode="nearest")
+    return wb(mosaic) + g * (ppi - wb(ppi)) + residual
+
+
+def parts_view(model: nn.Module) -> nn.Module:
+    """``model`` with :meth:`GuidedDetailDemosaic.forward_parts` as its forward, sharing its
+    parameters and their names: the graph exported for the parts contract."""
+    view = copy.copy(model)
+    view.forward = model.forward_parts
+    return view
 
 
 # --------------------------------------------------------------------------------------
@@ -665,16 +699,21 @@ class RaftSmallGray(nn.Module):
 # Registry: the I/O contract of each model.
 
 MODELS = {
+    # The committed demosaicing CNNs export their learned parts (`parts`: the graph is
+    # parts_view(model), the cube is cube_from_parts of its outputs); training and the
+    # cube contract of other models use forward().
     "demosaic_vis16": dict(
         make=lambda: GuidedDetailDemosaic(4, c=32, blocks=4),
         inputs=["mosaic", "ppi"],
-        outputs=["cube"],
+        outputs=["residual", "detail_gate"],
+        parts=True,
         n=4,
     ),
     "demosaic_nir25": dict(
         make=lambda: GuidedDetailDemosaic(5, c=32, blocks=4),
         inputs=["mosaic", "ppi"],
-        outputs=["cube"],
+        outputs=["residual", "detail_gate"],
+        parts=True,
         n=5,
     ),
     # Experimental, not committed (both lost to demosaic_nir25 on the held-out scenes; see

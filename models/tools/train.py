@@ -311,7 +311,10 @@ def check_against_golden(model: torch.nn.Module, path: str) -> None:
     with torch.no_grad():
         y = model(*args.values())
     y = y[0] if isinstance(y, (tuple, list)) else y
-    err = float((y - torch.from_numpy(np.load(outs[0]))).abs().max())
+    # A model exported with the parts contract keeps the cube its parts give in cube.npy.
+    want = os.path.join(gold, "cube.npy")
+    want = want if os.path.exists(want) else outs[0]
+    err = float((y - torch.from_numpy(np.load(want))).abs().max())
     if err > 1e-4:
         raise SystemExit(f"train: the weights read from {path} miss its golden output by {err:.2e}")
     print(f"train: the weights read from {path} reproduce its golden output (max |diff| {err:.1e})")

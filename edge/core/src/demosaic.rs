@@ -886,6 +886,106 @@ impl Demosaicer {
         self.plane_b = diff;
     }
 
+    /// Weighted bilinear plus the PPI's gated detail, the fixed part of the committed
+    /// demosaicing CNNs (their parts contract, models/demosaic_vis16/card.md):
+    /// `band_k = WB_k(raw) + g_k * (ppi - WB_k(ppi)) + add_k`, where `g_k` is constant over
+    /// each pattern cell (`gate`: one `(width / pattern_w) x (height / pattern_h)` plane per
+    /// band) and `add` is band-planar like `dst`. With `g = 0` this is `wb` (every sample
+    /// finite), with `g = 1` PPID on this PPI. The image must be whole pattern periods and
+    /// every sample finite. Runs in blocks of rows so that a block's planes stay in cache
+    /// across the bands: one pass over the frame.
+    #[allow(clippy::too_many_arguments)]
+    pub fn gated_detail(
+        &mut self,
+        src: &[f32],
+        ppi: &[f32],
+        width: usize,
+        height: usize,
+        pattern_w: usize,
+        pattern_h: usize,
+        gate: &[f32],
+        add: &[f32],
+        dst: &mut Cube,
+    ) {
+        check(src, width, height, pattern_w, pattern_h, dst);
+        assert!(
+            width % pattern_w == 0 && height % pattern_h == 0,
+            "gated detail needs whole pattern periods, got {width}x{height} for {pattern_w}x{pattern_h}"
+        );
+        let (cw, ch) = (width / pattern_w, height / pattern_h);
+        let bands = pattern_w * pattern_h;
+        let plane = width * height;
+        assert_eq!(ppi.len(), plane, "ppi size");
+        assert_eq!(gate.len(), bands * cw * ch, "gate size");
+        assert_eq!(add.len(), bands * plane, "residual size");
+        let t = Tables::new(width, height, pattern_w, pattern_h);
+        let mut wb_ppi = std::mem::take(&mut self.plane_a);
+        let mut gate_row = std::mem::take(&mut self.plane_b);
+        gate_row.resize(width, 0.0);
+        // 8 pattern rows per block: about 8 * pattern_h * width * 4 bytes per plane.
+        let block = 8 * pattern_h;
+        for r0 in (0..height).step_by(block) {
+            let r1 = (r0 + block).min(height);
+            let rows = r0..r1;
+            let span = rows.start * width..rows.end * width;
+            wb_ppi.resize(span.len(), 0.0);
+            for row in 0..pattern_h {
+                for col in 0..pattern_w {
+                    let k = row * pattern_w + col;
+                    let out = &mut dst.band_mut(k)[span.clone()];
+                    let add_k = &add[k * plane..(k + 1) * plane][span.clone()];
+                    let (tx, ty) = (&t.tx[col], &t.ty[row]);
+                    interp_band(
+                        src,
+                        0,
+                        width,
+                        row,
+                        pattern_h,
+                        tx,
+                        ty,
+                        rows.clone(),
+                        Some(add_k),
+                        &mut self.h_num,
+                        out,
+                    );
+                    interp_band(
+                        ppi,
+                        0,
+                        width,
+                        row,
+                        pattern_h,
+                        tx,
+                        ty,
+                        rows.clone(),
+                        None,
+                        &mut self.h_num,
+                        &mut wb_ppi,
+                    );
+                    let gate_k = &gate[k * cw * ch..(k + 1) * cw * ch];
+                    for (dy, ((o, w), p)) in out
+                        .chunks_exact_mut(width)
+                        .zip(wb_ppi.chunks_exact(width))
+                        .zip(ppi[span.clone()].chunks_exact(width))
+                        .enumerate()
+                    {
+                        let y = r0 + dy;
+                        if dy == 0 || y % pattern_h == 0 {
+                            let g = &gate_k[(y / pattern_h) * cw..][..cw];
+                            for (cell, &gv) in gate_row.chunks_exact_mut(pattern_w).zip(g) {
+                                cell.fill(gv);
+                            }
+                        }
+                        for (((o, &w), &p), &g) in o.iter_mut().zip(w).zip(p).zip(&gate_row) {
+                            *o += g * (p - w);
+                        }
+                    }
+                }
+            }
+        }
+        self.plane_a = wb_ppi;
+        self.plane_b = gate_row;
+    }
+
     /// Spectral-ratio method: see [`cube_from_mosaic_ppi_ratio`].
     pub fn ppi_ratio(
         &mut self,
@@ -1132,6 +1232,66 @@ mod tests {
         (2, 3, 31, 29),
         (4, 4, 8, 4),
     ];
+
+    /// The CNNs' fixed part against the scalar WB reference, term by term: rows in blocks,
+    /// the gate per pattern cell, the residual added; and its two ends are WB and PPID.
+    #[test]
+    fn gated_detail_is_wb_plus_the_gated_ppi_detail() {
+        // 5x5 over more than one row block (8 periods), 4x4 in a single block.
+        for (pw, ph, w, h) in [(5, 5, 45, 55), (4, 4, 32, 24), (3, 2, 12, 10)] {
+            let nb = pw * ph;
+            let src = noise(w, h);
+            let ppi: Vec<f32> = (0..w * h).map(|i| 0.3 + ((i * 104_729) % 97) as f32 / 150.0).collect();
+            let (cw, ch) = (w / pw, h / ph);
+            let gate: Vec<f32> = (0..nb * cw * ch).map(|i| ((i * 31) % 17) as f32 / 8.0 - 0.5).collect();
+            let add: Vec<f32> = (0..nb * w * h).map(|i| ((i * 13) % 29) as f32 / 290.0).collect();
+            let mut dst = Cube::new(w, h, nb);
+            Demosaicer::default().gated_detail(&src, &ppi, w, h, pw, ph, &gate, &add, &mut dst);
+            for k in 0..nb {
+                for y in 0..h {
+                    for x in 0..w {
+                        let g = gate[k * cw * ch + (y / ph) * cw + x / pw];
+                        let want = wb_reference(&src, w, h, pw, ph, k, x, y)
+                            + g * (ppi[y * w + x] - wb_reference(&ppi, w, h, pw, ph, k, x, y))
+                            + add[k * w * h + y * w + x];
+                        let got = dst.band(k)[y * w + x];
+                        assert!(
+                            (got - want).abs() < 1e-5,
+                            "{pw}x{ph} band {k} ({x}, {y}): {got} vs {want}"
+                        );
+                    }
+                }
+            }
+            // g = 0 and no residual: WB; g = 1: PPID on the same (edge-sensitive) PPI.
+            let mut d = Demosaicer::default();
+            let mut want = Cube::new(w, h, nb);
+            let zeros = vec![0.0; nb * w * h];
+            d.gated_detail(&src, &ppi, w, h, pw, ph, &vec![0.0; nb * cw * ch], &zeros, &mut dst);
+            d.wb(&src, w, h, pw, ph, &mut want);
+            assert!(dst.data.iter().zip(&want.data).all(|(a, b)| (a - b).abs() < 1e-6));
+            let mut edge_ppi = vec![0.0; w * h];
+            d.ppi(&src, w, h, pw, ph, true, &mut edge_ppi);
+            d.gated_detail(
+                &src,
+                &edge_ppi,
+                w,
+                h,
+                pw,
+                ph,
+                &vec![1.0; nb * cw * ch],
+                &zeros,
+                &mut dst,
+            );
+            d.ppid(&src, w, h, pw, ph, true, &mut want);
+            let gap = dst
+                .data
+                .iter()
+                .zip(&want.data)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max);
+            assert!(gap < 1e-5, "{pw}x{ph}: gate 1 vs ppid {gap}");
+        }
+    }
 
     #[test]
     fn method_names_roundtrip_and_cnn_is_a_clear_error() {

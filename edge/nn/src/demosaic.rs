@@ -5,11 +5,16 @@
 //! reflectance, H and W multiples of the pattern size n, pixel (0, 0) at the filter area's
 //! origin (band `row * n + col` at `(y % n, x % n)`); output `cube` f32 `[1, n*n, H, W]` in
 //! that pattern order, which is the order of every demosaicer's output here. A model may
-//! take a second input `ppi` f32 `[1, 1, H, W]`, the mosaic's pseudo-panchromatic image
-//! (the experimental `GuidedDemosaic` of models/tools does; the committed models do not).
+//! take a second input `ppi` f32 `[1, 1, H, W]`, the mosaic's pseudo-panchromatic image.
 //! It is computed here on the whole image with the classic PPID's own code (Mihoubi's
 //! edge-sensitive estimate, [`Demosaicer::ppi`]), so tiles and padding crop it like the
 //! mosaic.
+//!
+//! A guided model may instead output its learned parts (the committed models do): `residual`
+//! f32 `[1, n*n, H, W]` and `detail_gate` f32 `[1, n*n, H/n, W/n]`, and the cube is
+//! `WB(mosaic) + gate * (ppi - WB(ppi)) + residual` ([`Demosaicer::gated_detail`], on the
+//! same window the network saw), one pass here in place of a dozen full-size tensors in
+//! ONNX Runtime.
 //!
 //! Images whose size is not a multiple of n are padded on the right and bottom by
 //! repeating their last row and column, and cropped after. (Repeating the last whole
@@ -56,6 +61,10 @@ pub struct CnnDemosaicer {
     input: Vec<f32>,
     /// For models with the `ppi` input: its computation and buffers.
     guide: Option<Guide>,
+    /// Whether the model outputs its parts (`residual`, `detail_gate`) instead of `cube`.
+    parts: bool,
+    /// The parts' cube of a window (tiles, padded or incomplete images), cropped after.
+    window_cube: Cube,
 }
 
 /// The pseudo-panchromatic guide of a guided model: the whole image's PPI, the finite
@@ -92,6 +101,7 @@ impl std::fmt::Debug for CnnDemosaicer {
             .field("n", &self.n)
             .field("tile", &self.tile)
             .field("guided", &self.guide.is_some())
+            .field("parts", &self.parts)
             .finish()
     }
 }
@@ -114,14 +124,28 @@ impl CnnDemosaicer {
     /// Loads the model at `path` for an `n x n` mosaic and checks its contract on a small
     /// input.
     pub fn load(rt: &Runtime, name: &str, path: &Path, n: usize) -> Result<CnnDemosaicer, NnError> {
-        let (model, contract) = Model::load_any(rt, name, path, &[&["mosaic"], &["mosaic", "ppi"]], &["cube"])?;
+        let (model, (inputs, outputs)) = Model::load_any(
+            rt,
+            name,
+            path,
+            &[&["mosaic"], &["mosaic", "ppi"]],
+            &[&["cube"], &["residual", "detail_gate"]],
+        )?;
+        if (inputs, outputs) == (0, 1) {
+            return Err(NnError::Contract {
+                path: path.to_path_buf(),
+                message: "outputs residual and detail_gate need the ppi input (the detail is the PPI's)".into(),
+            });
+        }
         let mut d = CnnDemosaicer {
             model,
             n,
             tile: 0,
             margin: 12 * n,
             input: Vec::new(),
-            guide: (contract == 1).then(Guide::default),
+            guide: (inputs == 1).then(Guide::default),
+            parts: outputs == 1,
+            window_cube: Cube::new(0, 0, 0),
         };
         let probe = vec![0.5f32; 4 * n * n];
         let mut cube = Cube::new(2 * n, 2 * n, n * n);
@@ -154,8 +178,23 @@ impl CnnDemosaicer {
         self.guide.is_some()
     }
 
+    /// Whether the model outputs its learned parts, which the cube is made from here.
+    pub fn parts(&self) -> bool {
+        self.parts
+    }
+
     /// Demosaics `src` (`width x height`, row-major reflectance) into `dst` (pattern order).
     pub fn run(&mut self, src: &[f32], width: usize, height: usize, dst: &mut Cube) -> Result<(), NnError> {
+        self.check_sizes(src, width, height, dst)?;
+        // The guide of the whole image, lent to the regions and given back after.
+        let ppi = self.guide.as_mut().map(|g| {
+            g.compute(src, width, height, self.n);
+            std::mem::take(&mut g.ppi)
+        });
+        self.run_guided(src, ppi, width, height, dst)
+    }
+
+    fn check_sizes(&self, src: &[f32], width: usize, height: usize, dst: &Cube) -> Result<(), NnError> {
         let nb = self.bands();
         if src.len() != width * height {
             return Err(NnError::Input(format!(
@@ -176,11 +215,40 @@ impl CnnDemosaicer {
                 self.n
             )));
         }
-        // The guide of the whole image, lent to the regions and given back after.
-        let ppi = self.guide.as_mut().map(|g| {
-            g.compute(src, width, height, self.n);
-            std::mem::take(&mut g.ppi)
-        });
+        Ok(())
+    }
+
+    /// [`CnnDemosaicer::run`] of a guided model with the caller's PPI of the whole image
+    /// (`width * height`), e.g. another estimate than the edge's; for a model without the
+    /// `ppi` input it is ignored.
+    pub fn run_with_ppi(
+        &mut self,
+        src: &[f32],
+        ppi: &[f32],
+        width: usize,
+        height: usize,
+        dst: &mut Cube,
+    ) -> Result<(), NnError> {
+        self.check_sizes(src, width, height, dst)?;
+        if ppi.len() != width * height {
+            return Err(NnError::Input(format!(
+                "ppi has {} values, {width}x{height} needs {}",
+                ppi.len(),
+                width * height
+            )));
+        }
+        let ppi = self.guide.is_some().then(|| ppi.to_vec());
+        self.run_guided(src, ppi, width, height, dst)
+    }
+
+    fn run_guided(
+        &mut self,
+        src: &[f32],
+        ppi: Option<Vec<f32>>,
+        width: usize,
+        height: usize,
+        dst: &mut Cube,
+    ) -> Result<(), NnError> {
         let tile = if self.tile == 0 { usize::MAX } else { self.tile };
         let mut result = Ok(());
         let mut y0 = 0;
@@ -226,10 +294,11 @@ impl CnnDemosaicer {
         let (iw, ih) = (ix1 - ix0, iy1 - iy0);
         let (pw, ph) = (iw.div_ceil(n) * n, ih.div_ceil(n) * n);
         let nb = n * n;
-        let shape = [[1, nb, ph, pw]];
+        let shapes = [[1, nb, ph, pw], [1, nb, ph / n, pw / n]];
+        let shapes = &shapes[..1 + self.parts as usize];
         // A whole image of whole periods with every sample finite (the usual full frame)
-        // goes to ONNX Runtime as it is, and the output bands are copied straight into
-        // `dst`: one copy of the cube, no per-pixel work.
+        // goes to ONNX Runtime as it is, and the output goes straight into `dst`: the
+        // cube's bands copied once, or the cube made from the parts in one pass.
         if (x0, y0, x1, y1) == (0, 0, width, height) && (pw, ph) == (width, height) && src.iter().all(|v| v.is_finite())
         {
             let inputs = [
@@ -245,22 +314,30 @@ impl CnnDemosaicer {
                 },
             ];
             let plane = pw * ph;
+            let (parts, guide) = (self.parts, &mut self.guide);
             return self
                 .model
-                .run_with(&inputs[..1 + ppi.is_some() as usize], &shape, |_, out| {
-                    for b in 0..nb {
-                        dst.band_mut(b).copy_from_slice(&out[b * plane..(b + 1) * plane]);
+                .run_with(&inputs[..1 + ppi.is_some() as usize], shapes, |out| {
+                    match (parts, guide, ppi) {
+                        (true, Some(g), Some(ppi)) => {
+                            g.demosaicer.gated_detail(src, ppi, pw, ph, n, n, out[1], out[0], dst);
+                        }
+                        _ => {
+                            for b in 0..nb {
+                                dst.band_mut(b).copy_from_slice(&out[0][b * plane..(b + 1) * plane]);
+                            }
+                        }
                     }
                 });
         }
         let window = (ix0, iy0, pw, ph);
         copy_window(src, width, height, window, &mut self.input);
-        let guide = match (ppi, self.guide.as_mut()) {
+        let (guide, demosaicer) = match (ppi, self.guide.as_mut()) {
             (Some(ppi), Some(g)) => {
                 copy_window(ppi, width, height, window, &mut g.window);
-                Some(&g.window[..])
+                (Some(&g.window[..]), Some(&mut g.demosaicer))
             }
-            _ => None,
+            _ => (None, None),
         };
         // Both inputs on the stack, the second passed only to a guided model.
         let inputs = [
@@ -275,8 +352,21 @@ impl CnnDemosaicer {
                 data: guide.unwrap_or(&[]),
             },
         ];
+        let (parts, mosaic, cube) = (self.parts, &self.input, &mut self.window_cube);
         self.model
-            .run_with(&inputs[..1 + guide.is_some() as usize], &shape, |_, output| {
+            .run_with(&inputs[..1 + guide.is_some() as usize], shapes, |out| {
+                // The parts' cube of the whole window, on what the network saw, or the
+                // network's cube as it comes; then the region, cropped.
+                let output = match (parts, demosaicer, guide) {
+                    (true, Some(d), Some(ppi)) => {
+                        if (cube.width, cube.height, cube.bands) != (pw, ph, nb) {
+                            *cube = Cube::new(pw, ph, nb);
+                        }
+                        d.gated_detail(mosaic, ppi, pw, ph, n, n, out[1], out[0], cube);
+                        &cube.data[..]
+                    }
+                    _ => out[0],
+                };
                 for b in 0..nb {
                     let plane = &output[b * pw * ph..(b + 1) * pw * ph];
                     let out = dst.band_mut(b);

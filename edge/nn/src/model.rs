@@ -36,19 +36,19 @@ impl Model {
     /// Loads `path` and checks that its inputs and outputs are exactly `inputs` and
     /// `outputs` (names, in order), all float tensors of rank 4.
     pub fn load(rt: &Runtime, name: &str, path: &Path, inputs: &[&str], outputs: &[&str]) -> Result<Model, NnError> {
-        Self::load_any(rt, name, path, &[inputs], outputs).map(|(m, _)| m)
+        Self::load_any(rt, name, path, &[inputs], &[outputs]).map(|(m, _)| m)
     }
 
-    /// [`Model::load`] for a model that may have any one of several input contracts
-    /// (`inputs_any`, each a list of names in order): the model and the index of the
-    /// contract it has.
+    /// [`Model::load`] for a model that may have any one of several contracts (`inputs_any`
+    /// and `outputs_any`, each a list of names in order): the model and the indices of the
+    /// input and the output contract it has.
     pub fn load_any(
         rt: &Runtime,
         name: &str,
         path: &Path,
         inputs_any: &[&[&str]],
-        outputs: &[&str],
-    ) -> Result<(Model, usize), NnError> {
+        outputs_any: &[&[&str]],
+    ) -> Result<(Model, (usize, usize)), NnError> {
         let session = rt.session(path)?;
         let contract = |m: String| NnError::Contract {
             path: path.to_path_buf(),
@@ -63,9 +63,13 @@ impl Model {
                 want.join(" or ")
             )));
         };
-        if got_out != outputs {
-            return Err(contract(format!("outputs are {got_out:?}, expected {outputs:?}")));
-        }
+        let Some(which_out) = outputs_any.iter().position(|want| got_out == *want) else {
+            let want: Vec<String> = outputs_any.iter().map(|w| format!("{w:?}")).collect();
+            return Err(contract(format!(
+                "outputs are {got_out:?}, expected {}",
+                want.join(" or ")
+            )));
+        };
         for o in session.inputs().iter().chain(session.outputs()) {
             match o.dtype() {
                 ort::value::ValueType::Tensor { ty, shape, .. } => {
@@ -86,7 +90,7 @@ impl Model {
                 path: path.to_path_buf(),
                 session,
             },
-            which,
+            (which, which_out),
         ))
     }
 
@@ -108,17 +112,21 @@ impl Model {
                 message: format!("a buffer of {} values for an output of shape {shape:?}", dst.len()),
             });
         }
-        self.run_with(inputs, &shapes, |k, data| outputs[k].1.copy_from_slice(data))
+        self.run_with(inputs, &shapes, |data| {
+            for (o, d) in outputs.iter_mut().zip(data) {
+                o.1.copy_from_slice(d);
+            }
+        })
     }
 
-    /// Runs the model and hands each output `k` (which must have shape `shapes[k]`) to
-    /// `take(k, data)` while ONNX Runtime still holds it, so the caller copies it once,
-    /// straight to where it belongs.
+    /// Runs the model and hands its outputs (output `k` must have shape `shapes[k]`) to
+    /// `take` while ONNX Runtime still holds them, so the caller reads them once, straight
+    /// into where the result belongs.
     pub fn run_with(
         &mut self,
         inputs: &[Input<'_>],
         shapes: &[[usize; 4]],
-        mut take: impl FnMut(usize, &[f32]),
+        take: impl FnOnce(&[&[f32]]),
     ) -> Result<(), NnError> {
         let run_err = |m: String| NnError::Run {
             model: self.name.clone(),
@@ -142,6 +150,7 @@ impl Model {
             model: self.name.clone(),
             message: e.to_string(),
         })?;
+        let mut outs: Vec<&[f32]> = Vec::with_capacity(shapes.len());
         for (k, shape) in shapes.iter().enumerate() {
             let (got_shape, data) = result[k].try_extract_tensor::<f32>().map_err(|e| NnError::Run {
                 model: self.name.clone(),
@@ -154,8 +163,9 @@ impl Model {
                     message: format!("output {k} has shape {got:?}, expected {shape:?}"),
                 });
             }
-            take(k, data);
+            outs.push(data);
         }
+        take(&outs);
         Ok(())
     }
 }

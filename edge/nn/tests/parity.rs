@@ -61,12 +61,41 @@ fn check(model: &str, inputs: &[&'static str], outputs: &[&'static str]) {
 
 #[test]
 fn demosaic_vis16_matches_its_golden_tensors() {
-    check("demosaic_vis16", &["mosaic", "ppi"], &["cube"]);
+    check("demosaic_vis16", &["mosaic", "ppi"], &["residual", "detail_gate"]);
+    cube_from_parts_matches_torch("demosaic_vis16", 4);
 }
 
 #[test]
 fn demosaic_nir25_matches_its_golden_tensors() {
-    check("demosaic_nir25", &["mosaic", "ppi"], &["cube"]);
+    check("demosaic_nir25", &["mosaic", "ppi"], &["residual", "detail_gate"]);
+    cube_from_parts_matches_torch("demosaic_nir25", 5);
+}
+
+/// The committed models output their learned parts; the edge makes the cube from them
+/// (`Demosaicer::gated_detail`). It must be PyTorch's cube of the whole network
+/// (`golden/cube.npy`, the model's `forward`, which training scored), on the golden
+/// inputs and their PPI (the tiled and padded windows: the test below).
+fn cube_from_parts_matches_torch(model: &str, n: usize) {
+    use specfuse_core::image::Cube;
+    use specfuse_nn::demosaic::CnnDemosaicer;
+    let Some(rt) = runtime() else { return };
+    let dir = models().join(model);
+    let (shape, mosaic) = tensor(&dir, "input_mosaic");
+    let (_, ppi) = tensor(&dir, "input_ppi");
+    let (cube_shape, want) = tensor(&dir, "cube");
+    let (h, w) = (shape[2], shape[3]);
+    assert_eq!(cube_shape, [1, n * n, h, w]);
+    let mut d = CnnDemosaicer::load(&rt, model, &dir.join("model.onnx"), n).unwrap();
+    assert!(d.parts() && d.guided(), "{model}: expected the parts contract");
+    let mut got = Cube::new(w, h, n * n);
+    d.run_with_ppi(&mosaic, &ppi, w, h, &mut got).unwrap();
+    let max = want
+        .iter()
+        .zip(&got.data)
+        .map(|(a, b)| (a - b).abs())
+        .fold(0.0f32, f32::max);
+    eprintln!("{model}: max |edge cube - torch cube| = {max:e}");
+    assert!(max <= 1e-4, "{model}: max |edge cube - torch cube| = {max:e} (> 1e-4)");
 }
 
 #[test]
