@@ -405,7 +405,17 @@ CONTRACT = {
 |---|---|---|---|---|
 | input | `mosaic` | float32 | [N, 1, H, W], H and W multiples of 4 | white-referenced reflectance, about 0..1.3 (dark-subtracted, divided by the white reference); no NaN (replace missing samples before) |
 | input | `ppi` | float32 | [N, 1, H, W], as `mosaic` | the mosaic's pseudo-panchromatic image, same units: Mihoubi et al. 2017's edge-sensitive estimate (eq. 23-28; `specfuse_core::demosaic::Demosaicer::ppi` with refinement), computed on the same image; the edge computes it beside the network |
-| output | `cube` | float32 | [N, 16, H, W] | reflectance, same scale as the input |
+| output | `residual` | float32 | [N, 16, H, W] | the learned residual, reflectance (same scale as the input) |
+| output | `detail_gate` | float32 | [N, 16, H/4, W/4] | `g * alpha`: per band and pattern cell, the share of the PPI's detail the cube takes (dimensionless) |
+
+The cube (reflectance, [N, 16, H, W], same scale as the input) is made from the outputs, as
+the edge does in one pass (`specfuse_core::demosaic::Demosaicer::gated_detail`; Python:
+`nets.cube_from_parts`): `cube_k = WB_k(mosaic) + gate_k * (ppi - WB_k(ppi)) + residual_k`,
+with WB the weighted bilinear interpolation of band k's samples (the Rust `wb` method) and
+the gate repeated over each 4 x 4 cell. This is exactly the trained network's output
+(`golden/cube.npy`; the edge's cube from the golden outputs matches it to 5e-7): the fixed part is
+left out of the graph because onnxruntime runs it as a dozen full-size tensors, about a
+third of the call (one thread, full frame: VIS 655 -> 439 ms, NIR 757 -> 466 ms). The edge also accepts models that output `cube` itself (the drop-in contract).
 
 Mosaic convention: pixel (0, 0) is band 0; band `row*4 + col` sits at `(y % 4, x % 4) == (row, col)`.
 Output bands are in that pattern order (band k = pattern position k), not sorted by
@@ -414,7 +424,17 @@ wavelength. N, H and W are dynamic axes.""",
 |---|---|---|---|---|
 | input | `mosaic` | float32 | [N, 1, H, W], H and W multiples of 5 | white-referenced reflectance, about 0..1.3 (dark-subtracted, divided by the white reference); no NaN (replace missing samples before) |
 | input | `ppi` | float32 | [N, 1, H, W], as `mosaic` | the mosaic's pseudo-panchromatic image, same units: Mihoubi et al. 2017's edge-sensitive estimate (eq. 23-28; `specfuse_core::demosaic::Demosaicer::ppi` with refinement), computed on the same image; the edge computes it beside the network |
-| output | `cube` | float32 | [N, 25, H, W] | reflectance, same scale as the input |
+| output | `residual` | float32 | [N, 25, H, W] | the learned residual, reflectance (same scale as the input) |
+| output | `detail_gate` | float32 | [N, 25, H/5, W/5] | `g * alpha`: per band and pattern cell, the share of the PPI's detail the cube takes (dimensionless) |
+
+The cube (reflectance, [N, 25, H, W], same scale as the input) is made from the outputs, as
+the edge does in one pass (`specfuse_core::demosaic::Demosaicer::gated_detail`; Python:
+`nets.cube_from_parts`): `cube_k = WB_k(mosaic) + gate_k * (ppi - WB_k(ppi)) + residual_k`,
+with WB the weighted bilinear interpolation of band k's samples (the Rust `wb` method) and
+the gate repeated over each 5 x 5 cell. This is exactly the trained network's output
+(`golden/cube.npy`; the edge's cube from the golden outputs matches it to 5e-7): the fixed part is
+left out of the graph because onnxruntime runs it as a dozen full-size tensors, about a
+third of the call (one thread, full frame: VIS 655 -> 439 ms, NIR 757 -> 466 ms). The edge also accepts models that output `cube` itself (the drop-in contract).
 
 Mosaic convention: pixel (0, 0) is band 0; band `row*5 + col` sits at `(y % 5, x % 5) == (row, col)`.
 Output bands are in that pattern order (band k = pattern position k), not sorted by
@@ -476,10 +496,12 @@ In the exported graph they appear as their exact equivalents (1x1 Conv + DepthTo
 depthwise Conv with the flipped kernel), which onnxruntime runs several times faster than
 ConvTranspose. The paper's 3D spectral refinement CNN is not reproduced.
 
-**Output: `WB(mosaic) + g * alpha * h + residual`.** WB is a fixed, in-graph weighted
-bilinear interpolation (Brauers & Aach: per band, normalised convolution of its samples with
-the separable kernel tri(d/{n}), support {2*n-1}, computed polyphase at H/{n} x W/{n} as a fixed
-grouped 3x3 Conv, then DepthToSpace; equal to the Rust `wb` method). The second input `ppi`
+**Output: `WB(mosaic) + g * alpha * h + residual`.** WB is a fixed weighted bilinear
+interpolation (Brauers & Aach: per band, normalised convolution of its samples with the
+separable kernel tri(d/{n}), support {2*n-1}; in training computed polyphase at H/{n} x W/{n} as a
+fixed grouped 3x3 Conv, then DepthToSpace; equal to the Rust `wb` method). The exported graph
+stops at `residual` and `detail_gate = g * alpha` (the I/O contract above); this fixed sum
+is the edge's. The second input `ppi`
 is the mosaic's pseudo-panchromatic image, Mihoubi et al. 2017's edge-sensitive estimate,
 which the edge computes on the CPU beside the network (`specfuse_core::demosaic::Demosaicer::ppi`,
 the classic PPID's own code). `h = ppi - WB(ppi)` is the PPI's detail that each band's
@@ -811,7 +833,8 @@ def write_card(name: str, out_dir: str, metrics: dict) -> None:
             f"ONNX opset {ex['opset']}, IR version <= 10, exported with {ex['exporter']} from torch "
             f"{ex['torch']}; checked with onnx.checker and loaded by onnxruntime {ex['onnxruntime']}. "
             f"Golden tensors in `golden/` ({', '.join(f'`{k}` {v}' for k, v in ex['shapes'].items())}): "
-            f"the exported model's onnxruntime output; |onnxruntime - torch| max {ex['golden_max_abs_diff']:.2g}.",
+            f"the exported model's onnxruntime output; |onnxruntime - torch| max {ex['golden_max_abs_diff']:.2g}"
+            + ("; `cube.npy` is the whole network's torch output on the same inputs." if nets.MODELS[name].get("parts") else "."),
             "",
             f"onnxruntime CPU time at {ex['ort_ms']['size']} (2 intra-op threads, {MACHINE}): median "
             f"{ex['ort_ms']['median']:.0f} ms, min {ex['ort_ms']['min']:.0f} ms (other jobs shared the machine; "
