@@ -6,7 +6,11 @@ residual is zero, so that their output is exactly their fixed base:
   weighted bilinear: the edge's output must equal the Rust ``wb`` method;
 - ``demosaic25_guided.onnx``: inputs ``mosaic`` and ``ppi``, base PPID on the PPI the edge
   computes (``GuidedDemosaic(steer=False)``): the edge's output must equal the Rust ``ppid``
-  method.
+  method;
+- ``demosaic25_parts.onnx``: the parts contract of the committed models (outputs
+  ``residual`` and ``detail_gate``, ``GuidedDetailDemosaic``) with the gate at 1 (gain 1,
+  the gate's bias 40: sigmoid = 1 in float32) and a zero residual, so that the cube the edge
+  makes from the parts must equal the Rust ``ppid`` method too.
 
     python models/tools/fixtures.py edge/nn/tests/fixtures
 """
@@ -35,6 +39,11 @@ def main() -> None:
         spec = spec or nets.MODELS[name]
         # up2 is zero-initialised: output = base.
         export.export(name, m.eval(), os.path.join(out, fname), example=export.golden_inputs(name), spec=spec)
+    parts = nets.GuidedDetailDemosaic(5, c=4, blocks=1)
+    with torch.no_grad():
+        parts.gain.fill_(1.0)
+        parts.alpha.bias.fill_(40.0)
+    export.export("demosaic_nir25", parts.eval(), os.path.join(out, "demosaic25_parts.onnx"))
 
 if __name__ == "__main__":
     main()

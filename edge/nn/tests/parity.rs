@@ -161,10 +161,12 @@ fn tiled_cnn_demosaicing_equals_whole_image_demosaicing() {
     }
 }
 
-/// Both input contracts of the demosaicing models are drop-ins, with the edge's own
-/// classic methods as the truth: the fixtures (`models/tools/fixtures.py`) are untrained
-/// 5x5 models whose learned residual is zero, so a mosaic-only model must give the Rust
-/// `wb` cube and a guided one (`mosaic`, `ppi`) the Rust `ppid` cube, whole and in tiles.
+/// Every contract of the demosaicing models is a drop-in, with the edge's own classic
+/// methods as the truth: the fixtures (`models/tools/fixtures.py`) are untrained 5x5 models
+/// whose learned residual is zero, so a mosaic-only model must give the Rust `wb` cube, a
+/// guided one (`mosaic`, `ppi`) the Rust `ppid` cube, and one with the parts contract
+/// (`residual`, `detail_gate` at 1, the cube made here) the `ppid` cube too, whole and in
+/// tiles.
 #[test]
 fn either_demosaicing_contract_reproduces_its_classic_base() {
     use specfuse_core::demosaic::{cube_from_mosaic_ppid, cube_from_mosaic_wb};
@@ -198,13 +200,14 @@ fn either_demosaicing_contract_reproduces_its_classic_base() {
     };
     // The two classic cubes differ, so each comparison below can tell the bases apart.
     assert!(max_diff(&wb, &ppid) > 1e-2, "test mosaic too smooth: wb and ppid agree");
-    for (file, guided, want) in [
-        ("demosaic25_mosaic_only.onnx", false, &wb),
-        ("demosaic25_guided.onnx", true, &ppid),
+    for (file, guided, parts, want) in [
+        ("demosaic25_mosaic_only.onnx", false, false, &wb),
+        ("demosaic25_guided.onnx", true, false, &ppid),
+        ("demosaic25_parts.onnx", true, true, &ppid),
     ] {
         for tiles in [false, true] {
             let mut d = CnnDemosaicer::load(&rt, "fixture", &fixtures.join(file), n).unwrap();
-            assert_eq!(d.guided(), guided, "{file}");
+            assert_eq!((d.guided(), d.parts()), (guided, parts), "{file}");
             if tiles {
                 d = d.with_tiles(8 * n, 12 * n);
             }
