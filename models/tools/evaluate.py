@@ -400,45 +400,39 @@ def eval_middlebury(name: str, onnx_path: str, root: str, seed: int = 11) -> dic
 # --------------------------------------------------------------------------------------
 # Model cards
 
+def demosaic_contract(n: int, parts: bool, note: str = "") -> str:
+    """The card's I/O table of an n x n demosaicing model with the ``ppi`` input; ``parts``:
+    outputs ``residual`` and ``detail_gate`` (nets.MODELS), else ``cube``."""
+    b = n * n
+    rows = f"""| tensor | name | dtype | shape | range / unit |
+|---|---|---|---|---|
+| input | `mosaic` | float32 | [N, 1, H, W], H and W multiples of {n} | white-referenced reflectance, about 0..1.3 (dark-subtracted, divided by the white reference); no NaN (replace missing samples before) |
+| input | `ppi` | float32 | [N, 1, H, W], as `mosaic` | the mosaic's pseudo-panchromatic image, same units: Mihoubi et al. 2017's edge-sensitive estimate (eq. 23-28; `specfuse_core::demosaic::Demosaicer::ppi` with refinement), computed on the same image; the edge computes it beside the network |
+"""
+    if parts:
+        rows += f"""| output | `residual` | float32 | [N, {b}, H, W] | the learned residual, reflectance (same scale as the input) |
+| output | `detail_gate` | float32 | [N, {b}, H/{n}, W/{n}] | `g * alpha`: per band and pattern cell, the share of the PPI's detail the cube takes (dimensionless) |
+
+The cube (reflectance, [N, {b}, H, W], same scale as the input) is made from the outputs, as
+the edge does in one pass (`specfuse_core::demosaic::Demosaicer::gated_detail`; Python:
+`nets.cube_from_parts`): `cube_k = WB_k(mosaic) + gate_k * (ppi - WB_k(ppi)) + residual_k`,
+with WB the weighted bilinear interpolation of band k's samples (the Rust `wb` method) and
+the gate repeated over each {n} x {n} cell. This is exactly the trained network's output
+(`golden/cube.npy`; the edge's cube from the golden outputs matches it to 5e-7): the fixed part is
+left out of the graph because onnxruntime runs it as a dozen full-size tensors, about a
+third of the call (one thread, full frame: VIS 655 -> 439 ms, NIR 757 -> 466 ms). The edge also accepts models that output `cube` itself (the drop-in contract).
+"""
+    else:
+        rows += f"| output | `cube` | float32 | [N, {b}, H, W] | reflectance, same scale as the input |\n"
+    return rows + f"""
+Mosaic convention: pixel (0, 0) is band 0; band `row*{n} + col` sits at `(y % {n}, x % {n}) == (row, col)`.
+Output bands are in that pattern order (band k = pattern position k), not sorted by
+wavelength. N, H and W are dynamic axes{note}."""
+
+
 CONTRACT = {
-    "demosaic_vis16": """| tensor | name | dtype | shape | range / unit |
-|---|---|---|---|---|
-| input | `mosaic` | float32 | [N, 1, H, W], H and W multiples of 4 | white-referenced reflectance, about 0..1.3 (dark-subtracted, divided by the white reference); no NaN (replace missing samples before) |
-| input | `ppi` | float32 | [N, 1, H, W], as `mosaic` | the mosaic's pseudo-panchromatic image, same units: Mihoubi et al. 2017's edge-sensitive estimate (eq. 23-28; `specfuse_core::demosaic::Demosaicer::ppi` with refinement), computed on the same image; the edge computes it beside the network |
-| output | `residual` | float32 | [N, 16, H, W] | the learned residual, reflectance (same scale as the input) |
-| output | `detail_gate` | float32 | [N, 16, H/4, W/4] | `g * alpha`: per band and pattern cell, the share of the PPI's detail the cube takes (dimensionless) |
-
-The cube (reflectance, [N, 16, H, W], same scale as the input) is made from the outputs, as
-the edge does in one pass (`specfuse_core::demosaic::Demosaicer::gated_detail`; Python:
-`nets.cube_from_parts`): `cube_k = WB_k(mosaic) + gate_k * (ppi - WB_k(ppi)) + residual_k`,
-with WB the weighted bilinear interpolation of band k's samples (the Rust `wb` method) and
-the gate repeated over each 4 x 4 cell. This is exactly the trained network's output
-(`golden/cube.npy`; the edge's cube from the golden outputs matches it to 5e-7): the fixed part is
-left out of the graph because onnxruntime runs it as a dozen full-size tensors, about a
-third of the call (one thread, full frame: VIS 655 -> 439 ms, NIR 757 -> 466 ms). The edge also accepts models that output `cube` itself (the drop-in contract).
-
-Mosaic convention: pixel (0, 0) is band 0; band `row*4 + col` sits at `(y % 4, x % 4) == (row, col)`.
-Output bands are in that pattern order (band k = pattern position k), not sorted by
-wavelength. N, H and W are dynamic axes.""",
-    "demosaic_nir25": """| tensor | name | dtype | shape | range / unit |
-|---|---|---|---|---|
-| input | `mosaic` | float32 | [N, 1, H, W], H and W multiples of 5 | white-referenced reflectance, about 0..1.3 (dark-subtracted, divided by the white reference); no NaN (replace missing samples before) |
-| input | `ppi` | float32 | [N, 1, H, W], as `mosaic` | the mosaic's pseudo-panchromatic image, same units: Mihoubi et al. 2017's edge-sensitive estimate (eq. 23-28; `specfuse_core::demosaic::Demosaicer::ppi` with refinement), computed on the same image; the edge computes it beside the network |
-| output | `residual` | float32 | [N, 25, H, W] | the learned residual, reflectance (same scale as the input) |
-| output | `detail_gate` | float32 | [N, 25, H/5, W/5] | `g * alpha`: per band and pattern cell, the share of the PPI's detail the cube takes (dimensionless) |
-
-The cube (reflectance, [N, 25, H, W], same scale as the input) is made from the outputs, as
-the edge does in one pass (`specfuse_core::demosaic::Demosaicer::gated_detail`; Python:
-`nets.cube_from_parts`): `cube_k = WB_k(mosaic) + gate_k * (ppi - WB_k(ppi)) + residual_k`,
-with WB the weighted bilinear interpolation of band k's samples (the Rust `wb` method) and
-the gate repeated over each 5 x 5 cell. This is exactly the trained network's output
-(`golden/cube.npy`; the edge's cube from the golden outputs matches it to 5e-7): the fixed part is
-left out of the graph because onnxruntime runs it as a dozen full-size tensors, about a
-third of the call (one thread, full frame: VIS 655 -> 439 ms, NIR 757 -> 466 ms). The edge also accepts models that output `cube` itself (the drop-in contract).
-
-Mosaic convention: pixel (0, 0) is band 0; band `row*5 + col` sits at `(y % 5, x % 5) == (row, col)`.
-Output bands are in that pattern order (band k = pattern position k), not sorted by
-wavelength. N, H and W are dynamic axes (the NIR sensor's 2045 x 1085 is a multiple of 5).""",
+    "demosaic_vis16": demosaic_contract(4, parts=True),
+    "demosaic_nir25": demosaic_contract(5, parts=True, note=" (the NIR sensor's 2045 x 1085 is a multiple of 5)"),
     "demosaic_nir25_guided": """| tensor | name | dtype | shape | range / unit |
 |---|---|---|---|---|
 | input | `mosaic` | float32 | [N, 1, H, W], H and W multiples of 5 | white-referenced reflectance, about 0..1.3 (dark-subtracted, divided by the white reference); no NaN (replace missing samples before) |

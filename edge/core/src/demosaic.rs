@@ -934,33 +934,12 @@ impl Demosaicer {
                     let k = row * pattern_w + col;
                     let out = &mut dst.band_mut(k)[span.clone()];
                     let add_k = &add[k * plane..(k + 1) * plane][span.clone()];
-                    let (tx, ty) = (&t.tx[col], &t.ty[row]);
-                    interp_band(
-                        src,
-                        0,
-                        width,
-                        row,
-                        pattern_h,
-                        tx,
-                        ty,
-                        rows.clone(),
-                        Some(add_k),
-                        &mut self.h_num,
-                        out,
-                    );
-                    interp_band(
-                        ppi,
-                        0,
-                        width,
-                        row,
-                        pattern_h,
-                        tx,
-                        ty,
-                        rows.clone(),
-                        None,
-                        &mut self.h_num,
-                        &mut wb_ppi,
-                    );
+                    let (tx, ty, h_num) = (&t.tx[col], &t.ty[row], &mut self.h_num);
+                    let mut wb = |img: &[f32], add: Option<&[f32]>, out: &mut [f32]| {
+                        interp_band(img, 0, width, row, pattern_h, tx, ty, rows.clone(), add, h_num, out)
+                    };
+                    wb(src, Some(add_k), out);
+                    wb(ppi, None, &mut wb_ppi);
                     let gate_k = &gate[k * cw * ch..(k + 1) * cw * ch];
                     for (dy, ((o, w), p)) in out
                         .chunks_exact_mut(width)
