@@ -788,12 +788,13 @@ LIMITS = {
   inverted view (0.05 px: it matches |ZNCC|; `edge/nn/tests/net_disparity.rs`).
 - H and W must be multiples of 8 (pad, e.g. by edge replication, and crop the output).""",
     "raft_gray": """- **Not the paper's weights** (the paper trains on FlyingThings3D / Sintel); trained here from
-  scratch for a few minutes on a 2-core CPU on simulator and synthetic pairs only, far from
-  RAFT's usual schedule (100k+ steps on a GPU): treat it as a contract/plumbing model and a
-  baseline, compare with stereonet's metrics before using it. As trained here (143 steps)
-  it does not improve on its initialisation by more than 1-3 px EPE on any held-out set,
-  degrades a warm one and fails a cold start on Middlebury: **stereonet is the usable
-  disparity network**; raft_gray needs a real training run (GPU, FlyingThings-scale data).
+  scratch for 25 minutes on a 2-core CPU on simulator and synthetic pairs only (9,110
+  steps of batch 2 at 96x192), far from RAFT's usual schedule (100k+ steps on a GPU). It
+  now improves on every cold and offset initialisation and on a warm one of the simulator's
+  pairs, but still makes a warm start of the synthetic and Middlebury-like pairs worse (the
+  table above): **stereonet is the usable disparity network**; raft_gray needs a real
+  training run (GPU, FlyingThings-scale data). Before this run it had 143 steps and failed
+  a cold start on Middlebury (tsukuba EPE 22.5 px against 1.1 now).
 - **Not validated on real camera data.**
 - 2D flow although the pairs are rectified (as in the paper); flow_y is learned to stay near 0.
 - The all-pairs correlation grows with (H*W)^2: 303 MB and most of the run time at 544x1024.
