@@ -400,17 +400,15 @@ def eval_middlebury(name: str, onnx_path: str, root: str, seed: int = 11) -> dic
 # --------------------------------------------------------------------------------------
 # Model cards
 
-def demosaic_contract(n: int, parts: bool, note: str = "") -> str:
-    """The card's I/O table of an n x n demosaicing model with the ``ppi`` input; ``parts``:
-    outputs ``residual`` and ``detail_gate`` (nets.MODELS), else ``cube``."""
+def demosaic_contract(n: int, note: str = "") -> str:
+    """The card's I/O table of a committed n x n demosaicing model: inputs ``mosaic`` and
+    ``ppi``, the parts contract's outputs ``residual`` and ``detail_gate`` (nets.MODELS)."""
     b = n * n
     rows = f"""| tensor | name | dtype | shape | range / unit |
 |---|---|---|---|---|
 | input | `mosaic` | float32 | [N, 1, H, W], H and W multiples of {n} | white-referenced reflectance, about 0..1.3 (dark-subtracted, divided by the white reference); no NaN (replace missing samples before) |
 | input | `ppi` | float32 | [N, 1, H, W], as `mosaic` | the mosaic's pseudo-panchromatic image, same units: Mihoubi et al. 2017's edge-sensitive estimate (eq. 23-28; `specfuse_core::demosaic::Demosaicer::ppi` with refinement), computed on the same image; the edge computes it beside the network |
-"""
-    if parts:
-        rows += f"""| output | `residual` | float32 | [N, {b}, H, W] | the learned residual, reflectance (same scale as the input) |
+| output | `residual` | float32 | [N, {b}, H, W] | the learned residual, reflectance (same scale as the input) |
 | output | `detail_gate` | float32 | [N, {b}, H/{n}, W/{n}] | `g * alpha`: per band and pattern cell, the share of the PPI's detail the cube takes (dimensionless) |
 
 The cube (reflectance, [N, {b}, H, W], same scale as the input) is made from the outputs, as
@@ -420,19 +418,17 @@ with WB the weighted bilinear interpolation of band k's samples (the Rust `wb` m
 the gate repeated over each {n} x {n} cell. This is exactly the trained network's output
 (`golden/cube.npy`; the edge's cube from the golden outputs matches it to 5e-7): the fixed part is
 left out of the graph because onnxruntime runs it as a dozen full-size tensors, about a
-third of the call (one thread, full frame: VIS 655 -> 439 ms, NIR 757 -> 466 ms). The edge also accepts models that output `cube` itself (the drop-in contract).
-"""
-    else:
-        rows += f"| output | `cube` | float32 | [N, {b}, H, W] | reflectance, same scale as the input |\n"
-    return rows + f"""
+third of the call (one thread, full frame, `models/tools/ort_profile.py`: VIS 655 -> 461 ms, NIR 781 -> 465 ms). The edge also accepts models that output `cube` itself (the drop-in contract).
+
 Mosaic convention: pixel (0, 0) is band 0; band `row*{n} + col` sits at `(y % {n}, x % {n}) == (row, col)`.
 Output bands are in that pattern order (band k = pattern position k), not sorted by
 wavelength. N, H and W are dynamic axes{note}."""
+    return rows
 
 
 CONTRACT = {
-    "demosaic_vis16": demosaic_contract(4, parts=True),
-    "demosaic_nir25": demosaic_contract(5, parts=True, note=" (the NIR sensor's 2045 x 1085 is a multiple of 5)"),
+    "demosaic_vis16": demosaic_contract(4),
+    "demosaic_nir25": demosaic_contract(5, note=" (the NIR sensor's 2045 x 1085 is a multiple of 5)"),
     "demosaic_nir25_guided": """| tensor | name | dtype | shape | range / unit |
 |---|---|---|---|---|
 | input | `mosaic` | float32 | [N, 1, H, W], H and W multiples of 5 | white-referenced reflectance, about 0..1.3 (dark-subtracted, divided by the white reference); no NaN (replace missing samples before) |

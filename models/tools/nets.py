@@ -330,22 +330,19 @@ class GuidedDetailDemosaic(DemosaicLight):
         # [B, bands, n*n offsets, H/n, W/n] (the layout pixel_shuffle reads), so that the
         # gate broadcasts over a cell's offsets and the PPI over the bands without
         # full-resolution copies; one pixel_shuffle at the end.
+        residual, gate = self.forward_parts(mosaic, ppi)
         n, b = self.n, self.n * self.n
         um, up = F.pixel_unshuffle(mosaic, n), F.pixel_unshuffle(ppi, n)
         hh, ww = um.shape[-2], um.shape[-1]
         den = F.conv2d(torch.ones_like(um), self.base.kernel, padding=1, groups=b)
         wb = F.conv2d(um, self.base.kernel, padding=1, groups=b) / den
         wb_ppi = F.conv2d(up, self.base.kernel, padding=1, groups=b) / den
-        f = F.relu(self.m2c(mosaic) + self.res(F.relu(self.head(torch.cat([um, up], dim=1)))))
-        gate = (self.gain * torch.sigmoid(self.alpha(f))).reshape(-1, b, 1, hh, ww)
         detail = up.reshape(-1, 1, b, hh, ww) - wb_ppi.reshape(-1, b, b, hh, ww)
-        base = (wb.reshape(-1, b, b, hh, ww) + gate * detail).reshape(-1, b * b, hh, ww)
-        u = deconv_as_conv_shuffle(f, self.up1, n)
-        w = self.up2.weight.flip(2, 3)
-        return F.pixel_shuffle(base, n) + F.conv2d(u, w, self.up2.bias, padding=1, groups=b)
+        base = (wb.reshape(-1, b, b, hh, ww) + gate.reshape(-1, b, 1, hh, ww) * detail).reshape(-1, b * b, hh, ww)
+        return F.pixel_shuffle(base, n) + residual
 
     def forward_parts(self, mosaic: torch.Tensor, ppi: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """The learned parts of :meth:`forward`, which is the exported graph (outputs
+        """The learned parts of :meth:`forward` and the exported graph (outputs
         ``residual`` [B, bands, H, W] and ``detail_gate`` [B, bands, H/n, W/n], ``g *
         alpha``): the fixed rest, ``WB(mosaic) + gate * (ppi - WB(ppi))``, is the classic
         weighted bilinear and PPI detail, which the edge computes in one pass over the
