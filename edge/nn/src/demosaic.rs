@@ -191,7 +191,11 @@ impl CnnDemosaicer {
             g.compute(src, width, height, self.n);
             std::mem::take(&mut g.ppi)
         });
-        self.run_guided(src, ppi, width, height, dst)
+        let result = self.run_guided(src, ppi.as_deref(), width, height, dst);
+        if let (Some(g), Some(ppi)) = (self.guide.as_mut(), ppi) {
+            g.ppi = ppi;
+        }
+        result
     }
 
     fn check_sizes(&self, src: &[f32], width: usize, height: usize, dst: &Cube) -> Result<(), NnError> {
@@ -237,14 +241,14 @@ impl CnnDemosaicer {
                 width * height
             )));
         }
-        let ppi = self.guide.is_some().then(|| ppi.to_vec());
+        let ppi = self.guide.is_some().then_some(ppi);
         self.run_guided(src, ppi, width, height, dst)
     }
 
     fn run_guided(
         &mut self,
         src: &[f32],
-        ppi: Option<Vec<f32>>,
+        ppi: Option<&[f32]>,
         width: usize,
         height: usize,
         dst: &mut Cube,
@@ -257,16 +261,13 @@ impl CnnDemosaicer {
             let mut x0 = 0;
             while x0 < width {
                 let x1 = x0.saturating_add(tile).min(width);
-                result = self.run_region(src, ppi.as_deref(), width, height, (x0, y0, x1, y1), dst);
+                result = self.run_region(src, ppi, width, height, (x0, y0, x1, y1), dst);
                 if result.is_err() {
                     break 'rows;
                 }
                 x0 = x1;
             }
             y0 = y1;
-        }
-        if let (Some(g), Some(ppi)) = (self.guide.as_mut(), ppi) {
-            g.ppi = ppi;
         }
         result
     }
