@@ -676,8 +676,8 @@ def data_text(name: str, tr: dict | None) -> str:
             "curve, gain and noise; disparities 0..96). Initialisations are drawn from the ground truth: 30 % "
             "warm (+-3 px plus smooth noise), 45 % offset (+-48 px constant plus up to 8 px smooth noise), 25 % "
             "constant mean disparity (cold start). `stereo_s2_min` is `stereo_s2` with the right crop shifted "
-            "(`--right-offset min`) so that most matches lie inside the crop; `stereo_s8` (a coarser grid) is used "
-            "for evaluation only. "
+            "(`--right-offset min`) so that most matches lie inside the crop; `stereo_s8` (a coarser grid) is for "
+            "evaluation only, where it was rendered (the metrics below name the sets scored). "
         )
         if name == "stereonet":
             s += "Loss: smooth L1 on valid pixels of `disparity` + 0.5 x `disparity_low` + 0.3 x the pre-refinement low-res disparity."
