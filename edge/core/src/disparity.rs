@@ -61,6 +61,12 @@ pub struct DisparityParams {
     pub peak_curvature: f32,
     /// Matching passes at the finest level (each re-warps by the previous estimate).
     pub finest_passes: usize,
+    /// A match's disparity takes the prior where the warp sampled it for the matched
+    /// offset (`o + prior(x + o)`, `o` sub-pixel) instead of at the reference pixel
+    /// (`o + prior(x)`). The two agree where the prior is flat or the offset 0; where the
+    /// prior's slope is not the surface's (a network's field between its cells) only the
+    /// first is the shift the window measured.
+    pub prior_at_match: bool,
     /// Threads that match offsets and fit rows side by side (1: the calling thread only;
     /// the pipeline runs its two directions side by side, one thread each). The result does
     /// not depend on it.
@@ -84,6 +90,7 @@ impl Default for DisparityParams {
             highpass_radius: 4,
             peak_curvature: 0.1,
             finest_passes: 2,
+            prior_at_match: false,
             threads: 1,
         }
     }
@@ -103,6 +110,28 @@ impl DisparityParams {
             search_radius: 2,
             finest_passes: 1,
             ..self.clone()
+        }
+    }
+
+    /// [`Self::refinement`] as the pipeline runs it on video, warm-started at a coarser
+    /// level than it refines at: two passes (the second matches from the first's fit, as
+    /// the classic search's finest level does: sub-pixel peaks measured at a large offset
+    /// from the network's field are biased), the prior taken where the warp sampled it
+    /// ([`Self::prior_at_match`]), and a fit needs a support of 10 (weak matches in
+    /// untextured gaps no longer make a small window's fit). Chosen on pipeline renders that
+    /// are not the README's scenes (the tissue and ColorChecker scenes at seeds 12 and 11,
+    /// other tilts, a 4500 K illuminant; 3 frames, the network at 512x272): on the pixels
+    /// both trust, tissue 0.239 / 0.238 / 0.241 px against 0.243 / 0.249 / 0.240 for one
+    /// pass (classic 0.254-0.260), ColorChecker 0.088 / 0.095 / 0.081 against 0.107 / 0.113
+    /// / 0.088 (classic 0.084-0.091). On the 24 validation pairs of [`Self::refinement`]
+    /// (single pairs, cold, at full resolution) it is slightly worse (same-pixel EPE 0.167
+    /// against 0.164 px), so the single-pair route keeps that.
+    pub fn video_refinement(&self) -> DisparityParams {
+        DisparityParams {
+            finest_passes: 2,
+            prior_at_match: true,
+            min_support: 10.0,
+            ..self.refinement()
         }
     }
 }
@@ -619,7 +648,22 @@ fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: 
                 continue;
             }
             let delta = (0.5 * (a - c) / curv).clamp(-0.5, 0.5);
-            disp[x] = prior_d + (o_min + k as i32) as f32 + delta;
+            let offset = (o_min + k as i32) as f32 + delta;
+            let base = if p.prior_at_match {
+                // The warp sampled the prior at the candidates' columns, all of them inside
+                // the row (every candidate was scored): interpolate around the offset.
+                let at = x as f32 + offset;
+                let x0 = (at.floor().max(0.0) as usize).min(w - 2);
+                let t = at - x0 as f32;
+                let row = &prior.data[y * w..(y + 1) * w];
+                row[x0] * (1.0 - t) + row[x0 + 1] * t
+            } else {
+                prior_d
+            };
+            if !base.is_finite() {
+                continue;
+            }
+            disp[x] = base + offset;
             let q = ((s - p.min_similarity) / (1.0 - p.min_similarity)).clamp(0.0, 1.0);
             let total = g_int.window(x, y, r);
             let centre = g_int.window(x, y, 1) * full / 9.0;
@@ -1133,6 +1177,49 @@ mod tests {
         let median = err[err.len() / 2];
         let p95 = err[err.len() * 95 / 100];
         assert!(median < 0.15 && p95 < 0.5, "median {median:.3} px, p95 {p95:.3} px");
+    }
+
+    #[test]
+    fn a_match_takes_the_prior_where_the_warp_sampled_it() {
+        // VIS is NIR shifted by a constant 3 px; the prior is a ramp through 3 px (slope
+        // 0.05), so the matched offset o is about 3 - prior(x + o): o + prior(x + o) is the
+        // shift the window measured, o + prior(x) is off by the ramp's rise over o.
+        let (w, h) = (96, 60);
+        let mut nir = Plane::new(w, h);
+        let mut vis = Plane::new(w, h);
+        let mut prior = Plane::new(w, h);
+        for y in 0..h {
+            for x in 0..w {
+                let (xf, yf) = (x as f64, y as f64);
+                // The texture at a fourth of its scale: finer than the search range, so
+                // that the matches are unique within +-2 px.
+                nir.data[y * w + x] = texture(2.5 * xf, 2.5 * yf);
+                vis.data[y * w + x] = texture(2.5 * (xf - 3.0), 2.5 * yf);
+                prior.data[y * w + x] = 3.0 + 0.05 * (xf as f32 - 48.0);
+            }
+        }
+        let err = |prior_at_match: bool| {
+            let p = DisparityParams {
+                highpass_radius: 0,
+                prior_at_match,
+                ..Default::default()
+            };
+            let (d, _) = match_level(&nir, &vis, &prior, (-2, 2), &p);
+            let e: Vec<f64> = d
+                .data
+                .iter()
+                .filter(|d| d.is_finite())
+                .map(|d| (*d as f64 - 3.0).abs())
+                .collect();
+            assert!(e.len() > w * h / 10, "{} matches", e.len());
+            e.iter().sum::<f64>() / e.len() as f64
+        };
+        let (at_pixel, at_match) = (err(false), err(true));
+        // The rest (0.034 px here) is the sub-pixel peak's own bias, the same both ways.
+        assert!(
+            at_match < 0.8 * at_pixel,
+            "mean error {at_match:.3} px at the match, {at_pixel:.3} at the pixel"
+        );
     }
 
     /// Every plane of the two fields equal bit for bit (NaN where NaN).

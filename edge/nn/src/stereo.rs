@@ -663,7 +663,7 @@ impl DisparityMethod for NetDisparity {
             threads: self.net.threads,
             ..params.clone()
         }
-        .refinement();
+        .video_refinement();
         let refined = refine_disparity_reduced(reference, other, &field, &params);
         // The network's value counts where the refinement confirmed it, replaced it or had
         // nothing to match; where its matches lie on one side only it stays unconfirmed
