@@ -121,10 +121,9 @@ impl DisparityParams {
     /// untextured gaps no longer make a small window's fit). Chosen on pipeline renders that
     /// are not the README's scenes (`models/tools/pipeline_validation/`: the tissue and
     /// ColorChecker scenes at seeds 12 and 11, other tilts, a 4500 K illuminant; 3 frames, the
-    /// network at 512x272): on the pixels
-    /// both trust, tissue 0.239 / 0.238 / 0.241 px against 0.243 / 0.249 / 0.240 for one
-    /// pass (classic 0.254-0.260), ColorChecker 0.088 / 0.095 / 0.081 against 0.107 / 0.113
-    /// / 0.088 (classic 0.084-0.091). On the 24 validation pairs of [`Self::refinement`]
+    /// network at 512x272): on the pixels both trust, tissue 0.239 / 0.238 / 0.241 px
+    /// against 0.243 / 0.249 / 0.240 for one pass (classic 0.254-0.260), ColorChecker 0.088
+    /// / 0.095 / 0.081 against 0.107 / 0.113 / 0.088 (classic 0.084-0.091). On the 24 validation pairs of [`Self::refinement`]
     /// (single pairs, cold, at full resolution) it is slightly worse (same-pixel EPE 0.167
     /// against 0.164 px), so the single-pair route keeps that.
     pub fn video_refinement(&self) -> DisparityParams {
@@ -1192,8 +1191,8 @@ mod tests {
         for y in 0..h {
             for x in 0..w {
                 let (xf, yf) = (x as f64, y as f64);
-                // The texture at a fourth of its scale: finer than the search range, so
-                // that the matches are unique within +-2 px.
+                // The texture at 1/2.5 of its scale: fine enough that the matches are
+                // unique within +-2 px.
                 nir.data[y * w + x] = texture(2.5 * xf, 2.5 * yf);
                 vis.data[y * w + x] = texture(2.5 * (xf - 3.0), 2.5 * yf);
                 prior.data[y * w + x] = 3.0 + 0.05 * (xf as f32 - 48.0);
