@@ -121,11 +121,10 @@ impl DisparityParams {
     /// untextured gaps no longer make a small window's fit). Chosen on pipeline renders that
     /// are not the README's scenes (`models/tools/pipeline_validation/`: the tissue and
     /// ColorChecker scenes at seeds 12 and 11, other tilts, a 4500 K illuminant; 3 frames, the
-    /// network at 512x272): on the pixels both trust, tissue 0.239 / 0.238 / 0.241 px
-    /// against 0.243 / 0.249 / 0.240 for one pass (classic 0.254-0.260), ColorChecker 0.088
-    /// / 0.095 / 0.081 against 0.107 / 0.113 / 0.088 (classic 0.084-0.091). On the 24 validation pairs of [`Self::refinement`]
-    /// (single pairs, cold, at full resolution) it is slightly worse (same-pixel EPE 0.167
-    /// against 0.164 px), so the single-pair route keeps that.
+    /// network at 512x272), where one pass and each of the three parts alone were less
+    /// accurate (README, Networks). On the 24 validation pairs of [`Self::refinement`]
+    /// (single pairs, cold, at full resolution) it was slightly worse, so the single-pair
+    /// route keeps that.
     pub fn video_refinement(&self) -> DisparityParams {
         DisparityParams {
             finest_passes: 2,
