@@ -67,6 +67,21 @@ pub struct DisparityParams {
     /// prior's slope is not the surface's (a network's field between its cells) only the
     /// first is the shift the window measured.
     pub prior_at_match: bool,
+    /// The search radius of the last pass at the finest level, where it differs from
+    /// `search_radius` (`None`: the same). Every candidate of a match must have been scored
+    /// (its shifted window inside the image and textured), so a wider last pass keeps only
+    /// the matches whose surroundings are textured over that span.
+    pub last_pass_radius: Option<i32>,
+    /// In that last pass, the weight of a match some of whose candidates could not be
+    /// scored (a shifted window outside the image, or untextured: the match lies beside a
+    /// flat area); 0 drops it, as every other pass does. Between the two, a wide last
+    /// pass keeps such matches but lets the ones with textured surroundings lead the fit.
+    pub last_pass_partial_weight: f32,
+    /// [`refine_disparity`] of a prior coarser than `finest_level` starts at the prior's
+    /// level: one pass at each level from there down to `finest_level + 1`, each from the
+    /// previous one's fit upsampled (the prior kept where the fit did not confirm it), as the
+    /// classic search descends its pyramid; then the `finest_passes` at `finest_level`.
+    pub refine_from_prior_level: bool,
     /// Threads that match offsets and fit rows side by side (1: the calling thread only;
     /// the pipeline runs its two directions side by side, one thread each). The result does
     /// not depend on it.
@@ -91,6 +106,9 @@ impl Default for DisparityParams {
             peak_curvature: 0.1,
             finest_passes: 2,
             prior_at_match: false,
+            last_pass_radius: None,
+            last_pass_partial_weight: 0.0,
+            refine_from_prior_level: false,
             threads: 1,
         }
     }
@@ -114,20 +132,30 @@ impl DisparityParams {
     }
 
     /// [`Self::refinement`] as the pipeline runs it on video, warm-started at a coarser
-    /// level than it refines at: two passes (the second matches from the first's fit, as
-    /// the classic search's finest level does: sub-pixel peaks measured at a large offset
-    /// from the network's field are biased), the prior taken where the warp sampled it
-    /// ([`Self::prior_at_match`]), and a fit needs a support of 10 (weak matches in
-    /// untextured gaps no longer make a small window's fit). Chosen on pipeline renders that
-    /// are not the README's scenes (`models/tools/pipeline_validation/`: the tissue and
-    /// ColorChecker scenes at seeds 12 and 11, other tilts, a 4500 K illuminant; 3 frames, the
-    /// network at 512x272), where one pass and each of the three parts alone were less
-    /// accurate (README, Networks). On the 24 validation pairs of [`Self::refinement`]
-    /// (single pairs, cold, at full resolution) it was slightly worse, so the single-pair
+    /// level than it refines at. One pass at the network's own level comes first
+    /// ([`Self::refine_from_prior_level`]), as the classic search descends its pyramid;
+    /// then two at the finest level, the second from the first's fit (sub-pixel peaks
+    /// measured at a large offset from the network's field are biased). The second
+    /// searches +-4, the classic search's radius ([`Self::last_pass_radius`]), and a match
+    /// there whose shifted windows were not all scored counts a tenth
+    /// ([`Self::last_pass_partial_weight`]): beside the ColorChecker's black gaps such
+    /// matches are biased, on tissue they still help. A match takes the prior where the warp
+    /// sampled it ([`Self::prior_at_match`]), and a fit needs a support of 10 (weak matches
+    /// in untextured gaps no longer make a small window's fit).
+    ///
+    /// Chosen on pipeline renders that are not the README's scenes
+    /// (`models/tools/pipeline_validation/`: the tissue and ColorChecker scenes at seeds 12
+    /// and 11, other tilts, a 4500 K illuminant; 3 frames, the network at 512x272), by the
+    /// smallest margin over the classic default on the pixels both trust across the six
+    /// frames (README, Networks). On the 24 validation pairs of [`Self::refinement`] (single
+    /// pairs, cold, at full resolution) two passes were slightly worse, so the single-pair
     /// route keeps that.
     pub fn video_refinement(&self) -> DisparityParams {
         DisparityParams {
             finest_passes: 2,
+            last_pass_radius: Some(4),
+            last_pass_partial_weight: 0.1,
+            refine_from_prior_level: true,
             prior_at_match: true,
             min_support: 10.0,
             ..self.refinement()
@@ -484,7 +512,14 @@ impl Integral<1> {
 }
 
 /// Raw matches at one level: disparity (level pixels) and confidence weight.
-fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: &DisparityParams) -> (Plane, Plane) {
+fn match_level(
+    nir: &Plane,
+    vis: &Plane,
+    prior: &Plane,
+    offsets: (i32, i32),
+    partial_weight: f32,
+    p: &DisparityParams,
+) -> (Plane, Plane) {
     let (w, h) = (nir.width, nir.height);
     let n = w * h;
     // VIS warped by the prior.
@@ -615,16 +650,22 @@ fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: 
                 continue;
             }
             // Every candidate must have been scored: near the borders the true match may be
-            // among the unscored ones, and the best of the rest would be a false match.
-            if (0..count).any(|k| !zncc[k * n + i].is_finite()) {
+            // among the unscored ones, and the best of the rest would be a false match. With
+            // `partial_weight` such a match counts that much instead, its peak among the
+            // scored candidates.
+            let partial = (0..count).any(|k| !zncc[k * n + i].is_finite());
+            if partial && partial_weight <= 0.0 {
                 continue;
             }
-            let mut k = 0;
-            for j in 1..count {
+            let Some(k) = (0..count).filter(|&j| zncc[j * n + i].is_finite()).reduce(|k, j| {
                 if zncc[j * n + i].abs() > zncc[k * n + i].abs() {
-                    k = j;
+                    j
+                } else {
+                    k
                 }
-            }
+            }) else {
+                continue;
+            };
             let s = zncc[k * n + i].abs();
             if s < p.min_similarity || k == 0 || k == count - 1 {
                 continue; // weak, or the optimum may lie outside the searched range
@@ -633,6 +674,7 @@ fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: 
             let rival = (0..count)
                 .filter(|&j| j + 1 < k || j > k + 1)
                 .map(|j| zncc[j * n + i].abs())
+                .filter(|z| z.is_finite())
                 .fold(0.0f32, f32::max);
             if rival > s - p.uniqueness_margin {
                 continue;
@@ -674,7 +716,8 @@ fn match_level(nir: &Plane, vis: &Plane, prior: &Plane, offsets: (i32, i32), p: 
             // Peak sharpness: a smooth ramp correlates well at every shift, so only a curved
             // peak localises the match.
             let sharp = -curv / (-curv + p.peak_curvature);
-            conf[x] = q * q * centred * centred * sharp;
+            let partial = if partial { partial_weight } else { 1.0 };
+            conf[x] = q * q * centred * centred * sharp * partial;
         }
     });
     (disp, conf)
@@ -959,7 +1002,7 @@ pub fn disparity_coarse_to_fine_reduced(nir: &Reductions, vis: &Reductions, p: &
         (p.min_disparity / s).floor() as i32 - 1,
         (p.max_disparity / s).ceil() as i32 + 1,
     );
-    let (d, c) = match_level(&pyr_n[top - finest], &pyr_v[top - finest], &prior, offsets, p);
+    let (d, c) = match_level(&pyr_n[top - finest], &pyr_v[top - finest], &prior, offsets, 0.0, p);
     let range_at = |level: usize| {
         let s = (1usize << level) as f64;
         ((p.min_disparity / s) as f32 - 2.0, (p.max_disparity / s) as f32 + 2.0)
@@ -968,28 +1011,63 @@ pub fn disparity_coarse_to_fine_reduced(nir: &Reductions, vis: &Reductions, p: &
     let (mut last_d, mut last_c) = (d, c);
     for level in (finest..top).rev() {
         let (n, v) = (&pyr_n[level - finest], &pyr_v[level - finest]);
-        let passes = if level == finest { p.finest_passes.max(1) } else { 1 };
+        let (passes, last) = if level == finest {
+            (p.finest_passes.max(1), Round::last(p))
+        } else {
+            (1, Round::plain(p))
+        };
         let upsampled = upsample_disparity(&est, n.width, n.height);
-        (est, support, last_d, last_c) = search_residual(n, v, upsampled, passes, range_at(level), p);
+        (est, support, last_d, last_c) = search_residual(n, v, upsampled, passes, last, range_at(level), p);
     }
     scaled_field(finest, est, support, last_d, last_c)
 }
 
-/// `passes` rounds of the residual search (`+-search_radius` around `prior`, level
-/// pixels) and its local affine fit at one level, each round from the previous fit.
-/// Returns the fit, its support and the last round's raw matches and confidence.
+/// How a round of [`search_residual`] matches: its search radius (level pixels) and the
+/// weight of its matches not every candidate of which was scored (0: dropped).
+#[derive(Clone, Copy)]
+struct Round {
+    radius: i32,
+    partial_weight: f32,
+}
+
+impl Round {
+    /// Every round but the finest level's last: `+-search_radius`, every candidate scored.
+    fn plain(p: &DisparityParams) -> Round {
+        Round {
+            radius: p.search_radius,
+            partial_weight: 0.0,
+        }
+    }
+
+    /// The last round at the finest level: [`DisparityParams::last_pass_radius`] and
+    /// [`DisparityParams::last_pass_partial_weight`].
+    fn last(p: &DisparityParams) -> Round {
+        Round {
+            radius: p.last_pass_radius.unwrap_or(p.search_radius),
+            partial_weight: p.last_pass_partial_weight,
+        }
+    }
+}
+
+/// `passes` rounds of the residual search (around `prior`, level pixels; the last round as
+/// `last`, the others [`Round::plain`]) and its local affine fit at one level, each round
+/// from the previous fit. Returns the fit, its support and the last round's raw matches
+/// and confidence.
 fn search_residual(
     nir: &Plane,
     vis: &Plane,
     mut prior: Plane,
     passes: usize,
+    last: Round,
     range: (f32, f32),
     p: &DisparityParams,
 ) -> (Plane, Plane, Plane, Plane) {
-    let r = p.search_radius;
+    let passes = passes.max(1);
     let mut out = None;
-    for _ in 0..passes.max(1) {
-        let (d, c) = match_level(nir, vis, &prior, (-r, r), p);
+    for pass in 0..passes {
+        let round = if pass + 1 == passes { last } else { Round::plain(p) };
+        let r = round.radius;
+        let (d, c) = match_level(nir, vis, &prior, (-r, r), round.partial_weight, p);
         let (est, support) = fit_level(&d, &c, &prior, range, p);
         prior = est.clone();
         out = Some((est, support, d, c));
@@ -1016,7 +1094,9 @@ fn scaled_field(level: usize, mut est: Plane, support: Plane, mut matches: Plane
 /// Refines a dense estimate (a disparity network's, which resolves about one of its
 /// coarse cells) with the finest level of the search above: at `p.finest_level`,
 /// `p.finest_passes` rounds match the high-passed images within `p.search_radius` level
-/// pixels of the estimate and fit the matches locally (`p.fit_radii`). Where matches
+/// pixels of the estimate (the last round `p.last_pass_radius`) and fit the matches locally
+/// (`p.fit_radii`); with `p.refine_from_prior_level` one round at each coarser level down
+/// from the estimate's own comes first. Where matches
 /// surround a pixel their fit replaces the estimate (sub-pixel exact on smooth surfaces,
 /// as the classic search is); elsewhere (no texture, occlusions, an estimate further off
 /// than the search radius, matches on one side only) the estimate stays. The support says
@@ -1031,7 +1111,11 @@ pub fn refine_disparity(
     prior: &DisparityField,
     p: &DisparityParams,
 ) -> DisparityField {
-    let level = p.finest_level;
+    let level = if p.refine_from_prior_level {
+        p.finest_level.max(prior.level)
+    } else {
+        p.finest_level
+    };
     refine_disparity_reduced(
         &Reductions::new(reference, level),
         &Reductions::new(other, level),
@@ -1054,19 +1138,52 @@ pub fn refine_disparity_reduced(
         reference.coarsest() >= level && other.coarsest() >= level,
         "reduced to level {level}"
     );
-    let n = matching_pyramid(reference, level, level, p).remove(0);
-    let v = matching_pyramid(other, level, level, p).remove(0);
-    let s = (1usize << p.finest_level) as f64;
-    let (w, h) = (n.width, n.height);
-    let mut start = Plane::new(w, h);
-    par_rows1(p.threads, w, &mut start.data, |y, row| {
-        for (x, v) in row.iter_mut().enumerate() {
-            let (xf, yf) = ((x as f64 + 0.5) * s - 0.5, (y as f64 + 0.5) * s - 0.5);
-            *v = prior.at(xf, yf) / s as f32;
+    // The levels it passes through: from the prior's (reduced that far) or the finest alone.
+    let from = if p.refine_from_prior_level {
+        prior.level.max(level).min(reference.coarsest()).min(other.coarsest())
+    } else {
+        level
+    };
+    let mut pyr_n = matching_pyramid(reference, level, from, p);
+    let mut pyr_v = matching_pyramid(other, level, from, p);
+    let range_at = |lv: usize| {
+        let s = (1usize << lv) as f64;
+        ((p.min_disparity / s) as f32, (p.max_disparity / s) as f32)
+    };
+    // The prior on the grid of level `from`, in its pixels.
+    let mut start = {
+        let s = (1usize << from) as f64;
+        let (w, h) = (pyr_n[from - level].width, pyr_n[from - level].height);
+        let mut start = Plane::new(w, h);
+        par_rows1(p.threads, w, &mut start.data, |y, row| {
+            for (x, v) in row.iter_mut().enumerate() {
+                let (xf, yf) = ((x as f64 + 0.5) * s - 0.5, (y as f64 + 0.5) * s - 0.5);
+                *v = prior.at(xf, yf) / s as f32;
+            }
+        });
+        start
+    };
+    for lv in (level + 1..=from).rev() {
+        let (n, v) = (&pyr_n[lv - level], &pyr_v[lv - level]);
+        let (mut est, support, _, _) = search_residual(n, v, start.clone(), 1, Round::plain(p), range_at(lv), p);
+        for ((e, s0), sup) in est.data.iter_mut().zip(&start.data).zip(&support.data) {
+            if !s0.is_finite() || !e.is_finite() || *sup <= 0.0 {
+                *e = *s0;
+            }
         }
-    });
-    let range = ((p.min_disparity / s) as f32, (p.max_disparity / s) as f32);
-    let (mut est, mut support, d, c) = search_residual(&n, &v, start.clone(), p.finest_passes, range, p);
+        let finer = &pyr_n[lv - 1 - level];
+        start = upsample_disparity(&est, finer.width, finer.height);
+    }
+    let (n, v) = (pyr_n.swap_remove(0), pyr_v.swap_remove(0));
+    let (mut est, mut support, d, c) = search_residual(
+        &n,
+        &v,
+        start.clone(),
+        p.finest_passes,
+        Round::last(p),
+        range_at(level),
+        p,
+    );
     // Extrapolation from matches on one side (negative support) carries the slope's error
     // over up to the largest fit radius: there the dense estimate is the better one, but
     // its matches did not confirm it, so the support stays negative (a caller that trusts
@@ -1203,7 +1320,7 @@ mod tests {
                 prior_at_match,
                 ..Default::default()
             };
-            let (d, _) = match_level(&nir, &vis, &prior, (-2, 2), &p);
+            let (d, _) = match_level(&nir, &vis, &prior, (-2, 2), 0.0, &p);
             let e: Vec<f64> = d
                 .data
                 .iter()
@@ -1218,6 +1335,105 @@ mod tests {
         assert!(
             at_match < 0.8 * at_pixel,
             "mean error {at_match:.3} px at the match, {at_pixel:.3} at the pixel"
+        );
+    }
+
+    #[test]
+    fn a_partial_weight_keeps_the_matches_beside_a_flat_area_at_that_weight() {
+        // Texture left of column 60, flat to its right, VIS shifted by 3 px; the prior is
+        // right. Searching +-4, a window within a few pixels of the flat area has shifted
+        // windows there (untextured, not scored), as a window near the image's border has
+        // shifted windows outside it.
+        let (w, h) = (120, 40);
+        let mut nir = Plane::new(w, h);
+        let mut vis = Plane::new(w, h);
+        let flat = |x: f64| x >= 60.0;
+        for y in 0..h {
+            for x in 0..w {
+                let (xf, yf) = (x as f64, y as f64);
+                nir.data[y * w + x] = if flat(xf) { 0.4 } else { texture(2.5 * xf, 2.5 * yf) };
+                let xn = xf - 3.0;
+                vis.data[y * w + x] = if flat(xn) { 0.4 } else { texture(2.5 * xn, 2.5 * yf) };
+            }
+        }
+        let prior = Plane::filled(w, h, 3.0);
+        let p = DisparityParams {
+            highpass_radius: 0,
+            ..Default::default()
+        };
+        let (d0, c0) = match_level(&nir, &vis, &prior, (-4, 4), 0.0, &p);
+        let (d1, c1) = match_level(&nir, &vis, &prior, (-4, 4), 0.1, &p);
+        let mut only_partial = 0;
+        for i in 0..w * h {
+            if d0.data[i].is_finite() {
+                // Every candidate scored: the same match either way.
+                assert_eq!((d0.data[i], c0.data[i]), (d1.data[i], c1.data[i]), "pixel {i}");
+            } else if d1.data[i].is_finite() {
+                only_partial += 1;
+                let x = i % w;
+                // Beside the flat area, or where shifted windows leave the image.
+                assert!(
+                    x < 8 || (52..64).contains(&x),
+                    "column {x}: neither beside the flat area nor the border"
+                );
+                assert!((d1.data[i] - 3.0).abs() < 0.5, "pixel {i}: {}", d1.data[i]);
+                assert!(c1.data[i] <= 0.1, "pixel {i}: confidence {}", c1.data[i]);
+            }
+        }
+        assert!(only_partial >= h, "{only_partial} partly scored matches kept");
+    }
+
+    #[test]
+    fn refinement_from_the_prior_level_brings_in_an_estimate_beyond_the_finest_search() {
+        // A slanted plane; the estimate on a 1/4 grid is 3.2 px off everywhere: beyond the
+        // +-2 px the finest level searches (its peak must lie inside the range), but 0.8 px
+        // of the estimate's own level.
+        let (w, h) = (480, 240);
+        let truth = |x: f64, y: f64| 41.0 + 0.04 * x - 0.02 * y;
+        let mut nir = Plane::new(w, h);
+        let mut vis = Plane::new(w, h);
+        for y in 0..h {
+            for x in 0..w {
+                let (xf, yf) = (x as f64, y as f64);
+                nir.data[y * w + x] = texture(xf, yf);
+                let mut xn = xf;
+                for _ in 0..20 {
+                    xn = xf - truth(xn, yf);
+                }
+                vis.data[y * w + x] = 0.9 - 1.7 * texture(xn, yf);
+            }
+        }
+        let (lw, lh) = (w / 4, h / 4);
+        let mut coarse = Plane::new(lw, lh);
+        for j in 0..lh {
+            for i in 0..lw {
+                let (x, y) = (4.0 * i as f64 + 1.5, 4.0 * j as f64 + 1.5);
+                coarse.data[j * lw + i] = (truth(x, y) + 3.2) as f32;
+            }
+        }
+        let prior = DisparityField::dense(2, coarse);
+        let median_error = |from_prior_level: bool| {
+            let p = DisparityParams {
+                min_disparity: 0.0,
+                max_disparity: 100.0,
+                finest_level: 0,
+                refine_from_prior_level: from_prior_level,
+                ..Default::default()
+            }
+            .refinement();
+            let f = refine_disparity(&nir, &vis, &prior, &p);
+            let mut e: Vec<f64> = (16..h - 16)
+                .step_by(5)
+                .flat_map(|y| (16..w - 64).step_by(5).map(move |x| (x, y)))
+                .map(|(x, y)| (f.at(x as f64, y as f64) as f64 - truth(x as f64, y as f64)).abs())
+                .collect();
+            e.sort_by(f64::total_cmp);
+            e[e.len() / 2]
+        };
+        let (finest_only, from_prior) = (median_error(false), median_error(true));
+        assert!(
+            finest_only > 2.0 && from_prior < 0.15,
+            "median error {finest_only:.3} px at the finest level alone, {from_prior:.3} px from the prior's level"
         );
     }
 
