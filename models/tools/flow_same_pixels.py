@@ -49,7 +49,7 @@ def main() -> None:
             epe = [float(np.mean(np.linalg.norm(gt[common, :2] - f[common, :2], axis=1))) for f in flows]
             print(
                 f"{scene}/{name}: {common.mean():.3f} of the pixels; "
-                + ", ".join(f"{run} {e:.3f} px" for run, e in zip(a.runs, epe))
+                + ", ".join(f"{run} {e:.4f} px" for run, e in zip(a.runs, epe))
             )
 
 

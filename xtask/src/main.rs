@@ -521,7 +521,7 @@ fn pipeline_accuracy(sim: &Path, edge: &Path, w: &Path) -> Result<()> {
                 let own = specfuse_e2e::score_frame(&truth, &out, k)?;
                 let same = specfuse_e2e::paired_flow(&truth, [&classic, &out], k)?;
                 rows.push(format!(
-                    "| {scene} | {label} | {k} | {:.3} | {:.2} | {:.2} | {:.3} / {:.3} | {:.1} / {:.1} | {:.3} / {:.3} | {:.2} / {:.2} | {:.0} / {:.0} % |",
+                    "| {scene} | {label} | {k} | {:.3} | {:.2} | {:.2} | {:.4} / {:.4} | {:.1} / {:.1} | {:.3} / {:.3} | {:.2} / {:.2} | {:.0} / {:.0} % |",
                     own.epe_px,
                     own.valid,
                     same.common,
