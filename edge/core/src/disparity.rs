@@ -1243,20 +1243,17 @@ mod tests {
         (0.5 + 0.2 * v) as f32
     }
 
-    #[test]
-    fn recovers_a_slanted_plane_across_a_contrast_change() {
-        let (w, h) = (640, 320);
-        // True disparity: a slanted plane, tens of pixels at the coarsest level.
-        let truth = |x: f64, y: f64| 83.0 + 0.05 * x - 0.03 * y;
+    /// A `w x h` pair of [`texture`] seen with disparity `truth` (a slanted plane): NIR the
+    /// texture, VIS at `x_vis = x_nir + d` the same point with a different gain, offset and
+    /// inverted contrast (brightness constancy does not hold).
+    fn slanted_pair(w: usize, h: usize, truth: impl Fn(f64, f64) -> f64) -> (Plane, Plane) {
         let mut nir = Plane::new(w, h);
         let mut vis = Plane::new(w, h);
         for y in 0..h {
             for x in 0..w {
                 let (xf, yf) = (x as f64, y as f64);
                 nir.data[y * w + x] = texture(xf, yf);
-                // VIS at x_vis = x_nir + d sees the same point; solve x_nir from x_vis
-                // iteratively for the slanted plane. Different gain, offset and
-                // inverted contrast: brightness constancy does not hold.
+                // Solve x_nir from x_vis iteratively for the slanted plane.
                 let mut xn = xf;
                 for _ in 0..20 {
                     xn = xf - truth(xn, yf);
@@ -1264,6 +1261,15 @@ mod tests {
                 vis.data[y * w + x] = 0.9 - 1.7 * texture(xn, yf);
             }
         }
+        (nir, vis)
+    }
+
+    #[test]
+    fn recovers_a_slanted_plane_across_a_contrast_change() {
+        let (w, h) = (640, 320);
+        // True disparity: a slanted plane, tens of pixels at the coarsest level.
+        let truth = |x: f64, y: f64| 83.0 + 0.05 * x - 0.03 * y;
+        let (nir, vis) = slanted_pair(w, h, truth);
         let p = DisparityParams {
             min_disparity: -50.0,
             max_disparity: 200.0,
@@ -1390,19 +1396,7 @@ mod tests {
         // of the estimate's own level.
         let (w, h) = (480, 240);
         let truth = |x: f64, y: f64| 41.0 + 0.04 * x - 0.02 * y;
-        let mut nir = Plane::new(w, h);
-        let mut vis = Plane::new(w, h);
-        for y in 0..h {
-            for x in 0..w {
-                let (xf, yf) = (x as f64, y as f64);
-                nir.data[y * w + x] = texture(xf, yf);
-                let mut xn = xf;
-                for _ in 0..20 {
-                    xn = xf - truth(xn, yf);
-                }
-                vis.data[y * w + x] = 0.9 - 1.7 * texture(xn, yf);
-            }
-        }
+        let (nir, vis) = slanted_pair(w, h, truth);
         let (lw, lh) = (w / 4, h / 4);
         let mut coarse = Plane::new(lw, lh);
         for j in 0..lh {
