@@ -11,7 +11,9 @@
 //! VIS image by the upsampled estimate and searches a small residual range. A match
 //! counts only if
 //! - both windows vary well above the image's noise floor (texture gate),
-//! - every candidate in the range was scored and the best is unique and not at the end.
+//! - every candidate in the range was scored and the best is unique and not at the end
+//!   (the pipeline's refinement keeps the matches not all of whose candidates were scored
+//!   in its last pass, at a fraction of their weight: `last_pass_partial_weight`).
 //!
 //! Its weight is the product of similarity, of how much of the window's gradient
 //! energy sits at its centre (pixels beside an edge are biased), and of peak sharpness.
@@ -79,8 +81,10 @@ pub struct DisparityParams {
     pub last_pass_partial_weight: f32,
     /// [`refine_disparity`] of a prior coarser than `finest_level` starts at the prior's
     /// level: one pass at each level from there down to `finest_level + 1`, each from the
-    /// previous one's fit upsampled (the prior kept where the fit did not confirm it), as the
+    /// previous one's fit upsampled (the prior kept where that fit had no support), as the
     /// classic search descends its pyramid; then the `finest_passes` at `finest_level`.
+    /// Where those confirm nothing (support 0) the result is the coarser passes' value.
+    /// A prior at `finest_level` or finer: no coarser pass.
     pub refine_from_prior_level: bool,
     /// Threads that match offsets and fit rows side by side (1: the calling thread only;
     /// the pipeline runs its two directions side by side, one thread each). The result does
@@ -131,9 +135,10 @@ impl DisparityParams {
         }
     }
 
-    /// [`Self::refinement`] as the pipeline runs it on video, warm-started at a coarser
-    /// level than it refines at. One pass at the network's own level comes first
-    /// ([`Self::refine_from_prior_level`]), as the classic search descends its pyramid;
+    /// [`Self::refinement`] as the pipeline runs it on video. Where the network runs at a
+    /// coarser level than the refinement (the fast setting: 512x272 refined at 1024x544),
+    /// one pass at the network's level comes first ([`Self::refine_from_prior_level`]), as
+    /// the classic search descends its pyramid;
     /// then two at the finest level, the second from the first's fit (sub-pixel peaks
     /// measured at a large offset from the network's field are biased). The second
     /// searches +-4, the classic search's radius ([`Self::last_pass_radius`]), and a match
@@ -654,7 +659,7 @@ fn match_level(
             // `partial_weight` such a match counts that much instead, its peak among the
             // scored candidates.
             let partial = (0..count).any(|k| !zncc[k * n + i].is_finite());
-            if partial && partial_weight <= 0.0 {
+            if partial && !(partial_weight > 0.0) {
                 continue;
             }
             let Some(k) = (0..count).filter(|&j| zncc[j * n + i].is_finite()).reduce(|k, j| {
@@ -674,8 +679,7 @@ fn match_level(
             let rival = (0..count)
                 .filter(|&j| j + 1 < k || j > k + 1)
                 .map(|j| zncc[j * n + i].abs())
-                .filter(|z| z.is_finite())
-                .fold(0.0f32, f32::max);
+                .fold(0.0f32, f32::max); // f32::max skips the unscored (NaN) ones
             if rival > s - p.uniqueness_margin {
                 continue;
             }
@@ -692,7 +696,8 @@ fn match_level(
             let offset = (o_min + k as i32) as f32 + delta;
             let base = if p.prior_at_match {
                 // The warp sampled the prior at the candidates' columns, all of them inside
-                // the row (every candidate was scored): interpolate around the offset.
+                // the row (the peak and its neighbours were scored): interpolate around the
+                // offset.
                 let at = x as f32 + offset;
                 let x0 = (at.floor().max(0.0) as usize).min(w - 2);
                 let t = at - x0 as f32;
@@ -716,8 +721,8 @@ fn match_level(
             // Peak sharpness: a smooth ramp correlates well at every shift, so only a curved
             // peak localises the match.
             let sharp = -curv / (-curv + p.peak_curvature);
-            let partial = if partial { partial_weight } else { 1.0 };
-            conf[x] = q * q * centred * centred * sharp * partial;
+            let weight = if partial { partial_weight.min(1.0) } else { 1.0 };
+            conf[x] = q * q * centred * centred * sharp * weight;
         }
     });
     (disp, conf)
@@ -1067,6 +1072,10 @@ fn search_residual(
     for pass in 0..passes {
         let round = if pass + 1 == passes { last } else { Round::plain(p) };
         let r = round.radius;
+        assert!(
+            r >= 1,
+            "a residual search radius of {r} level pixels: it must be at least 1"
+        );
         let (d, c) = match_level(nir, vis, &prior, (-r, r), round.partial_weight, p);
         let (est, support) = fit_level(&d, &c, &prior, range, p);
         prior = est.clone();
@@ -1124,7 +1133,9 @@ pub fn refine_disparity(
     )
 }
 
-/// [`refine_disparity`] of images already reduced to at least `p.finest_level`.
+/// [`refine_disparity`] of images already reduced to at least `p.finest_level` (with
+/// `p.refine_from_prior_level`, to the prior's level for its coarser passes: the levels
+/// not reduced to are skipped).
 pub fn refine_disparity_reduced(
     reference: &Reductions,
     other: &Reductions,
@@ -1150,10 +1161,10 @@ pub fn refine_disparity_reduced(
         let s = (1usize << lv) as f64;
         ((p.min_disparity / s) as f32, (p.max_disparity / s) as f32)
     };
-    // The prior on the grid of level `from`, in its pixels.
-    let mut start = {
-        let s = (1usize << from) as f64;
-        let (w, h) = (pyr_n[from - level].width, pyr_n[from - level].height);
+    // The prior on the grid of level `lv`, in its pixels.
+    let prior_on = |lv: usize| {
+        let s = (1usize << lv) as f64;
+        let (w, h) = (pyr_n[lv - level].width, pyr_n[lv - level].height);
         let mut start = Plane::new(w, h);
         par_rows1(p.threads, w, &mut start.data, |y, row| {
             for (x, v) in row.iter_mut().enumerate() {
@@ -1163,6 +1174,7 @@ pub fn refine_disparity_reduced(
         });
         start
     };
+    let mut start = prior_on(from);
     for lv in (level + 1..=from).rev() {
         let (n, v) = (&pyr_n[lv - level], &pyr_v[lv - level]);
         let (mut est, support, _, _) = search_residual(n, v, start.clone(), 1, Round::plain(p), range_at(lv), p);
@@ -1173,6 +1185,16 @@ pub fn refine_disparity_reduced(
         }
         let finer = &pyr_n[lv - 1 - level];
         start = upsample_disparity(&est, finer.width, finer.height);
+    }
+    if from > level {
+        // Known exactly where the prior is (upsampling twice or more widens an unknown
+        // area); where the passes left no value, the prior's.
+        let prior_here = prior_on(level);
+        for (v, q) in start.data.iter_mut().zip(&prior_here.data) {
+            if !q.is_finite() || !v.is_finite() {
+                *v = *q;
+            }
+        }
     }
     let (n, v) = (pyr_n.swap_remove(0), pyr_v.swap_remove(0));
     let (mut est, mut support, d, c) = search_residual(
@@ -1369,66 +1391,107 @@ mod tests {
         };
         let (d0, c0) = match_level(&nir, &vis, &prior, (-4, 4), 0.0, &p);
         let (d1, c1) = match_level(&nir, &vis, &prior, (-4, 4), 0.1, &p);
-        let mut only_partial = 0;
+        let (d_full, c_full) = match_level(&nir, &vis, &prior, (-4, 4), 1.0, &p);
+        let (mut beside_flat, mut beside_border) = (0, 0);
         for i in 0..w * h {
             if d0.data[i].is_finite() {
                 // Every candidate scored: the same match either way.
                 assert_eq!((d0.data[i], c0.data[i]), (d1.data[i], c1.data[i]), "pixel {i}");
             } else if d1.data[i].is_finite() {
-                only_partial += 1;
                 let x = i % w;
                 // Beside the flat area, or where shifted windows leave the image.
-                assert!(
-                    x < 8 || (52..64).contains(&x),
-                    "column {x}: neither beside the flat area nor the border"
-                );
+                if (52..64).contains(&x) {
+                    beside_flat += 1;
+                } else {
+                    assert!(x < 8, "column {x}: neither beside the flat area nor the border");
+                    beside_border += 1;
+                }
                 assert!((d1.data[i] - 3.0).abs() < 0.5, "pixel {i}: {}", d1.data[i]);
-                assert!(c1.data[i] <= 0.1, "pixel {i}: confidence {}", c1.data[i]);
+                // The same match at a tenth of its full weight.
+                assert_eq!(d1.data[i], d_full.data[i], "pixel {i}");
+                let want = 0.1 * c_full.data[i];
+                assert!(
+                    (c1.data[i] - want).abs() <= 1e-6 * want.max(1e-6),
+                    "pixel {i}: {} vs {want}",
+                    c1.data[i]
+                );
             }
         }
-        assert!(only_partial >= h, "{only_partial} partly scored matches kept");
+        assert!(
+            beside_flat >= h && beside_border >= h,
+            "partly scored matches kept: {beside_flat} beside the flat area, {beside_border} beside the border"
+        );
     }
 
     #[test]
     fn refinement_from_the_prior_level_brings_in_an_estimate_beyond_the_finest_search() {
-        // A slanted plane; the estimate on a 1/4 grid is 3.2 px off everywhere: beyond the
-        // +-2 px the finest level searches (its peak must lie inside the range), but 0.8 px
-        // of the estimate's own level.
-        let (w, h) = (480, 240);
-        let truth = |x: f64, y: f64| 41.0 + 0.04 * x - 0.02 * y;
-        let (nir, vis) = slanted_pair(w, h, truth);
-        let (lw, lh) = (w / 4, h / 4);
-        let mut coarse = Plane::new(lw, lh);
-        for j in 0..lh {
-            for i in 0..lw {
-                let (x, y) = (4.0 * i as f64 + 1.5, 4.0 * j as f64 + 1.5);
-                coarse.data[j * lw + i] = (truth(x, y) + 3.2) as f32;
+        // A slanted plane; the estimate, on a grid `2^prior_level` coarser than the image, is
+        // off everywhere by 1.6 px of the finest level refined at: beyond the +-2 level
+        // pixels it searches around it (the peak must lie inside the range), but within
+        // reach of the estimate's own level. One corner of the estimate is unknown.
+        for (w, h, prior_level, finest_level) in [(480, 240, 2, 0), (960, 480, 3, 1)] {
+            let truth = |x: f64, y: f64| 41.0 + 0.04 * x - 0.02 * y;
+            let (nir, vis) = slanted_pair(w, h, truth);
+            let cell = 1usize << prior_level;
+            let off = 3.2 * (1usize << finest_level) as f64;
+            let (lw, lh) = (w / cell, h / cell);
+            let mut coarse = Plane::new(lw, lh);
+            for j in 0..lh {
+                for i in 0..lw {
+                    let (x, y) = (
+                        (cell * i) as f64 + 0.5 * (cell - 1) as f64,
+                        (cell * j) as f64 + 0.5 * (cell - 1) as f64,
+                    );
+                    coarse.data[j * lw + i] = if i < 3 && j < 3 {
+                        f32::NAN
+                    } else {
+                        (truth(x, y) + off) as f32
+                    };
+                }
+            }
+            let prior = DisparityField::dense(prior_level, coarse);
+            let refined = |from_prior_level: bool| {
+                let p = DisparityParams {
+                    min_disparity: 0.0,
+                    max_disparity: 100.0,
+                    finest_level,
+                    refine_from_prior_level: from_prior_level,
+                    ..Default::default()
+                }
+                .refinement();
+                refine_disparity(&nir, &vis, &prior, &p)
+            };
+            let median_error = |f: &DisparityField| {
+                let mut e: Vec<f64> = (32..h - 32)
+                    .step_by(5)
+                    .flat_map(|y| (32..w - 64).step_by(5).map(move |x| (x, y)))
+                    .map(|(x, y)| (f.at(x as f64, y as f64) as f64 - truth(x as f64, y as f64)).abs())
+                    .collect();
+                e.sort_by(f64::total_cmp);
+                e[e.len() / 2]
+            };
+            let (finest_only, from_prior) = (refined(false), refined(true));
+            let (e0, e1) = (median_error(&finest_only), median_error(&from_prior));
+            let scale = (1usize << finest_level) as f64;
+            assert!(
+                e0 > 0.8 * off && e1 < 0.15 * scale,
+                "prior at level {prior_level}, refined at {finest_level}: median error {e0:.3} px at \
+                 the finest level alone, {e1:.3} px from the prior's level"
+            );
+            // A value exactly where the estimate, sampled on the result's grid, has one.
+            let d = &from_prior.disparity;
+            for y in 0..d.height {
+                for x in 0..d.width {
+                    let (xf, yf) = ((x as f64 + 0.5) * scale - 0.5, (y as f64 + 0.5) * scale - 0.5);
+                    let known = prior.at(xf, yf).is_finite();
+                    assert_eq!(
+                        d.data[y * d.width + x].is_finite(),
+                        known,
+                        "({x}, {y}) at level {finest_level}"
+                    );
+                }
             }
         }
-        let prior = DisparityField::dense(2, coarse);
-        let median_error = |from_prior_level: bool| {
-            let p = DisparityParams {
-                min_disparity: 0.0,
-                max_disparity: 100.0,
-                finest_level: 0,
-                refine_from_prior_level: from_prior_level,
-                ..Default::default()
-            }
-            .refinement();
-            let f = refine_disparity(&nir, &vis, &prior, &p);
-            let mut e: Vec<f64> = (16..h - 16)
-                .step_by(5)
-                .flat_map(|y| (16..w - 64).step_by(5).map(move |x| (x, y)))
-                .map(|(x, y)| (f.at(x as f64, y as f64) as f64 - truth(x as f64, y as f64)).abs())
-                .collect();
-            e.sort_by(f64::total_cmp);
-            e[e.len() / 2]
-        };
-        let (finest_only, from_prior) = (median_error(false), median_error(true));
-        assert!(
-            finest_only > 2.0 && from_prior < 0.15,
-            "median error {finest_only:.3} px at the finest level alone, {from_prior:.3} px from the prior's level"
-        );
     }
 
     /// Every plane of the two fields equal bit for bit (NaN where NaN).
