@@ -659,7 +659,7 @@ fn match_level(
             // `partial_weight` such a match counts that much instead, its peak among the
             // scored candidates.
             let partial = (0..count).any(|k| !zncc[k * n + i].is_finite());
-            if partial && !(partial_weight > 0.0) {
+            if partial && (partial_weight.is_nan() || partial_weight <= 0.0) {
                 continue;
             }
             let Some(k) = (0..count).filter(|&j| zncc[j * n + i].is_finite()).reduce(|k, j| {
