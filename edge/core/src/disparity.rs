@@ -1161,20 +1161,22 @@ pub fn refine_disparity_reduced(
         let s = (1usize << lv) as f64;
         ((p.min_disparity / s) as f32, (p.max_disparity / s) as f32)
     };
-    // The prior on the grid of level `lv`, in its pixels.
-    let prior_on = |lv: usize| {
+    // Writes the prior, on the grid of level `lv` in its pixels, into `dst`: everywhere,
+    // or (`unknown_only`) where `dst` or the prior has no value.
+    let put_prior = |lv: usize, dst: &mut Plane, unknown_only: bool| {
         let s = (1usize << lv) as f64;
-        let (w, h) = (pyr_n[lv - level].width, pyr_n[lv - level].height);
-        let mut start = Plane::new(w, h);
-        par_rows1(p.threads, w, &mut start.data, |y, row| {
+        par_rows1(p.threads, dst.width, &mut dst.data, |y, row| {
             for (x, v) in row.iter_mut().enumerate() {
                 let (xf, yf) = ((x as f64 + 0.5) * s - 0.5, (y as f64 + 0.5) * s - 0.5);
-                *v = prior.at(xf, yf) / s as f32;
+                let q = prior.at(xf, yf) / s as f32;
+                if !unknown_only || !q.is_finite() || !v.is_finite() {
+                    *v = q;
+                }
             }
         });
-        start
     };
-    let mut start = prior_on(from);
+    let mut start = Plane::new(pyr_n[from - level].width, pyr_n[from - level].height);
+    put_prior(from, &mut start, false);
     for lv in (level + 1..=from).rev() {
         let (n, v) = (&pyr_n[lv - level], &pyr_v[lv - level]);
         let (mut est, support, _, _) = search_residual(n, v, start.clone(), 1, Round::plain(p), range_at(lv), p);
@@ -1187,14 +1189,9 @@ pub fn refine_disparity_reduced(
         start = upsample_disparity(&est, finer.width, finer.height);
     }
     if from > level {
-        // Known exactly where the prior is (upsampling twice or more widens an unknown
-        // area); where the passes left no value, the prior's.
-        let prior_here = prior_on(level);
-        for (v, q) in start.data.iter_mut().zip(&prior_here.data) {
-            if !q.is_finite() || !v.is_finite() {
-                *v = *q;
-            }
-        }
+        // Known exactly where the prior is (each bilinear upsampling widens an unknown area
+        // by a pixel); where the passes left no value, the prior's.
+        put_prior(level, &mut start, true);
     }
     let (n, v) = (pyr_n.swap_remove(0), pyr_v.swap_remove(0));
     let (mut est, mut support, d, c) = search_residual(
