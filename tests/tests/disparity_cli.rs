@@ -167,6 +167,70 @@ fn the_networks_at_half_size_still_follow_the_ground_truth() {
     assert!(refined < 0.9 * net, "the refinement at 1/2: EPE {refined} vs {net}");
 }
 
+/// A `--max-disp` beyond the width searches 0..width-1 (no match lies further), says so,
+/// and gives that map to the bit; for the network it is still a map that follows the
+/// ground truth. Before the bound was clamped, 5000 px on a 320-px pair put the network's
+/// first search outside the image and left 0 % of the checked map.
+#[test]
+fn a_max_disp_beyond_the_width_searches_the_width() {
+    let gt = venus_truth();
+    let work = bin_dir().join("disparity-cli");
+    std::fs::create_dir_all(&work).unwrap();
+    for method in ["classic", "stereonet"] {
+        let run = |max: &str| {
+            let out = work.join(format!("{method}_max{max}.pfm"));
+            let d = venus();
+            let o = Command::new(bin("specfuse-edge"))
+                .args(["disparity", "--method", method, "--max-disp", max, "--left"])
+                .arg(d.join("im2.png"))
+                .arg("--right")
+                .arg(d.join("im6.png"))
+                .arg("--out")
+                .arg(&out)
+                .env("RUST_BACKTRACE", "0")
+                .output()
+                .expect("run specfuse-edge disparity");
+            let err = String::from_utf8_lossy(&o.stderr).to_string();
+            assert!(o.status.success(), "{method} --max-disp {max}:\n{err}");
+            (read_pfm(&out).expect("read the PFM").data, err)
+        };
+        let (wide, note) = run("5000");
+        let (widest, quiet) = run("433");
+        assert!(
+            note.contains("--max-disp 5000 exceeds the width") && note.contains("searching 0..433"),
+            "{method}: no note:\n{note}"
+        );
+        assert!(
+            !quiet.contains("exceeds the width"),
+            "{method}: a note at 433:\n{quiet}"
+        );
+        assert!(
+            wide.iter().zip(&widest).all(|(a, b)| a.to_bits() == b.to_bits()),
+            "{method}: --max-disp 5000 is not --max-disp 433"
+        );
+        if method == "stereonet" {
+            let (mut sum, mut n, mut known) = (0.0, 0usize, 0usize);
+            for (v, g) in wide.iter().zip(&gt) {
+                let Some(g) = g else { continue };
+                known += 1;
+                if v.is_finite() {
+                    sum += (v - g).abs() as f64;
+                    n += 1;
+                }
+            }
+            let (epe, density) = (sum / n.max(1) as f64, n as f64 / known as f64);
+            println!(
+                "stereonet venus --max-disp 5000: EPE {epe:.3} px over {:.1} %",
+                100.0 * density
+            );
+            assert!(
+                density > 0.6 && epe < 1.0,
+                "stereonet --max-disp 5000: EPE {epe} over {density}"
+            );
+        }
+    }
+}
+
 /// EPE and bad-1 % of row `method` in `table`.
 fn row(table: &str, method: &str) -> (f64, f64) {
     let line = table

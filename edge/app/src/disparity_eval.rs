@@ -69,8 +69,43 @@ pub struct EvalDisparityArgs {
     /// size, the networks at 1 up to 544x1024).
     #[arg(long, value_name = "N,...")]
     pub scales: Option<String>,
+    /// The search bound given for every pair: PX, or `quarter-width` (what `specfuse-edge
+    /// disparity` searches without `--max-disp`). Default: each pair's largest true
+    /// disparity x 1.1, rounded up (the tight bound of a user who knows the scene).
+    #[arg(long, value_name = "PX|quarter-width")]
+    pub max_disp: Option<MaxDisp>,
     #[command(flatten)]
     pub nn: NnArgs,
+}
+
+/// `eval disparity --max-disp`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum MaxDisp {
+    Pixels(f64),
+    QuarterWidth,
+}
+
+impl std::str::FromStr for MaxDisp {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        if s == "quarter-width" {
+            return Ok(Self::QuarterWidth);
+        }
+        match s.parse::<f64>() {
+            Ok(v) if v > 0.0 && v.is_finite() => Ok(Self::Pixels(v)),
+            _ => Err(format!("'{s}': a positive number of pixels or quarter-width")),
+        }
+    }
+}
+
+impl MaxDisp {
+    /// The bound for a pair `width` pixels wide.
+    fn for_width(self, width: usize) -> f64 {
+        match self {
+            Self::Pixels(v) => v,
+            Self::QuarterWidth => (width / 4) as f64,
+        }
+    }
 }
 
 /// One pair with ground truth (Middlebury convention, NaN = unknown).
@@ -328,6 +363,11 @@ pub fn run(a: &EvalDisparityArgs) -> Result<()> {
     if sets.is_empty() {
         bail!("give --middlebury DIR and/or --dataset DIR");
     }
+    if let Some(m) = a.max_disp {
+        for p in sets.iter_mut().flat_map(|(_, pairs)| pairs.iter_mut()) {
+            p.max_disp = m.for_width(p.left.width);
+        }
+    }
     let refs: Vec<(String, PathBuf)> = a
         .score
         .iter()
@@ -357,6 +397,13 @@ pub fn run(a: &EvalDisparityArgs) -> Result<()> {
         }
     }
     println!("specfuse-edge eval disparity: EPE over pixels with a value; bad-N over all known pixels (missing = bad); median ms per pair (session set-up excluded)");
+    match a.max_disp {
+        None => println!("search bound: each pair's largest true disparity x 1.1, rounded up"),
+        Some(MaxDisp::QuarterWidth) => {
+            println!("search bound: a quarter of each pair's width (--max-disp quarter-width)")
+        }
+        Some(MaxDisp::Pixels(v)) => println!("search bound: {v} px for every pair (at most its width - 1)"),
+    }
     println!("| data | method | EPE px | bad-1 % | bad-2 % | bad-3 % | density % | ms/pair |");
     println!("|---|---|---:|---:|---:|---:|---:|---:|");
     let mut common = Vec::new();
@@ -487,4 +534,21 @@ pub fn run(a: &EvalDisparityArgs) -> Result<()> {
         }
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::MaxDisp;
+
+    #[test]
+    fn a_search_bound_is_pixels_or_a_quarter_of_the_width() {
+        assert_eq!("64".parse::<MaxDisp>(), Ok(MaxDisp::Pixels(64.0)));
+        assert_eq!("quarter-width".parse::<MaxDisp>(), Ok(MaxDisp::QuarterWidth));
+        for bad in ["0", "-3", "inf", "NaN", "wide", ""] {
+            let e = bad.parse::<MaxDisp>().expect_err(bad);
+            assert!(e.contains("quarter-width"), "{bad}: {e}");
+        }
+        assert_eq!(MaxDisp::QuarterWidth.for_width(450), 112.0);
+        assert_eq!(MaxDisp::Pixels(200.0).for_width(450), 200.0);
+    }
 }

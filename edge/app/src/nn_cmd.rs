@@ -175,9 +175,10 @@ impl DisparityChoice {
         let net = DisparityNet::new(rt, kind)?.with_refinement(self == DisparityChoice::Stereonet);
         if kind == NetKind::Raft && rt.uses_repository_models() {
             eprintln!(
-                "specfuse-edge: note: the repository's raft_gray weights trained for 6 CPU-minutes and are worse than their \
-                 own initialisation on held-out pairs (models/raft_gray/card.md); stereonet or classic give better maps. \
-                 A model with the same contract in another --models-dir (or SPECFUSE_MODELS) replaces them."
+                "specfuse-edge: note: the repository's raft_gray weights are undertrained (minutes on a 2-core CPU, not \
+                 RAFT's GPU schedule): they stay behind stereonet on every set of models/raft_gray/card.md, so stereonet \
+                 or classic give better maps. A model with the same contract in another --models-dir (or \
+                 SPECFUSE_MODELS) replaces them."
             );
         }
         Ok(Some(net))
@@ -383,9 +384,20 @@ impl DisparityCmd {
                 folder.display()
             );
         }
-        let max_disp = self.max_disp.unwrap_or((left.width / 4) as f64);
+        let mut max_disp = self.max_disp.unwrap_or((left.width / 4) as f64);
         if !(max_disp > 0.0 && max_disp.is_finite()) {
             bail!("--max-disp {max_disp} must be positive");
+        }
+        // A match lies inside the right image: no disparity exceeds the width - 1. The
+        // networks centre their first search on the interval, so a larger bound would
+        // put it outside the image.
+        let widest = left.width.saturating_sub(1).max(1) as f64;
+        if max_disp > widest {
+            eprintln!(
+                "specfuse-edge: note: --max-disp {max_disp} exceeds the width of {} (a match lies inside the right image): searching 0..{widest}",
+                self.left.display()
+            );
+            max_disp = widest;
         }
         if let Some(px) = self.lr_check {
             if !(px >= 0.0 && px.is_finite()) {
@@ -466,6 +478,8 @@ impl DisparityCmd {
 /// runs down to `1/scale` (a power of two: finest level log2(scale), 1 in the disparity
 /// command) and the result is sampled at full resolution.
 pub fn classic_middlebury(left: &Plane, right: &Plane, max_disp: f64, scale: usize) -> Plane {
+    // No match lies beyond the other image (as the networks' `middlebury_range`).
+    let max_disp = max_disp.min(left.width.saturating_sub(1).max(1) as f64);
     let mut levels = 0;
     while levels < 5 && (left.width >> (levels + 1)) >= 48 && (left.height >> (levels + 1)) >= 32 {
         levels += 1;

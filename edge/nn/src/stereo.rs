@@ -256,7 +256,7 @@ impl DisparityNet {
     ) -> Result<Plane, NnError> {
         check_pair(left, right)?;
         check_scale(left, scale)?;
-        let range = (0.0, max_disp.max(1.0));
+        let range = middlebury_range(left, max_disp);
         let (d, _) = self.coarse_to_fine(left, right, scale, range, None, false)?;
         let d = self.refined_middlebury(left, right, d, scale, range, false);
         Ok(full_size(d, scale, left.width, left.height))
@@ -314,7 +314,7 @@ impl DisparityNet {
     ) -> Result<Plane, NnError> {
         check_pair(left, right)?;
         check_scale(left, scale)?;
-        let range = (0.0, max_disp.max(1.0));
+        let range = middlebury_range(left, max_disp);
         let (dl, _) = self.coarse_to_fine(left, right, scale, range, None, false)?;
         let (dr, _) = self.coarse_to_fine(right, left, scale, range, None, true)?;
         let dl = self.refined_middlebury(left, right, dl, scale, range, false);
@@ -430,6 +430,13 @@ pub fn net_scale_for(width: usize, height: usize) -> usize {
         s *= 2;
     }
     s
+}
+
+/// The Middlebury-convention search interval for `max_disp`: at least 1 px, at most the
+/// width - 1 (a match lies inside the other image; a larger bound would centre the first
+/// search outside it).
+fn middlebury_range(left: &Plane, max_disp: f64) -> (f64, f64) {
+    (0.0, max_disp.min(left.width.saturating_sub(1) as f64).max(1.0))
 }
 
 /// A reduction the plain-pair entry points accept: a power of two that leaves at least
