@@ -784,13 +784,17 @@ LIMITS = {
   inverted view (0.05 px: it matches |ZNCC|; `edge/nn/tests/net_disparity.rs`).
 - H and W must be multiples of 8 (pad, e.g. by edge replication, and crop the output).""",
     "raft_gray": """- **Not the paper's weights** (the paper trains on FlyingThings3D / Sintel); trained here from
-  scratch for 25 minutes on a 2-core CPU on simulator and synthetic pairs only (9,110
+  scratch for 60 minutes on a 2-core CPU on simulator and synthetic pairs only (35,423
   steps of batch 2 at 96x192), far from RAFT's usual schedule (100k+ steps on a GPU). It
-  now improves on every cold and offset initialisation and on a warm one of the simulator's
-  pairs, but still makes a warm start of the synthetic and Middlebury-like pairs worse (the
-  table above): **stereonet is the usable disparity network**; raft_gray needs a real
-  training run (GPU, FlyingThings-scale data). Before this run it had 143 steps and failed
-  a cold start on Middlebury (tsukuba EPE 22.5 px against 1.1 now).
+  improves the EPE of every initialisation of every set above, warm starts included, but
+  on the Middlebury-like pairs a warm start keeps a few more pixels off by over 3 px
+  (bad-3 11.6 against 10.5 %), and it stays behind stereonet (README, Networks):
+  **stereonet is the usable disparity network**; raft_gray needs a real training run (GPU,
+  FlyingThings-scale data). History: 143 steps (6 CPU-minutes) failed a cold start on
+  Middlebury (tsukuba EPE 22.5 px); 9,110 steps (25 minutes, 2026-12-22) reached 1.13 px
+  there but made warm starts of the synthetic and Middlebury-like pairs worse (EPE 2.36 and
+  2.46 against 2.10 and 1.74 px); this run (60 minutes, 2026-12-24): 0.94 px, and 1.58 and
+  1.48 px.
 - **Not validated on real camera data.**
 - 2D flow although the pairs are rectified (as in the paper); flow_y is learned to stay near 0.
 - The all-pairs correlation grows with (H*W)^2: 303 MB and most of the run time at 544x1024.

@@ -758,7 +758,7 @@ fn train(args: &[String]) -> Result<()> {
             2,
         ),
         "stereonet" => (stereo, &["stereo_s8"], 25.0, 3),
-        "raft_gray" => (stereo, &["stereo_s8"], 25.0, 4),
+        "raft_gray" => (stereo, &["stereo_s8"], 60.0, 4),
         _ => bail!(usage),
     };
     let fine_tune: &[&str] = match model.as_str() {
