@@ -788,8 +788,9 @@ LIMITS = {
   steps of batch 2 at 96x192), far from RAFT's usual schedule (100k+ steps on a GPU). It
   improves the EPE of every initialisation of every set above, warm starts included, but
   on the Middlebury-like pairs a warm start keeps a few more pixels off by over 3 px
-  (bad-3 11.6 against 10.5 %), and it stays behind stereonet (README, Networks):
-  **stereonet is the usable disparity network**; raft_gray needs a real training run (GPU,
+  (bad-3 11.6 against 10.5 %). On the simulated cross-spectral pairs it stays behind
+  stereonet (on Middlebury's photographs it is now close to or ahead of it; README,
+  Networks): **stereonet is the disparity network for this rig**; raft_gray needs a real training run (GPU,
   FlyingThings-scale data). History: 143 steps (6 CPU-minutes) failed a cold start on
   Middlebury (tsukuba EPE 22.5 px); 9,110 steps (25 minutes, 2026-12-22) reached 1.13 px
   there but made warm starts of the synthetic and Middlebury-like pairs worse (EPE 2.36 and

@@ -175,9 +175,9 @@ impl DisparityChoice {
         let net = DisparityNet::new(rt, kind)?.with_refinement(self == DisparityChoice::Stereonet);
         if kind == NetKind::Raft && rt.uses_repository_models() {
             eprintln!(
-                "specfuse-edge: note: the repository's raft_gray weights are undertrained (minutes on a 2-core CPU, not \
-                 RAFT's GPU schedule): they stay behind stereonet on every set of models/raft_gray/card.md, so stereonet \
-                 or classic give better maps. A model with the same contract in another --models-dir (or \
+                "specfuse-edge: note: the repository's raft_gray weights are undertrained (an hour on a 2-core CPU, not \
+                 RAFT's GPU schedule; models/raft_gray/card.md): on the simulated cross-spectral pairs stereonet gives \
+                 better maps (README, Networks). A model with the same contract in another --models-dir (or \
                  SPECFUSE_MODELS) replaces them."
             );
         }
