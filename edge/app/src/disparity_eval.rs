@@ -99,12 +99,14 @@ impl std::str::FromStr for MaxDisp {
 }
 
 impl MaxDisp {
-    /// The bound for a pair `width` pixels wide.
+    /// The bound for a pair `width` pixels wide, at most the widest disparity it can show
+    /// (as the search functions clamp it; the `--save`d `.maxdisp` for SGBM is the same).
     fn for_width(self, width: usize) -> f64 {
-        match self {
+        let bound = match self {
             Self::Pixels(v) => v,
-            Self::QuarterWidth => (width / 4) as f64,
-        }
+            Self::QuarterWidth => crate::nn_cmd::default_max_disp(width),
+        };
+        bound.min(specfuse_core::disparity::widest_disparity(width))
     }
 }
 
@@ -550,5 +552,6 @@ mod tests {
         }
         assert_eq!(MaxDisp::QuarterWidth.for_width(450), 112.0);
         assert_eq!(MaxDisp::Pixels(200.0).for_width(450), 200.0);
+        assert_eq!(MaxDisp::Pixels(1000.0).for_width(450), 449.0);
     }
 }

@@ -323,7 +323,8 @@ pub struct DisparityCmd {
     pub left: PathBuf,
     #[arg(long)]
     pub right: PathBuf,
-    /// Largest disparity to search, pixels (default: a quarter of the width).
+    /// Largest disparity to search, pixels (default: a quarter of the width; at most the
+    /// width - 1, with a note).
     #[arg(long)]
     pub max_disp: Option<f64>,
     /// Disparity map to write: PFM as Middlebury writes it (left view, positive,
@@ -384,14 +385,12 @@ impl DisparityCmd {
                 folder.display()
             );
         }
-        let mut max_disp = self.max_disp.unwrap_or((left.width / 4) as f64);
+        let mut max_disp = self.max_disp.unwrap_or(default_max_disp(left.width));
         if !(max_disp > 0.0 && max_disp.is_finite()) {
             bail!("--max-disp {max_disp} must be positive");
         }
-        // A match lies inside the right image: no disparity exceeds the width - 1. The
-        // networks centre their first search on the interval, so a larger bound would
-        // put it outside the image.
-        let widest = left.width.saturating_sub(1).max(1) as f64;
+        // The search functions clamp the bound too; here the user hears of it.
+        let widest = specfuse_core::disparity::widest_disparity(left.width);
         if max_disp > widest {
             eprintln!(
                 "specfuse-edge: note: --max-disp {max_disp} exceeds the width of {} (a match lies inside the right image): searching 0..{widest}",
@@ -472,14 +471,20 @@ impl DisparityCmd {
     }
 }
 
+/// The search bound of `specfuse-edge disparity` without `--max-disp`: a quarter of the
+/// width.
+pub fn default_max_disp(width: usize) -> f64 {
+    (width / 4) as f64
+}
+
 /// The classic search on a Middlebury-convention pair: the pipeline's convention is
-/// `x_other = x_ref + d`, so the interval is `-max_disp..0` and `D = -d`. The pyramid
+/// `x_other = x_ref + d`, so the interval is `-max_disp..0` (`max_disp` at most
+/// [`widest_disparity`](specfuse_core::disparity::widest_disparity)) and `D = -d`. The pyramid
 /// depth follows the image size (the coarsest level at least ~48 pixels wide), the search
 /// runs down to `1/scale` (a power of two: finest level log2(scale), 1 in the disparity
 /// command) and the result is sampled at full resolution.
 pub fn classic_middlebury(left: &Plane, right: &Plane, max_disp: f64, scale: usize) -> Plane {
-    // No match lies beyond the other image (as the networks' `middlebury_range`).
-    let max_disp = max_disp.min(left.width.saturating_sub(1).max(1) as f64);
+    let max_disp = max_disp.min(specfuse_core::disparity::widest_disparity(left.width));
     let mut levels = 0;
     while levels < 5 && (left.width >> (levels + 1)) >= 48 && (left.height >> (levels + 1)) >= 32 {
         levels += 1;

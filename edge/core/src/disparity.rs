@@ -957,6 +957,13 @@ impl DisparityField {
     }
 }
 
+/// The largest disparity a rectified pair `width` pixels wide can show (at least 1): a
+/// match lies inside the other image. A search bound beyond it only moves the search
+/// outside the image.
+pub fn widest_disparity(width: usize) -> f64 {
+    width.saturating_sub(1).max(1) as f64
+}
+
 /// Left-right consistency check of two dense maps in the Middlebury convention: `left`
 /// holds the left view's disparity (`x_right = x - d`), `right` the right view's
 /// (`x_left = x + d`), both positive. A left pixel keeps its value only if the right

@@ -432,11 +432,16 @@ pub fn net_scale_for(width: usize, height: usize) -> usize {
     s
 }
 
-/// The Middlebury-convention search interval for `max_disp`: at least 1 px, at most the
-/// width - 1 (a match lies inside the other image; a larger bound would centre the first
-/// search outside it).
+/// The Middlebury-convention search interval for `max_disp`: at least 1 px, at most
+/// [`specfuse_core::disparity::widest_disparity`] (a larger bound would centre the first
+/// search outside the image).
 fn middlebury_range(left: &Plane, max_disp: f64) -> (f64, f64) {
-    (0.0, max_disp.min(left.width.saturating_sub(1) as f64).max(1.0))
+    (
+        0.0,
+        max_disp
+            .max(1.0)
+            .min(specfuse_core::disparity::widest_disparity(left.width)),
+    )
 }
 
 /// A reduction the plain-pair entry points accept: a power of two that leaves at least
