@@ -29,8 +29,9 @@
 //! grid: each rectified NIR pixel's ray is intersected with the scene, the point is
 //! projected into the rectified VIS view (`x_vis_rect = x_nir_rect + d`), and the pixel is
 //! valid where the NIR sensor sees it and the VIS camera sees the same point (inside its
-//! image, not occluded). Then a box filter by `scale` (grey: mean; disparity: mean / scale,
-//! valid only if the whole box is), random crops (finite images, at least
+//! image, not occluded). `occlusion.npy` says why a pixel is not valid ([`occlusion`]:
+//! occluded in the VIS view, outside its image, or no surface). Then a box filter by
+//! `scale` (grey: mean; disparity: mean / scale, valid only if the whole box is), random crops (finite images, at least
 //! [`MIN_VALID_FRACTION`] valid), and the networks' Middlebury convention: both views and
 //! all maps flipped horizontally (`x' = W - 1 - x`), `left` = NIR (the reference), `right`
 //! = VIS, `x_right = x_left - disp`. Each grey crop is normalised to `[0, 1]` by its own
@@ -102,6 +103,49 @@ pub const STEREO_CONVENTION: &str = "Middlebury: both views and all maps flipped
     rectified grid (x' = W-1-x); left = NIR grey (the reference view), right = VIS grey; x_right = x_left - disp \
     (disp in pixels of this scale, NaN where valid = 0); before the flip the pipeline's x_vis_rect = x_nir_rect + disp + right_offset \
     (right_offset per sample: where the right crop starts relative to the left one, 0 unless --right-offset)";
+
+/// The codes of `occlusion.npy`: what the other view (VIS) sees of each pixel of the
+/// reference view (NIR), on the rectified grid before the crops.
+pub mod occlusion {
+    /// The VIS camera sees the same point: `valid` is 1 and `disp` is its disparity.
+    pub const VISIBLE: u8 = 0;
+    /// The point lies inside the VIS image, but a nearer surface hides it there.
+    pub const OCCLUDED: u8 = 1;
+    /// The point projects outside the VIS image (or behind the camera).
+    pub const OUTSIDE_VIEW: u8 = 2;
+    /// No ground truth: the NIR pixel sees no surface or lies outside its sensor's image.
+    pub const UNKNOWN: u8 = 3;
+    /// What `meta.json` says of the codes.
+    pub const LEGEND: &str = "per pixel of left (NIR): 0 visible in right (valid = 1), 1 occluded in right (inside its \
+        image, hidden by a nearer surface), 2 outside the right camera's image, 3 no ground truth (no surface); a box of \
+        the scale is 0 if all its pixels are, else the first of 1, 2, 3 that any of them has. The match of a visible pixel \
+        can still fall outside the right crop (samples' in_crop_fraction)";
+}
+
+/// What the VIS camera sees of the scene point behind a rectified NIR pixel.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum VisView {
+    /// Seen, at these rectified VIS coordinates.
+    Seen(f64, f64),
+    /// Inside the VIS image but hidden by a nearer surface.
+    Occluded,
+    /// Outside the VIS image or behind the camera.
+    OutsideView,
+    /// The NIR pixel sees no surface (or its raw position lies outside the NIR image).
+    NoSurface,
+}
+
+impl VisView {
+    /// Its [`occlusion`] code.
+    pub fn code(self) -> u8 {
+        match self {
+            VisView::Seen(..) => occlusion::VISIBLE,
+            VisView::Occluded => occlusion::OCCLUDED,
+            VisView::OutsideView => occlusion::OUTSIDE_VIEW,
+            VisView::NoSurface => occlusion::UNKNOWN,
+        }
+    }
+}
 
 /// One drawn scene: the built-in kind and what was varied.
 #[derive(Clone, Debug, PartialEq, Serialize)]
@@ -1109,6 +1153,8 @@ pub struct StereoSample {
     pub valid_fraction: f64,
     /// Fraction of the valid pixels whose match `x_left - disp` lies inside the right crop.
     pub in_crop_fraction: f64,
+    /// Fraction of the crop's pixels occluded in the right view ([`occlusion::OCCLUDED`]).
+    pub occluded_fraction: f64,
     pub disp_min: f32,
     pub disp_max: f32,
     pub disp_mean: f32,
@@ -1128,6 +1174,8 @@ pub struct StereoSet {
     pub right: Vec<f32>,
     pub disp: Vec<f32>,
     pub valid: Vec<u8>,
+    /// [`occlusion`] codes, per pixel of `left`.
+    pub occlusion: Vec<u8>,
     pub renders: Vec<SceneDraw>,
     pub samples: Vec<StereoSample>,
     /// Size of the rectified grid at this scale.
@@ -1177,6 +1225,27 @@ impl StereoGeometry {
     /// the same point (inside its image, not occluded: the test of
     /// [`Simulator::ground_truth`]). The rays are exact: no distortion round trip.
     pub fn vis_rect_of_nir_rect(&self, sim: &Simulator, u: usize, v: usize, frame: u64) -> Option<(f64, f64)> {
+        match self.vis_view_of_nir_rect(sim, u, v, frame) {
+            VisView::Seen(x, y) => Some((x, y)),
+            _ => None,
+        }
+    }
+
+    /// [`Self::vis_rect_of_nir_rect`], with the reason where the VIS camera does not see
+    /// the point.
+    pub fn vis_view_of_nir_rect(&self, sim: &Simulator, u: usize, v: usize, frame: u64) -> VisView {
+        let Some(dir) = self.nir_ray(u, v) else {
+            return VisView::NoSurface;
+        };
+        match sim.model.intersect(self.nir_cam.centre, dir, frame) {
+            Some(hit) => self.vis_view_of_point(sim, hit.point, frame),
+            None => VisView::NoSurface,
+        }
+    }
+
+    /// The rig-frame unit ray of rectified NIR pixel `(u, v)` from the NIR centre; `None`
+    /// where its raw position (the remap table's) lies outside the NIR image.
+    fn nir_ray(&self, u: usize, v: usize) -> Option<Vector3<f64>> {
         let [rx, ry] = self.nir_remap[v * self.rect.width + u];
         if !self.nir_cam.model.contains(rx as f64, ry as f64, 0.0) {
             return None;
@@ -1184,26 +1253,29 @@ impl StereoGeometry {
         let r = &self.rect;
         let (u, v) = (u as f64, v as f64);
         let dir_cam = r.rect_from_nir.transpose() * Vector3::new((u - r.cx_nir) / r.f, (v - r.cy) / r.f, 1.0);
-        let dir = (self.nir_cam.rig_from_camera * dir_cam).normalize();
-        let hit = sim.model.intersect(self.nir_cam.centre, dir, frame)?;
-        self.vis_rect_of_point(sim, hit.point, frame)
+        Some((self.nir_cam.rig_from_camera * dir_cam).normalize())
     }
 
-    /// Rectified VIS coordinates of a rig-frame surface point the VIS camera sees.
-    fn vis_rect_of_point(&self, sim: &Simulator, p: Vector3<f64>, frame: u64) -> Option<(f64, f64)> {
+    /// What the VIS camera sees of a rig-frame surface point.
+    fn vis_view_of_point(&self, sim: &Simulator, p: Vector3<f64>, frame: u64) -> VisView {
         let pv = self.vis_cam.camera_from_rig(p);
-        let q = self.vis_cam.model.project(pv)?;
+        let Some(q) = self.vis_cam.model.project(pv) else {
+            return VisView::OutsideView;
+        };
         if !self.vis_cam.model.contains(q.x, q.y, 0.0) {
-            return None;
+            return VisView::OutsideView;
         }
         let back = (p - self.vis_cam.centre).normalize();
-        let vh = sim.model.intersect(self.vis_cam.centre, back, frame)?;
-        if (vh.point - p).norm() >= 1e-6 {
-            return None;
+        // The ray from the VIS centre must reach the point before any other surface (it
+        // reaches the point itself unless rounding loses it: hidden either way).
+        match sim.model.intersect(self.vis_cam.centre, back, frame) {
+            Some(vh) if (vh.point - p).norm() < 1e-6 => {
+                let r = &self.rect;
+                let pr = r.rect_from_vis * pv;
+                VisView::Seen(r.f * pr.x / pr.z + r.cx_vis, r.f * pr.y / pr.z + r.cy)
+            }
+            _ => VisView::Occluded,
         }
-        let r = &self.rect;
-        let pr = r.rect_from_vis * pv;
-        Some((r.f * pr.x / pr.z + r.cx_vis, r.f * pr.y / pr.z + r.cy))
     }
 }
 
@@ -1248,18 +1320,49 @@ pub fn rectified_grey(
 }
 
 /// Ground-truth disparity `x_vis_rect - x_nir_rect` on the rectified NIR grid (NaN where
-/// not valid).
-pub fn rectified_disparity(geo: &StereoGeometry, sim: &Simulator, frame: u64) -> Vec<f32> {
+/// not valid) and each pixel's [`occlusion`] code.
+pub fn rectified_disparity(geo: &StereoGeometry, sim: &Simulator, frame: u64) -> (Vec<f32>, Vec<u8>) {
     let (w, h) = (geo.rect.width, geo.rect.height);
-    let mut d = vec![f32::NAN; w * h];
-    par_rows(&mut d, w, |v, row| {
+    let mut views = vec![VisView::NoSurface; w * h];
+    par_rows(&mut views, w, |v, row| {
         for (u, o) in row.iter_mut().enumerate() {
-            if let Some((xv, _)) = geo.vis_rect_of_nir_rect(sim, u, v, frame) {
-                *o = (xv - u as f64) as f32;
-            }
+            *o = geo.vis_view_of_nir_rect(sim, u, v, frame);
         }
     });
-    d
+    let disp = views
+        .iter()
+        .enumerate()
+        .map(|(i, view)| match view {
+            VisView::Seen(xv, _) => (xv - (i % w) as f64) as f32,
+            _ => f32::NAN,
+        })
+        .collect();
+    (disp, views.iter().map(|v| v.code()).collect())
+}
+
+/// [`occlusion`] codes at scale `k` (`w`, `h` multiples of `k`): visible where the whole
+/// box is (as [`downsample_disparity`] keeps a disparity), else the first of occluded,
+/// outside the view and unknown that a pixel of the box has.
+pub fn downsample_occlusion(src: &[u8], w: usize, h: usize, k: usize) -> Vec<u8> {
+    let (wd, hd) = (w / k, h / k);
+    let mut out = vec![occlusion::UNKNOWN; wd * hd];
+    for yd in 0..hd {
+        for xd in 0..wd {
+            let mut seen = [false; 4];
+            for y in yd * k..(yd + 1) * k {
+                for &c in &src[y * w + xd * k..][..k] {
+                    seen[c as usize] = true;
+                }
+            }
+            let code = if !seen[1] && !seen[2] && !seen[3] {
+                occlusion::VISIBLE
+            } else {
+                (1..4).find(|&c| seen[c]).expect("a code other than visible") as u8
+            };
+            out[yd * wd + xd] = code;
+        }
+    }
+    out
 }
 
 /// Box filter by `k` (`w`, `h` multiples of `k`): the mean of the finite samples where at
@@ -1325,12 +1428,13 @@ struct StereoRender {
     left: Vec<f32>,
     right: Vec<f32>,
     disp: Vec<f32>,
+    occlusion: Vec<u8>,
 }
 
 fn render_pair(geo: &StereoGeometry, sim: &Simulator, draw: &SceneDraw, scale: usize) -> StereoRender {
     use specfuse_core::pipeline::Camera;
     let refs = sim.pipeline_references();
-    let ((vis_grey, nir_grey), disp) = std::thread::scope(|s| {
+    let ((vis_grey, nir_grey), (disp, occ)) = std::thread::scope(|s| {
         let views = s.spawn(|| {
             std::thread::scope(|s2| {
                 let vis = s2.spawn(|| {
@@ -1352,6 +1456,7 @@ fn render_pair(geo: &StereoGeometry, sim: &Simulator, draw: &SceneDraw, scale: u
         left: downsample_grey(&nir_grey, w, h, scale),
         right: downsample_grey(&vis_grey, w, h, scale),
         disp: downsample_disparity(&disp, w, h, scale),
+        occlusion: downsample_occlusion(&occ, w, h, scale),
     }
 }
 
@@ -1384,6 +1489,7 @@ pub fn stereo_set(data: &Path, opts: &StereoOptions, progress: &(dyn Fn(&str) + 
         right: Vec::with_capacity(opts.count * ch * cw),
         disp: Vec::with_capacity(opts.count * ch * cw),
         valid: Vec::with_capacity(opts.count * ch * cw),
+        occlusion: Vec::with_capacity(opts.count * ch * cw),
         renders: Vec::new(),
         samples: Vec::new(),
         grid: (0, 0),
@@ -1424,6 +1530,7 @@ pub fn stereo_set(data: &Path, opts: &StereoOptions, progress: &(dyn Fn(&str) + 
             }
             let mut left = vec![0f32; ch * cw];
             let mut disp = vec![f32::NAN; ch * cw];
+            let mut occ = vec![occlusion::UNKNOWN; ch * cw];
             let mut finite = true;
             for y in 0..ch {
                 for x in 0..cw {
@@ -1431,6 +1538,7 @@ pub fn stereo_set(data: &Path, opts: &StereoOptions, progress: &(dyn Fn(&str) + 
                     let dst = y * cw + (cw - 1 - x);
                     left[dst] = rp.left[src];
                     disp[dst] = rp.disp[src];
+                    occ[dst] = rp.occlusion[src];
                     finite &= rp.left[src].is_finite();
                 }
             }
@@ -1495,6 +1603,7 @@ pub fn stereo_set(data: &Path, opts: &StereoOptions, progress: &(dyn Fn(&str) + 
                 right_range,
                 valid_fraction,
                 in_crop_fraction: in_crop as f64 / dv.len() as f64,
+                occluded_fraction: occ.iter().filter(|&&c| c == occlusion::OCCLUDED).count() as f64 / occ.len() as f64,
                 disp_min: dv.iter().copied().fold(f32::INFINITY, f32::min),
                 disp_max: dv.iter().copied().fold(f32::NEG_INFINITY, f32::max),
                 disp_mean: mean as f32,
@@ -1502,6 +1611,7 @@ pub fn stereo_set(data: &Path, opts: &StereoOptions, progress: &(dyn Fn(&str) + 
             out.left.extend_from_slice(&left);
             out.right.extend_from_slice(&right);
             out.valid.extend(disp.iter().map(|d| d.is_finite() as u8));
+            out.occlusion.extend_from_slice(&occ);
             out.disp.extend_from_slice(&disp);
             got += 1;
         }
@@ -1541,8 +1651,8 @@ pub fn disparity_stats(disp: &[f32]) -> (f32, f32, f64) {
     (lo, hi, s / n.max(1) as f64)
 }
 
-/// Writes `left.npy`, `right.npy`, `disp.npy`, `valid.npy` and `meta.json` into `out`
-/// (created); one summary line per file.
+/// Writes `left.npy`, `right.npy`, `disp.npy`, `valid.npy`, `occlusion.npy` and
+/// `meta.json` into `out` (created); one summary line per file.
 pub fn write_stereo(set: &StereoSet, out: &Path) -> Result<Vec<String>> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let shape = [set.count, 1, set.height, set.width];
@@ -1556,9 +1666,14 @@ pub fn write_stereo(set: &StereoSet, out: &Path) -> Result<Vec<String>> {
         write_npy_f32(&path, &shape, data)?;
         lines.push(summary(&path, "f32", &shape));
     }
-    let path = out.join("valid.npy");
-    write_npy_u8(&path, &shape, &set.valid)?;
-    lines.push(summary(&path, "u8", &shape));
+    for (name, data) in [("valid.npy", &set.valid), ("occlusion.npy", &set.occlusion)] {
+        let path = out.join(name);
+        write_npy_u8(&path, &shape, data)?;
+        lines.push(summary(&path, "u8", &shape));
+    }
+    let mut codes = [0usize; 4];
+    set.occlusion.iter().for_each(|&c| codes[c as usize] += 1);
+    let share = |c: usize| codes[c] as f64 / set.occlusion.len().max(1) as f64;
     let (lo, hi, mean) = disparity_stats(&set.disp);
     let valid = set.valid.iter().map(|&v| v as f64).sum::<f64>() / set.valid.len().max(1) as f64;
     let meta = json!({
@@ -1573,6 +1688,13 @@ pub fn write_stereo(set: &StereoSet, out: &Path) -> Result<Vec<String>> {
         "grey": "pipeline grey (reflectance, PPID demosaic, mean of mean-normalised bands), rectified, box-filtered by scale, each crop normalised to [0,1] by its own 1st/99th percentiles, then the tone curve if any",
         "rectified_grid": [set.grid.1, set.grid.0],
         "disparity": {"min": lo, "max": hi, "mean": mean, "valid_fraction": valid},
+        "occlusion": {
+            "legend": occlusion::LEGEND,
+            "visible_fraction": share(0),
+            "occluded_fraction": share(1),
+            "outside_view_fraction": share(2),
+            "unknown_fraction": share(3),
+        },
         "renders": set.renders,
         "samples": set.samples,
     });
@@ -2005,8 +2127,38 @@ mod tests {
     }
 
     #[test]
+    fn the_occlusion_codes_follow_the_scene_geometry() {
+        let sim = Simulator::new(&Scene::builtin("tissue").unwrap(), &data()).unwrap();
+        let geo = StereoGeometry::new(&sim, 8);
+        let (w, h) = (geo.rect.width, geo.rect.height);
+        let (u, v) = (w / 2, h / 2);
+        let VisView::Seen(xv, _) = geo.vis_view_of_nir_rect(&sim, u, v, 0) else {
+            panic!("the VIS camera sees the centre of the tissue")
+        };
+        let dir = geo.nir_ray(u, v).unwrap();
+        let hit = sim.model.intersect(geo.nir_cam.centre, dir, 0).unwrap();
+        assert!(matches!(geo.vis_view_of_point(&sim, hit.point, 0), VisView::Seen(x, _) if x == xv));
+        // 2 cm behind the surface on the NIR ray: inside the VIS image, hidden by the tissue.
+        assert_eq!(
+            geo.vis_view_of_point(&sim, hit.point + 0.02 * dir, 0),
+            VisView::Occluded
+        );
+        // 1 m to the side: outside the VIS image.
+        let aside = hit.point + Vector3::new(1.0, 0.0, 0.0);
+        assert_eq!(geo.vis_view_of_point(&sim, aside, 0), VisView::OutsideView);
+        // Codes at scale: visible only where the whole box is; else occluded, outside, unknown.
+        let src = [0, 0, 0, 2, 3, 3, 1, 2, 0, 0, 0, 0, 0, 3, 3, 3];
+        assert_eq!(downsample_occlusion(&src, 8, 2, 2), [0, 2, 3, 1]);
+    }
+
+    #[test]
     fn stereo_pairs_warp_onto_each_other_and_follow_the_convention() {
         let set = small_stereo(false);
+        // The occlusion codes and the disparity agree: visible exactly where valid.
+        assert_eq!(set.occlusion.len(), set.valid.len());
+        for (o, v) in set.occlusion.iter().zip(&set.valid) {
+            assert_eq!(*o == occlusion::VISIBLE, *v == 1);
+        }
         assert_eq!(set.renders.len(), 1);
         assert_eq!(set.grid, (256, 136));
         assert_eq!(set.left.len(), 4 * 48 * 64);
@@ -2052,9 +2204,16 @@ mod tests {
         let a = small_stereo(true);
         let dir = std::env::temp_dir().join(format!("hil-sim-dataset-st-{}", std::process::id()));
         let lines = write_stereo(&a, &dir.join("a")).unwrap();
-        assert_eq!(lines.len(), 5);
+        assert_eq!(lines.len(), 6);
         write_stereo(&small_stereo(true), &dir.join("b")).unwrap();
-        for f in ["left.npy", "right.npy", "disp.npy", "valid.npy", "meta.json"] {
+        for f in [
+            "left.npy",
+            "right.npy",
+            "disp.npy",
+            "valid.npy",
+            "occlusion.npy",
+            "meta.json",
+        ] {
             assert!(
                 std::fs::read(dir.join("a").join(f)).unwrap() == std::fs::read(dir.join("b").join(f)).unwrap(),
                 "{f} differs between two runs with one seed"
@@ -2064,11 +2223,21 @@ mod tests {
         assert_eq!(left.shape, vec![4, 1, 48, 64]);
         let valid = specfuse_proto::files::read_npy(&dir.join("a/valid.npy")).unwrap();
         assert_eq!(valid.as_u8().unwrap(), &a.valid[..]);
+        let occ = specfuse_proto::files::read_npy(&dir.join("a/occlusion.npy")).unwrap();
+        assert_eq!(
+            (occ.shape.clone(), occ.as_u8().unwrap()),
+            (left.shape.clone(), &a.occlusion[..])
+        );
         let meta: serde_json::Value = serde_json::from_slice(&std::fs::read(dir.join("a/meta.json")).unwrap()).unwrap();
         assert_eq!(meta["kind"], "stereo");
         assert_eq!(meta["size"], json!([48, 64]));
         assert_eq!(meta["samples"].as_array().unwrap().len(), 4);
         assert!(meta["disparity"]["min"].as_f64().unwrap() <= meta["disparity"]["max"].as_f64().unwrap());
+        let shares: f64 = ["visible", "occluded", "outside_view", "unknown"]
+            .iter()
+            .map(|k| meta["occlusion"][format!("{k}_fraction")].as_f64().unwrap())
+            .sum();
+        assert!((shares - 1.0).abs() < 1e-9, "{shares}");
         std::fs::remove_dir_all(&dir).ok();
         let mut curves = std::collections::HashSet::new();
         for k in 0..a.count {

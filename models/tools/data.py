@@ -6,7 +6,9 @@ Dataset folders (written by `hil-sim dataset`):
 
 - demosaic: ``mosaic.npy`` f32 [N,1,P,P], ``cube.npy`` f32 [N,B,P,P], ``meta.json``
 - stereo: ``left.npy``, ``right.npy`` f32 [N,1,H,W], ``disp.npy`` f32 [N,1,H,W] (NaN where
-  invalid; x_right = x_left - disp), ``valid.npy`` u8 [N,1,H,W], ``meta.json``
+  invalid; x_right = x_left - disp), ``valid.npy`` u8 [N,1,H,W], ``occlusion.npy`` u8
+  [N,1,H,W] (0 visible in the right view, 1 occluded there, 2 outside its image, 3 no ground
+  truth; meta.json's ``occlusion.legend``), ``meta.json``
 
 The last 10 % of each folder is the validation split (``split(n)``).
 """

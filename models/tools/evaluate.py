@@ -624,8 +624,8 @@ def data_text(name: str, tr: dict | None) -> str:
         cmd = "hil-sim dataset --kind demosaic --sensor nir --count 2000 --patch 65 --seed 2 --out D/demosaic_nir"
     else:
         cmd = (
-            "hil-sim dataset --kind stereo --count 400 --size 256x320 --scale 2 --seed 3 --tone-curves --out D/stereo_s2\n"
-            "hil-sim dataset --kind stereo --count 200 --size 128x256 --scale 8 --seed 4 --tone-curves --out D/stereo_s8"
+            "hil-sim dataset --kind stereo --count 400 --size 256x320 --scale 2 --seed 1 --tone-curves --right-offset min --out D/stereo_s2_min\n"
+            "hil-sim dataset --kind stereo --count 400 --size 256x320 --scale 2 --seed 1 --tone-curves --out D/stereo_s2"
         )
     s = f"```sh\n{cmd}\n```\n\n"
     if name.startswith("demosaic"):
@@ -676,8 +676,9 @@ def data_text(name: str, tr: dict | None) -> str:
             "curve, gain and noise; disparities 0..96). Initialisations are drawn from the ground truth: 30 % "
             "warm (+-3 px plus smooth noise), 45 % offset (+-48 px constant plus up to 8 px smooth noise), 25 % "
             "constant mean disparity (cold start). `stereo_s2_min` is `stereo_s2` with the right crop shifted "
-            "(`--right-offset min`) so that most matches lie inside the crop; `stereo_s8` (a coarser grid) is for "
-            "evaluation only, where it was rendered (the metrics below name the sets scored). "
+            "(`--right-offset min`) so that most matches lie inside the crop. Beyond the validation split scored "
+            "below, `specfuse-edge eval disparity` scores the network on held-out simulated pairs (seed 77) and on "
+            "Middlebury with tone curves (the README's Networks section; `cargo xtask bench-nn`). "
         )
         if name == "stereonet":
             s += "Loss: smooth L1 on valid pixels of `disparity` + 0.5 x `disparity_low` + 0.3 x the pre-refinement low-res disparity."
@@ -703,7 +704,8 @@ def data_text(name: str, tr: dict | None) -> str:
         if clock == "cpu":
             s += (
                 f"The budget of {tr['minutes_budget']:g} min was counted in CPU time / 2 (the wall time of an idle "
-                "2-core machine) because other jobs shared the machine during training."
+                "2-core machine), so that other jobs on the machine do not shorten the training; the wall time "
+                "above is longer where the training did not keep both cores busy."
             )
         else:
             s += (
@@ -757,20 +759,31 @@ LIMITS = {
 - The network also denoises (its target is the noise-free cube); at other noise levels or
   white levels than the simulator's it may smooth or leave noise.""",
     "stereonet": """- Not from the paper (the paper uses RAFT, see raft_gray); trained here from scratch,
-  briefly, on a 2-core CPU.
+  for 60 CPU-minutes on a 2-core CPU.
 - Trained only on simulator pairs and procedural synthetic pairs; **not validated on real
   camera data**. The Middlebury photographs above (grey, tone-curved) are its only real
   images, for evaluation, never for training.
 - Given an already accurate initialisation (the "warm" rows: ground truth + a few px) it
-  can lose accuracy at sharp depth edges (it smooths at 1/4 resolution): on the synthetic
-  sets its EPE is above the init's. In use the warm init is its own previous output.
-  The edge's `stereonet` method (`stereonet-raw` is this network alone) gives back that
-  sub-pixel accuracy: one pass of the
-  classic |ZNCC| search's finest level from the network's field, whose local fits replace
-  it where matches surround a pixel (README, Networks). On full-scale 544x1024 simulated
-  pairs, run with its refinement at half their size (`specfuse-edge disparity --net-scale
-  2`), it was the most accurate method there: 0.29 px on the pixels every method matched
-  against 0.44 for the classic search, in 109-117 ms per pair (README, Networks).
+  can lose accuracy at sharp depth edges (it smooths at 1/4 resolution): on the
+  Middlebury-like synthetic set its EPE is above the init's, on the other synthetic set
+  equal to it. In use the warm init is its own previous output.
+  The edge's `stereonet` method (`stereonet-raw` is this network alone) gives back the
+  sub-pixel accuracy: the classic |ZNCC| search's finest level from the network's field
+  (one pass on a single pair; in the pipeline one at the network's level where that is
+  coarser, then two at the finest, the second from the first's fit and searching +-4),
+  whose local fits replace it where matches surround a pixel (README, Networks). On
+  full-scale 544x1024 simulated pairs, run with its refinement at half their size
+  (`specfuse-edge disparity --net-scale 2`), it was the most accurate method there: 0.29 px
+  on the pixels every method matched against 0.44 for the classic search (README,
+  Networks). In the pipeline (`cargo xtask bench-pipeline`, 3 frames per scene), on the
+  pixels both trust, `stereonet` beats the classic search on tissue (EPE 0.303-0.327 against
+  0.319-0.348 px) and ties on the ColorChecker (0.0468 / 0.0699 / 0.0792 against 0.0477 /
+  0.0697 / 0.0812); with the network at 512x272, tissue 0.320-0.333 against 0.327-0.350 and
+  ColorChecker 0.0446 / 0.0691 / 0.0777 against 0.0478 / 0.0697 / 0.0811 (the second frame
+  narrowly). The network alone is behind the classic search in the pipeline (tissue
+  0.438-0.448 against 0.331-0.363 px on the same pixels; on the ColorChecker's flat patches
+  0.82-0.83 against 0.05-0.08). Where the refinement's matches lie on one side only (at the
+  ColorChecker's left and right borders) the pipeline does not trust the network's value.
 - The search covers +-64 input pixels around `disp_init` per call: a cold start needs a
   constant init within that range of the scene (e.g. the mean disparity of the working
   distance), or iterate by feeding `disparity_low` back.
@@ -778,10 +791,12 @@ LIMITS = {
   edge's `specfuse-edge disparity` therefore checks its map left-right at 1 px by default
   (`--dense` for the map as it comes).
 - Trained with increasing tone curves only (the paper's augmentation): where one view's
-  contrast is inverted against the other's it fails. On a textured plane shifted by 13.3 px
-  with the other view `0.9 - 0.8 x` of the reference's brightness, the refined network was
-  off by 6.1 px (median); with `sqrt(x)` by 0.03 px, as the classic search was with the
-  inverted view (0.05 px: it matches |ZNCC|; `edge/nn/tests/net_disparity.rs`).
+  contrast is inverted against the other's it is less accurate. On a textured plane
+  shifted by 13.3 px with the other view `0.9 - 0.8 x` of the reference's brightness (the
+  network at 1/2), its median error was 0.80 px against 0.28 px with `sqrt(x)`; refined,
+  0.045 px, as the classic search (0.049 px: both match |ZNCC|;
+  `edge/nn/tests/net_disparity.rs`). The 25-minute model before it failed there (6.1 px
+  refined).
 - H and W must be multiples of 8 (pad, e.g. by edge replication, and crop the output).""",
     "raft_gray": """- **Not the paper's weights** (the paper trains on FlyingThings3D / Sintel); trained here from
   scratch for 60 minutes on a 2-core CPU on simulator and synthetic pairs only (35,423
@@ -802,6 +817,48 @@ LIMITS = {
 - H and W must be multiples of 8; below 128 the coarsest correlation level (H/64) is a
   single cell (finite, but uninformative).""",
 }
+
+
+def ir_version(path: str) -> str:
+    """The ONNX file's IR version (the project loads <= 10)."""
+    try:
+        import onnx
+
+        return str(onnx.load(path, load_external_data=False).ir_version)
+    except Exception as e:  # noqa: BLE001 - the card still names the limit
+        return f"<= 10 (not read: {e})"
+
+
+# The tables of `specfuse-edge eval disparity --table-out` that `cargo xtask bench-nn` writes.
+COMPARISONS = [
+    ("disparity_simulated.md", "Held-out simulated cross-spectral pairs (24 crops 256x320 at 1/2 scale, seed 77)"),
+    ("disparity_middlebury.md", "Middlebury 2001/2003 with a random tone curve per view and channel (seed 1), OpenCV SGBM beside"),
+    ("disparity_544x1024.md", "Held-out 544x1024 pairs at full scale (8 pairs, seed 78), every method also at 1/2"),
+]
+
+
+def against_classic(name: str) -> list[str]:
+    """The card's section against the classic methods: the committed eval tables, as written."""
+    folder = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "comparisons")
+    lines = [
+        "## Against the classic methods",
+        "",
+        "`specfuse-edge eval disparity` runs the edge's methods on the same pairs: `classic` (the pipeline's "
+        "coarse-to-fine |ZNCC| search), `stereonet-raw` (this folder's network as it comes when the card is "
+        "stereonet's), `stereonet` (the network refined by the classic search's finest level), `raft` (raft_gray), "
+        "each also with a 1 px left-right check, and OpenCV SGBM where scored. Rows as the command wrote them "
+        "(models/comparisons/, from `cargo xtask bench-nn`):",
+        "",
+    ]
+    found = False
+    for file, title in COMPARISONS:
+        p = os.path.join(folder, file)
+        if os.path.exists(p):
+            found = True
+            lines += [f"### {title}", "", open(p).read().strip(), ""]
+    if not found:
+        lines += ["(No table in models/comparisons/: run `cargo xtask bench-nn`.)", ""]
+    return lines
 
 
 def write_card(name: str, out_dir: str, metrics: dict) -> None:
@@ -826,7 +883,7 @@ def write_card(name: str, out_dir: str, metrics: dict) -> None:
         lines += [
             "## Format",
             "",
-            f"ONNX opset {ex['opset']}, IR version <= 10, exported with {ex['exporter']} from torch "
+            f"ONNX opset {ex['opset']}, IR version {ir_version(os.path.join(out_dir, 'model.onnx'))}, exported with {ex['exporter']} from torch "
             f"{ex['torch']}; checked with onnx.checker and loaded by onnxruntime {ex['onnxruntime']}. "
             f"Golden tensors in `golden/` ({', '.join(f'`{k}` {v}' for k, v in ex['shapes'].items())}): "
             f"the exported model's onnxruntime output; |onnxruntime - torch| max {ex['golden_max_abs_diff']:.2g}"
@@ -845,6 +902,8 @@ def write_card(name: str, out_dir: str, metrics: dict) -> None:
     lines += ["## Architecture", "", arch_text(name, params), ""]
     lines += ["## Training data", "", data_text(name, tr), ""]
     lines += ["## Metrics (held-out data, the exported model in onnxruntime)", "", metrics_text(name, metrics), ""]
+    if not name.startswith("demosaic"):
+        lines += against_classic(name)
     lines += ["## Limitations", "", LIMITS["demosaic" if name.startswith("demosaic") else name], ""]
     lines += [
         "## Retrain",
@@ -854,8 +913,21 @@ def write_card(name: str, out_dir: str, metrics: dict) -> None:
         "developer-only; CI never installs it.",
         "",
     ]
-    with open(os.path.join(out_dir, "card.md"), "w") as f:
-        f.write("\n".join(lines))
+    # Sections written by hand after "Retrain" (the demosaicing cards' "Against PPID": its
+    # scenes are scored by the edge, not here) are kept.
+    card = os.path.join(out_dir, "card.md")
+    kept = ""
+    if os.path.exists(card):
+        old = open(card).read()
+        if "\n## Retrain\n" in old:
+            rest = old.split("\n## Retrain\n", 1)[1]
+            if "\n## " in rest:
+                kept = rest[rest.index("\n## ") + 1 :]
+    text = "\n".join(lines)
+    if kept:
+        text = text.rstrip("\n") + "\n\n" + kept
+    with open(card, "w") as f:
+        f.write(text)
 
 
 def main() -> None:
@@ -875,8 +947,15 @@ def main() -> None:
     here = os.path.dirname(os.path.abspath(__file__))
     out = a.out or os.path.join(here, "..", a.model)
     onnx_path = a.onnx or os.path.join(out, "model.onnx")
+    exp = os.path.join(out, "export.json")
     if a.card_only:
-        write_card(a.model, out, json.load(open(os.path.join(out, "metrics.json"))))
+        # The timing is export.py's (the exported graph's): refresh it with the card.
+        m = json.load(open(os.path.join(out, "metrics.json")))
+        if os.path.exists(exp):
+            m["onnxruntime_ms"] = json.load(open(exp))["ort_ms"]
+            with open(os.path.join(out, "metrics.json"), "w") as f:
+                json.dump(m, f, indent=1)
+        write_card(a.model, out, m)
         return
     if a.model.startswith("demosaic"):
         m = eval_demosaic(a.model, onnx_path, a.data, a.val_every)
@@ -893,7 +972,6 @@ def main() -> None:
         tr = json.load(open(trp))
         m["training"] = {k: tr.get(k) for k in ("seed", "wall_s", "cpu_s", "clock", "steps", "batch", "machine", "minutes_budget")}
         m["training"]["data"] = [d["dir"] for d in tr["data"]]
-    exp = os.path.join(out, "export.json")
     if os.path.exists(exp):
         m["onnxruntime_ms"] = json.load(open(exp))["ort_ms"]
     with open(os.path.join(out, "metrics.json"), "w") as f:

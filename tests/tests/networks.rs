@@ -121,7 +121,7 @@ fn colorchecker_with_refined_stereonet_matches_ground_truth() {
 /// The network at 1/4 of the rectified size (512x272), its field refined at the classic
 /// search's finest level (1/2: 1024x544), the fast setting of the README's timing table:
 /// it stays within a few hundredths of a pixel of the classic search's EPE on the tissue
-/// scene (measured 0.34-0.35 px against 0.33-0.36) over more of the image (0.93-0.94 against
+/// scene (measured 0.36 px against 0.33-0.36) over more of the image (0.93-0.94 against
 /// 0.88-0.90 valid).
 #[test]
 fn tissue_with_stereonet_from_quarter_size_matches_ground_truth() {
@@ -148,9 +148,9 @@ fn tissue_with_stereonet_from_quarter_size_matches_ground_truth() {
 /// The methods mark different pixels valid, so each one's EPE over its own pixels does not
 /// rank them; on the pixels both trust, the refined network (at 1024x544, warm-started) is
 /// more accurate than the classic default on the tissue scene. Measured on frames 0-2:
-/// EPE 0.305-0.335 against 0.318-0.354 px, bad-1 4.9-5.7 against 6.0-7.0 %, on 0.88-0.89
-/// of the frame. (On the ColorChecker it is too, by 0.0003-0.0029 px: 0.0474 / 0.0692 /
-/// 0.0783 against 0.0477 / 0.0697 / 0.0812, a margin too narrow to hold across CPUs whose ONNX
+/// EPE 0.303-0.327 against 0.319-0.348 px, bad-1 4.9-5.4 against 6.0-6.8 %, on 0.88-0.89
+/// of the frame. (On the ColorChecker the two tie: 0.0468 / 0.0699 / 0.0792 against 0.0477 /
+/// 0.0697 / 0.0812, margins of 0.0002-0.0020 px that no test can hold across CPUs whose ONNX
 /// Runtime kernels round differently; README, The disparity target in the pipeline.)
 #[test]
 fn refined_stereonet_beats_the_classic_search_on_the_same_tissue_pixels() {

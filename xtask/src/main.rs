@@ -404,7 +404,10 @@ fn bench_nn() -> Result<()> {
         ])
         .args(&data_args)
         .arg("--score")
-        .arg(format!("sgbm={}", save.display()));
+        .arg(format!("sgbm={}", save.display()))
+        // The stereo model cards include these tables (evaluate.py).
+        .arg("--table-out")
+        .arg(root().join(format!("models/comparisons/disparity_{label}.md")));
         run(c, &format!("eval disparity ({label})"))?;
     }
     // The target's size: 544x1024 pairs at full scale, every method also at 1/2 (the
@@ -412,16 +415,20 @@ fn bench_nn() -> Result<()> {
     let set544 = w.join("stereo_544x8");
     stereo_set(&sim, &set544, "8", "544x1024", "1", "78", "held-out 544x1024 pairs")?;
     let mut c = Command::new(&edge);
-    c.args(["eval", "disparity", "--dataset"]).arg(&set544).args([
-        "--dataset-pairs",
-        "8",
-        "--methods",
-        "classic,stereonet",
-        "--scales",
-        "1,2",
-        "--lr-check",
-        "1",
-    ]);
+    c.args(["eval", "disparity", "--dataset"])
+        .arg(&set544)
+        .args([
+            "--dataset-pairs",
+            "8",
+            "--methods",
+            "classic,stereonet",
+            "--scales",
+            "1,2",
+            "--lr-check",
+            "1",
+            "--table-out",
+        ])
+        .arg(root().join("models/comparisons/disparity_544x1024.md"));
     run(c, "eval disparity (544x1024, scales 1 and 1/2)")?;
     for (method, scale) in [
         ("classic", "2"),
@@ -717,10 +724,6 @@ const DATASETS: &[(&str, &str)] = &[
         "stereo_s2_min",
         "--kind stereo --count 400 --size 256x320 --scale 2 --seed 1 --tone-curves --right-offset min",
     ),
-    (
-        "stereo_s8",
-        "--kind stereo --count 200 --size 128x256 --scale 8 --seed 1 --tone-curves",
-    ),
 ];
 
 /// Second stage of the demosaicing CNNs: fine-tuning on their sets plus the re-textured
@@ -741,11 +744,12 @@ fn train(args: &[String]) -> Result<()> {
     let usage =
         "usage: cargo xtask train <demosaic_vis16|demosaic_nir25|stereonet|raft_gray> [--minutes M] [--from-committed]";
     let Some(model) = args.first() else { bail!(usage) };
-    // (training datasets, extra evaluation datasets, minutes, seed) per model, as the
-    // model cards state.
+    // (training datasets, minutes, seed) per model, as the model cards state. The stereo
+    // networks are scored beyond their validation split by `eval disparity` (held-out
+    // simulated pairs, Middlebury with tone curves: `cargo xtask bench-nn`).
     let stereo: &[&str] = &["stereo_s2_min", "stereo_s2"];
-    let (sets, eval_only, minutes, seed): (&[&str], &[&str], f64, u32) = match model.as_str() {
-        "demosaic_vis16" => (&["demosaic_vis", "demosaic_vis_n03", "demosaic_vis_n0"], &[], 12.0, 1),
+    let (sets, minutes, seed): (&[&str], f64, u32) = match model.as_str() {
+        "demosaic_vis16" => (&["demosaic_vis", "demosaic_vis_n03", "demosaic_vis_n0"], 12.0, 1),
         "demosaic_nir25" => (
             &[
                 "demosaic_nir",
@@ -753,12 +757,11 @@ fn train(args: &[String]) -> Result<()> {
                 "demosaic_nir_n0",
                 "demosaic_nir_n0b",
             ],
-            &[],
             60.0,
             2,
         ),
-        "stereonet" => (stereo, &["stereo_s8"], 25.0, 3),
-        "raft_gray" => (stereo, &["stereo_s8"], 60.0, 4),
+        "stereonet" => (stereo, 60.0, 3),
+        "raft_gray" => (stereo, 60.0, 4),
         _ => bail!(usage),
     };
     let fine_tune: &[&str] = match model.as_str() {
@@ -801,7 +804,7 @@ fn train(args: &[String]) -> Result<()> {
     let py = train_venv()?;
     let dsdir = root().join(".cache/datasets");
     let mut data = Vec::new();
-    for set in sets.iter().chain(fine_tune).chain(eval_only) {
+    for set in sets.iter().chain(fine_tune) {
         let dir = dsdir.join(set);
         if !dir.join("meta.json").exists() {
             let (_, a) = DATASETS.iter().find(|(n, _)| n == set).expect("dataset arguments");

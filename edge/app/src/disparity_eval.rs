@@ -74,6 +74,11 @@ pub struct EvalDisparityArgs {
     /// disparity x 1.1, rounded up (the tight bound of a user who knows the scene).
     #[arg(long, value_name = "PX|quarter-width")]
     pub max_disp: Option<MaxDisp>,
+    /// Also write the tables to this Markdown file, under the command that made them (the
+    /// stereo model cards include `models/comparisons/disparity_*.md`, written so by
+    /// `cargo xtask bench-nn`).
+    #[arg(long, value_name = "FILE")]
+    pub table_out: Option<PathBuf>,
     #[command(flatten)]
     pub nn: NnArgs,
 }
@@ -391,6 +396,20 @@ pub fn run(a: &EvalDisparityArgs) -> Result<()> {
                 .collect::<Result<_>>()
         })
         .transpose()?;
+    if let Some(path) = &a.table_out {
+        let folder = path
+            .parent()
+            .filter(|p| !p.as_os_str().is_empty())
+            .unwrap_or(Path::new("."));
+        if !folder.is_dir() {
+            bail!(
+                "--table-out {}: the folder {} does not exist",
+                path.display(),
+                folder.display()
+            );
+        }
+    }
+    let mut out = Report::default();
     let mut nets = Vec::new();
     for m in &methods {
         if *m != DisparityChoice::Classic {
@@ -398,16 +417,16 @@ pub fn run(a: &EvalDisparityArgs) -> Result<()> {
             nets.push((*m, m.load_net(&rt)?.expect("a network method")));
         }
     }
-    println!("specfuse-edge eval disparity: EPE over pixels with a value; bad-N over all known pixels (missing = bad); median ms per pair (session set-up excluded)");
+    out.line("specfuse-edge eval disparity: EPE over pixels with a value; bad-N over all known pixels (missing = bad); median ms per pair (session set-up excluded)".to_string());
     match a.max_disp {
-        None => println!("search bound: each pair's largest true disparity x 1.1, rounded up"),
+        None => out.line("search bound: each pair's largest true disparity x 1.1, rounded up".to_string()),
         Some(MaxDisp::QuarterWidth) => {
-            println!("search bound: a quarter of each pair's width (--max-disp quarter-width)")
+            out.line("search bound: a quarter of each pair's width (--max-disp quarter-width)".to_string())
         }
-        Some(MaxDisp::Pixels(v)) => println!("search bound: {v} px for every pair (at most its width - 1)"),
+        Some(MaxDisp::Pixels(v)) => out.line(format!("search bound: {v} px for every pair (at most its width - 1)")),
     }
-    println!("| data | method | EPE px | bad-1 % | bad-2 % | bad-3 % | density % | ms/pair |");
-    println!("|---|---|---:|---:|---:|---:|---:|---:|");
+    out.line("| data | method | EPE px | bad-1 % | bad-2 % | bad-3 % | density % | ms/pair |".to_string());
+    out.line("|---|---|---:|---:|---:|---:|---:|---:|".to_string());
     let mut common = Vec::new();
     for (label, pairs) in &sets {
         if let Some(s) = &a.save {
@@ -472,7 +491,7 @@ pub fn run(a: &EvalDisparityArgs) -> Result<()> {
                     }
                     ests.push(est.data);
                 }
-                println!("| {label} | {name} | {} |", score.row());
+                out.line(format!("| {label} | {name} | {} |", score.row()));
                 rows.push((name, ests));
             }
         }
@@ -495,16 +514,18 @@ pub fn run(a: &EvalDisparityArgs) -> Result<()> {
                 score.add(&pfm.data, &p.gt);
                 ests.push(pfm.data);
             }
-            println!("| {label} | {name} | {} |", score.row());
+            out.line(format!("| {label} | {name} | {} |", score.row()));
             rows.push((name.clone(), ests));
         }
         common.push((label.clone(), pairs, rows));
     }
     if common.iter().any(|(_, _, rows)| rows.len() > 1) {
-        println!();
-        println!("On the same pixels: EPE and bad-N over the known pixels where every row above has a value");
-        println!("| data | method | EPE px | bad-1 % | bad-2 % | bad-3 % | share of known % |");
-        println!("|---|---|---:|---:|---:|---:|---:|");
+        out.line(String::new());
+        out.line(
+            "On the same pixels: EPE and bad-N over the known pixels where every row above has a value".to_string(),
+        );
+        out.line("| data | method | EPE px | bad-1 % | bad-2 % | bad-3 % | share of known % |".to_string());
+        out.line("|---|---|---:|---:|---:|---:|---:|".to_string());
         for (label, pairs, rows) in &common {
             let masks: Vec<Vec<bool>> = (0..pairs.len())
                 .map(|k| {
@@ -527,15 +548,70 @@ pub fn run(a: &EvalDisparityArgs) -> Result<()> {
                             .collect();
                     score.add(&ests[k], &gt);
                 }
-                println!(
+                out.line(format!(
                     "| {label} | {name} | {} | {:.1} |",
                     score.errors(),
                     100.0 * score.known as f64 / known.max(1) as f64
-                );
+                ));
             }
         }
     }
+    if let Some(path) = &a.table_out {
+        out.write(path)?;
+        eprintln!("specfuse-edge eval disparity: tables written to {}", path.display());
+    }
     Ok(())
+}
+
+/// What `eval disparity` prints, kept for `--table-out`.
+#[derive(Default)]
+struct Report {
+    text: String,
+}
+
+impl Report {
+    /// Prints `s` and keeps it.
+    fn line(&mut self, s: String) {
+        println!("{s}");
+        self.text.push_str(&s);
+        self.text.push('\n');
+    }
+
+    /// Writes the kept lines under the command line (paths relative to the working
+    /// folder), through a temporary file so that a failed write leaves no partial table.
+    fn write(&self, path: &Path) -> Result<()> {
+        let cwd = std::env::current_dir()
+            .map(|d| format!("{}/", d.display()))
+            .unwrap_or_default();
+        let relative = |s: &str| {
+            if cwd.len() > 1 {
+                s.replace(&cwd, "")
+            } else {
+                s.to_string()
+            }
+        };
+        let args: Vec<String> = std::env::args().skip(1).map(|a| relative(&a)).collect();
+        // Markdown: a blank line before each table, after the line that names it.
+        let mut body = String::new();
+        let mut last = "";
+        for line in self.text.lines() {
+            if line.starts_with("| data |") && !last.is_empty() {
+                body.push('\n');
+            }
+            body.push_str(line);
+            body.push('\n');
+            last = line;
+        }
+        let text = format!(
+            "Written by `specfuse-edge {}` (specfuse-edge {}).\n\n{}",
+            args.join(" "),
+            env!("CARGO_PKG_VERSION"),
+            relative(&body)
+        );
+        let tmp = path.with_extension("md.partial");
+        std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+        std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+    }
 }
 
 #[cfg(test)]

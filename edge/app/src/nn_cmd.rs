@@ -24,6 +24,9 @@ pub struct NnArgs {
     /// Execution provider for the networks: cpu, cuda or tensorrt.
     #[arg(long, default_value = "cpu")]
     pub provider: Provider,
+    /// GPU of the cuda or tensorrt provider (its CUDA device index).
+    #[arg(long, default_value_t = 0)]
+    pub device_id: i32,
     /// Intra-op threads per network run (0: all cores).
     #[arg(long, default_value_t = 0)]
     pub nn_threads: usize,
@@ -37,7 +40,7 @@ impl NnArgs {
         NnConfig {
             ort_dylib: self.ort_dylib.clone(),
             provider: self.provider,
-            device_id: 0,
+            device_id: self.device_id,
             intra_threads: self.nn_threads,
             models_dir: self.models_dir.clone(),
         }
@@ -45,6 +48,15 @@ impl NnArgs {
 
     /// Starts ONNX Runtime and logs what was loaded (stderr, once per command).
     pub fn start(&self) -> Result<Runtime> {
+        if self.device_id != 0 && self.provider == Provider::Cpu {
+            bail!(
+                "--device-id {} selects a GPU: it applies to --provider cuda or tensorrt",
+                self.device_id
+            );
+        }
+        if self.device_id < 0 {
+            bail!("--device-id {} must be a CUDA device index (0, 1, ...)", self.device_id);
+        }
         let rt = Runtime::start(&self.config())?;
         eprintln!("specfuse-edge: {}", rt.describe());
         Ok(rt)

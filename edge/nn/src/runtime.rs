@@ -297,8 +297,12 @@ impl Runtime {
 
     /// One line for the start-up log: version, library, execution provider, threads.
     pub fn describe(&self) -> String {
+        let device = match self.config.provider {
+            Provider::Cpu => String::new(),
+            Provider::Cuda | Provider::Tensorrt => format!(" on device {}", self.config.device_id),
+        };
         format!(
-            "{}, execution provider {}, {} intra-op thread(s)",
+            "{}, execution provider {}{device}, {} intra-op thread(s)",
             self.describe_runtime(),
             self.config.provider.name(),
             self.intra_threads()

@@ -82,17 +82,23 @@ impl NetKind {
     }
 }
 
-/// A grey image as the network sees it (padded, NaN filled).
+/// A grey image as the network sees it (padded, NaN filled). Its buffers are kept by
+/// [`DisparityNet`] and refilled in place each call ([`prepare_into`]).
+#[derive(Default)]
 struct Prepared {
     w: usize,
     h: usize,
     data: Vec<f32>,
+    /// The box-reduced image before padding (scratch).
+    small: Vec<f32>,
 }
 
-/// One disparity network session and its buffers.
+/// One disparity network session and its buffers, reused from call to call: the two
+/// views' network inputs, the initial field and the outputs.
 pub struct DisparityNet {
     kind: NetKind,
     model: Model,
+    views: [Prepared; 2],
     init: Vec<f32>,
     out_full: Vec<f32>,
     out_low: Vec<f32>,
@@ -142,6 +148,7 @@ impl DisparityNet {
         Ok(DisparityNet {
             kind,
             model,
+            views: Default::default(),
             init: Vec::new(),
             out_full: Vec::new(),
             out_low: Vec::new(),
@@ -341,12 +348,13 @@ impl DisparityNet {
         mirror: bool,
     ) -> Result<(Plane, Plane), NnError> {
         let f = self.kind.low_factor();
-        let l = prepare(reference, scale, mirror);
-        let r = prepare(other, scale, mirror);
-        let (lw, lh) = (l.w / f, l.h / f);
+        // The inputs' sizes, before any buffer is filled (a coarse pass reuses them first).
+        let (pw, ph) = padded_size(reference, scale);
+        let (lw, lh) = (pw / f, ph / f);
         let s = scale as f64;
-        let init: Vec<f32> = match warm {
-            Some(p) if (p.width, p.height) == (lw, lh) => p.data.clone(),
+        let cold;
+        let init: &[f32] = match warm {
+            Some(p) if (p.width, p.height) == (lw, lh) => &p.data,
             _ => {
                 let mid = 0.5 * (range.0 + range.1);
                 let half = 0.5 * (range.1 - range.0);
@@ -355,22 +363,24 @@ impl DisparityNet {
                 while half / cs as f64 > 0.75 * SEARCH_RADIUS_PX && reference.width / (2 * cs) >= 32 {
                     cs *= 2;
                 }
-                if cs == scale {
+                cold = if cs == scale {
                     vec![(mid / s) as f32; lw * lh]
                 } else {
-                    let cl = prepare(reference, cs, mirror);
-                    let cr = prepare(other, cs, mirror);
-                    let cinit = vec![(mid / cs as f64) as f32; (cl.w / f) * (cl.h / f)];
-                    self.infer(&cl, &cr, &cinit)?;
+                    self.prepare_views(reference, other, cs, mirror);
+                    let (cw, ch) = (self.views[0].w / f, self.views[0].h / f);
+                    let cinit = vec![(mid / cs as f64) as f32; cw * ch];
+                    self.infer_views(&cinit)?;
                     let k = (cs / scale) as f32;
-                    resample(&self.out_low, cl.w / f, cl.h / f, lw, lh, scale as f64 / cs as f64)
+                    resample(&self.out_low, cw, ch, lw, lh, scale as f64 / cs as f64)
                         .into_iter()
                         .map(|v| v * k)
                         .collect()
-                }
+                };
+                &cold
             }
         };
-        self.infer(&l, &r, &init)?;
+        self.prepare_views(reference, other, scale, mirror);
+        self.infer_views(init)?;
         let full = &self.out_full;
         // Crop the padding, undo the mirror, convert to full-size pixels, NaN where the
         // reference had no data.
@@ -379,7 +389,7 @@ impl DisparityNet {
         for y in 0..vh {
             for x in 0..vw {
                 let sx = if mirror { vw - 1 - x } else { x };
-                out.data[y * vw + x] = full[y * l.w + sx] * scale as f32;
+                out.data[y * vw + x] = full[y * pw + sx] * scale as f32;
             }
         }
         mask_unknown(&mut out, reference, scale);
@@ -389,6 +399,21 @@ impl DisparityNet {
             data: self.out_low[..lw * lh].to_vec(),
         };
         Ok((out, low_plane))
+    }
+
+    /// Fills the two input buffers with `reference` and `other` at `1/scale`.
+    fn prepare_views(&mut self, reference: &Plane, other: &Plane, scale: usize, mirror: bool) {
+        let [l, r] = &mut self.views;
+        prepare_into(l, reference, scale, mirror);
+        prepare_into(r, other, scale, mirror);
+    }
+
+    /// [`Self::infer`] on the two input buffers.
+    fn infer_views(&mut self, init: &[f32]) -> Result<(), NnError> {
+        let views = std::mem::take(&mut self.views);
+        let result = self.infer(&views[0], &views[1], init);
+        self.views = views;
+        result
     }
 }
 
@@ -482,11 +507,21 @@ fn valid_w(len: usize, scale: usize) -> usize {
     (len / scale).max(1)
 }
 
-/// Box-reduces by `scale` (NaN-aware), optionally mirrors, fills unknown pixels with the
-/// mean, and pads right/bottom to multiples of 8 by repeating the edge.
-fn prepare(src: &Plane, scale: usize, mirror: bool) -> Prepared {
+/// The network's input size for `src` at `1/scale`: the reduced size padded to multiples
+/// of 8.
+fn padded_size(src: &Plane, scale: usize) -> (usize, usize) {
     let (vw, vh) = (valid_w(src.width, scale), valid_w(src.height, scale));
-    let mut small = vec![f32::NAN; vw * vh];
+    (vw.div_ceil(8) * 8, vh.div_ceil(8) * 8)
+}
+
+/// Box-reduces by `scale` (NaN-aware), optionally mirrors, fills unknown pixels with the
+/// mean, and pads right/bottom to multiples of 8 by repeating the edge, into `out`'s
+/// buffers (they grow to the largest size seen and are then reused).
+fn prepare_into(out: &mut Prepared, src: &Plane, scale: usize, mirror: bool) {
+    let (vw, vh) = (valid_w(src.width, scale), valid_w(src.height, scale));
+    let small = &mut out.small;
+    small.clear();
+    small.resize(vw * vh, f32::NAN);
     for y in 0..vh {
         for x in 0..vw {
             let (mut s, mut c) = (0.0f32, 0usize);
@@ -510,8 +545,10 @@ fn prepare(src: &Plane, scale: usize, mirror: bool) -> Prepared {
         .filter(|v| v.is_finite())
         .fold((0.0f64, 0usize), |(s, c), &v| (s + v as f64, c + 1));
     let mean = if c > 0 { (s / c as f64) as f32 } else { 0.0 };
-    let (w, h) = (vw.div_ceil(8) * 8, vh.div_ceil(8) * 8);
-    let mut data = vec![0.0f32; w * h];
+    let (w, h) = padded_size(src, scale);
+    let data = &mut out.data;
+    data.clear();
+    data.resize(w * h, 0.0);
     for y in 0..h {
         let sy = y.min(vh - 1);
         for x in 0..w {
@@ -519,7 +556,7 @@ fn prepare(src: &Plane, scale: usize, mirror: bool) -> Prepared {
             data[y * w + x] = if v.is_finite() { v } else { mean };
         }
     }
-    Prepared { w, h, data }
+    (out.w, out.h) = (w, h);
 }
 
 /// Bilinear resampling of a `sw x sh` grid to `dw x dh`, where one destination cell is
@@ -827,14 +864,19 @@ mod tests {
             }
         }
         p.data[0] = f32::NAN;
-        let q = prepare(&p, 2, false);
+        // Into buffers that held a larger image before: nothing of it may remain.
+        let mut q = Prepared::default();
+        prepare_into(&mut q, &Plane::new(64, 48), 1, false);
+        prepare_into(&mut q, &p, 2, false);
+        assert_eq!(q.data.len(), 16 * 8);
         assert_eq!((q.w, q.h), (16, 8));
         // Box mean of x = 2, 3 is 2.5; the NaN at (0, 0) is skipped: (1 + 0 + 1) / 3.
         assert_eq!(q.data[1], 2.5);
         assert!((q.data[0] - 2.0 / 3.0).abs() < 1e-6);
         // Padding repeats the last valid column (x = 9: 18.5).
         assert_eq!(q.data[12], 18.5);
-        let m = prepare(&p, 2, true);
+        let mut m = Prepared::default();
+        prepare_into(&mut m, &p, 2, true);
         assert_eq!(m.data[9], q.data[0]);
         assert_eq!(m.data[0], 18.5);
     }

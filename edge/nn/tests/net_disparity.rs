@@ -83,29 +83,43 @@ fn the_refined_network_finds_a_constant_disparity_on_odd_sized_views() {
 }
 
 /// The networks were trained on increasing tone curves only: with the other view's contrast
-/// inverted they fail (the model card's limitation), where the classic search, which
-/// matches |ZNCC|, does not.
+/// inverted the network alone is less accurate than with an increasing curve (the model
+/// card's limitation), and the refinement, which matches |ZNCC| as the classic search does,
+/// restores the sub-pixel result where the network lands within its reach. (The
+/// 25-minute stereonet of commit f0079fc failed outright here: 6.1 px refined.)
 #[test]
-fn inverted_contrast_defeats_the_network_not_the_classic_search() {
+fn inverted_contrast_costs_the_network_accuracy_and_the_refinement_restores_it() {
     let Some(rt) = runtime() else { return };
-    let (reference, other) = pair(517, 301, TRUTH, |v| 0.9 - 0.8 * v);
-    let net = DisparityNet::new(&rt, NetKind::StereoNet)
-        .unwrap()
-        .with_refinement(true);
-    let field = NetDisparity::new(net, 2)
-        .unwrap()
-        .estimate(&reference, &other, &params())
-        .unwrap();
-    let (_, net_median, _) = errors(&field.disparity, TRUTH);
-    let field = ClassicDisparity.estimate(&reference, &other, &params()).unwrap();
-    let (known, classic_median, classic_p90) = errors(&field.disparity, TRUTH);
-    eprintln!("inverted: network median {net_median:.3} px; classic known {known:.3}, median {classic_median:.4}, 90th percentile {classic_p90:.4} px");
-    assert!(
-        net_median > 1.0,
-        "the network now follows inverted contrast (median {net_median:.3} px): update the model card"
+    let (reference, inverted) = pair(517, 301, TRUTH, |v| 0.9 - 0.8 * v);
+    let (_, increasing) = pair(517, 301, TRUTH, f32::sqrt);
+    let estimate = |other: &Plane, refine: bool| {
+        let net = DisparityNet::new(&rt, NetKind::StereoNet)
+            .unwrap()
+            .with_refinement(refine);
+        let field = NetDisparity::new(net, 2)
+            .unwrap()
+            .estimate(&reference, other, &params())
+            .unwrap();
+        errors(&field.disparity, TRUTH)
+    };
+    let (_, raw_inverted, _) = estimate(&inverted, false);
+    let (_, raw_increasing, _) = estimate(&increasing, false);
+    let (known, refined, refined_p90) = estimate(&inverted, true);
+    let field = ClassicDisparity.estimate(&reference, &inverted, &params()).unwrap();
+    let (classic_known, classic_median, classic_p90) = errors(&field.disparity, TRUTH);
+    eprintln!(
+        "network alone: median {raw_inverted:.3} px inverted, {raw_increasing:.3} px with sqrt; refined, inverted: known {known:.3}, median {refined:.4}, 90th percentile {refined_p90:.4} px; classic, inverted: known {classic_known:.3}, median {classic_median:.4}, 90th percentile {classic_p90:.4} px"
     );
     assert!(
-        known > 0.99 && classic_median < 0.1 && classic_p90 < 0.3,
-        "classic: known {known:.3}, median {classic_median:.3}, 90th percentile {classic_p90:.3} px"
+        raw_inverted > raw_increasing,
+        "the network alone follows inverted contrast as well as an increasing curve ({raw_inverted:.3} against {raw_increasing:.3} px): update the model card"
+    );
+    assert!(
+        known > 0.99 && refined < 0.1 && refined_p90 < 0.3,
+        "refined, inverted: known {known:.3}, median {refined:.3}, 90th percentile {refined_p90:.3} px"
+    );
+    assert!(
+        classic_known > 0.99 && classic_median < 0.1 && classic_p90 < 0.3,
+        "classic: known {classic_known:.3}, median {classic_median:.3}, 90th percentile {classic_p90:.3} px"
     );
 }
