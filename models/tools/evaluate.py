@@ -759,7 +759,7 @@ LIMITS = {
 - The network also denoises (its target is the noise-free cube); at other noise levels or
   white levels than the simulator's it may smooth or leave noise.""",
     "stereonet": """- Not from the paper (the paper uses RAFT, see raft_gray); trained here from scratch,
-  for 60 CPU-minutes on a 2-core CPU.
+  for 60 minutes counted in CPU time / 2 (120 CPU-minutes) on a 2-core CPU.
 - Trained only on simulator pairs and procedural synthetic pairs; **not validated on real
   camera data**. The Middlebury photographs above (grey, tone-curved) are its only real
   images, for evaluation, never for training.
