@@ -578,7 +578,7 @@ impl Report {
     }
 
     /// Writes the kept lines under the command line (paths relative to the working
-    /// folder), through a temporary file so that a failed write leaves no partial table.
+    /// folder), atomically (a failed write leaves no partial table).
     fn write(&self, path: &Path) -> Result<()> {
         let cwd = std::env::current_dir()
             .map(|d| format!("{}/", d.display()))
@@ -608,9 +608,8 @@ impl Report {
             env!("CARGO_PKG_VERSION"),
             relative(&body)
         );
-        let tmp = path.with_extension("md.partial");
-        std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
-        std::fs::rename(&tmp, path).with_context(|| format!("renaming {} to {}", tmp.display(), path.display()))
+        specfuse_proto::files::write_atomic(path, text.as_bytes())
+            .with_context(|| format!("writing {}", path.display()))
     }
 }
 
